@@ -1,0 +1,211 @@
+"""Background batch calibration that seeds and re-seeds the EKF's calibration states.
+
+A hard iron of hundreds of uT is far outside an EKF's linear range. As ArduPilot's
+``CompassCalibrator``, NXP's sensor-fusion library and MotionCal do, raw samples are kept
+balanced over direction bins and batch fits (sphere, then ellipsoid) run now and then; a
+fit is accepted only within limits (:func:`calib.fit.fit_acceptable`). The EKF then refines
+continuously.
+
+This module is also the one place that decides the calibration state machine
+(ArduPilot's habit: every transition through one setter):
+
+* ``collecting``: no accepted calibration yet, filling the direction buffer.
+* ``learning``: an accepted (or loaded) calibration; the EKF refines it while the motion
+  excites it.
+* ``frozen``: learning switched off by the user or settings; the calibration is used only.
+
+A second buffer watches for a *sensor-fixed* change (a magnet clipped on): while the
+field strength is off, samples are collected there; if they fit a sphere of the reference
+radius around a *new* centre, it is a new hard iron and the EKF is re-seeded. An external
+(world-fixed) disturbance instead changes the radius around the same centre and is
+rejected, not learned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.buffer import DirectionBuffer
+from calib.fit import FitError, FitLimits, FitResult, fit_acceptable, fit_ellipsoid, fit_sphere
+from calib.model import HardSoftIron
+
+__all__ = ["CalibratorSettings", "SeedDecision", "MagCalibrator"]
+
+
+@dataclass(frozen=True)
+class CalibratorSettings:
+    fit_interval_s: float = 2.0  # how often a background fit is tried while collecting
+    sphere_min_coverage: float = 0.25  # share of direction bins for a sphere fit
+    ellipsoid_min_coverage: float = 0.45  # share of direction bins for an ellipsoid fit
+    min_samples: int = 60
+    n_bins: int = 100
+    per_bin: int = 6
+    refit_interval_s: float = 20.0  # re-check the EKF's estimate against a fresh fit
+    refit_disagreement_uT: float = 8.0  # re-seed when a fresh fit's b differs this much
+    sensor_fixed_window_s: float = 6.0  # disturbed this long while rotating: test for a new hard iron
+    sensor_fixed_min_coverage: float = 0.15
+
+
+@dataclass(frozen=True)
+class SeedDecision:
+    """A fit to load into the EKF's calibration states."""
+
+    fit: FitResult
+    calibration: HardSoftIron  # normalised to the reference field
+    reason: str
+
+
+class MagCalibrator:
+    """Owns the direction buffers and decides when a batch fit seeds the EKF."""
+
+    def __init__(self, settings: CalibratorSettings = CalibratorSettings(), limits: FitLimits = FitLimits()) -> None:
+        self.settings = settings
+        self.limits = limits
+        self.buffer = DirectionBuffer(settings.n_bins, settings.per_bin)
+        self.disturbed_buffer = DirectionBuffer(settings.n_bins, 3)
+        self.state = "collecting"
+        self.last_reason = "collecting samples"
+        self.fits_tried = 0
+        self.fits_accepted = 0
+        self._next_fit_t: float | None = None
+        self._disturbed_since: float | None = None
+        self._loaded = False
+
+    # -- one setter for every transition -----------------------------------------------
+    def _set_state(self, state: str, reason: str) -> None:
+        self.state = state
+        self.last_reason = reason
+
+    def mark_loaded(self, reason: str = "calibration loaded") -> None:
+        self._loaded = True
+        self._set_state("learning", reason)
+
+    def freeze(self, frozen: bool) -> None:
+        if frozen:
+            self._set_state("frozen", "learning frozen")
+        elif self.state == "frozen":
+            self._set_state("learning" if self.fits_accepted or self._loaded else "collecting", "learning resumed")
+
+    def reset(self) -> None:
+        self.buffer.clear()
+        self.disturbed_buffer.clear()
+        self._loaded = False
+        self.fits_accepted = 0
+        self._next_fit_t = None
+        self._disturbed_since = None
+        self._set_state("collecting", "calibration reset")
+
+    def coverage(self) -> float:
+        return self.buffer.coverage()
+
+    # -- per mag sample ------------------------------------------------------------------
+    def add(
+        self,
+        t_s: float,
+        raw_uT: np.ndarray,
+        C: np.ndarray,
+        b_uT: np.ndarray,
+        disturbed: bool,
+        rotating: bool,
+        field_uT: float | None,
+    ) -> SeedDecision | None:
+        """Feed one raw sample with the current calibration (``C``, ``b_uT``).
+
+        ``field_uT`` is the reference strength fits are normalised to, None while it is
+        still to be learned. Returns a seed for the EKF when a fit is accepted.
+        """
+        if self.state == "frozen":
+            return None
+        if disturbed:
+            return self._watch_sensor_fixed(t_s, raw_uT, C, b_uT, rotating, field_uT)
+        self._disturbed_since = None
+        if self.disturbed_buffer.count:
+            self.disturbed_buffer.clear()
+        self.buffer.add(raw_uT, b_uT)
+        if self._next_fit_t is None:
+            self._next_fit_t = t_s + self.settings.fit_interval_s
+            return None
+        if t_s < self._next_fit_t:
+            return None
+        interval = self.settings.fit_interval_s if self.state == "collecting" else self.settings.refit_interval_s
+        self._next_fit_t = t_s + interval
+        return self._try_fit(b_uT, field_uT)
+
+    def _try_fit(self, current_b_uT: np.ndarray, field_uT: float | None) -> SeedDecision | None:
+        s = self.settings
+        cov = self.buffer.coverage()
+        if self.buffer.count < s.min_samples or cov < s.sphere_min_coverage:
+            self.last_reason = f"collecting: coverage {cov:.0%}, {self.buffer.count} samples"
+            return None
+        raw = self.buffer.samples()
+        self.fits_tried += 1
+        try:
+            if cov >= s.ellipsoid_min_coverage:
+                fit = fit_ellipsoid(raw, normalize=field_uT if field_uT else "field")
+            else:
+                fit = fit_sphere(raw)
+        except FitError as e:
+            self.last_reason = f"fit failed: {e}"
+            return None
+        cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
+        ok, why = fit_acceptable(fit, self.limits)
+        if not ok:
+            self.last_reason = f"fit refused: {why}"
+            return None
+        if self.state == "collecting":
+            self.fits_accepted += 1
+            self._set_state("learning", f"{fit.model} fit accepted ({fit.residual_pct:.1f} % residual, coverage {cov:.0%})")
+            self.buffer.rebin(cal.b_uT)
+            return SeedDecision(fit, cal, self.last_reason)
+        # learning: only re-seed when the EKF has clearly wandered away from the data
+        moved = float(np.linalg.norm(cal.b_uT - current_b_uT))
+        if fit.model == "ellipsoid" and moved > s.refit_disagreement_uT:
+            self.fits_accepted += 1
+            self._set_state("learning", f"re-seeded: fresh {fit.model} fit differs by {moved:.1f} uT")
+            self.buffer.rebin(cal.b_uT)
+            return SeedDecision(fit, cal, self.last_reason)
+        self.last_reason = f"fresh {fit.model} fit agrees with the online estimate"
+        return None
+
+    def _watch_sensor_fixed(
+        self, t_s: float, raw_uT: np.ndarray, C: np.ndarray, b_uT: np.ndarray, rotating: bool, field_uT: float | None
+    ) -> SeedDecision | None:
+        if self._disturbed_since is None:
+            self._disturbed_since = t_s
+            self.disturbed_buffer.clear()
+        if rotating:
+            self.disturbed_buffer.add(raw_uT, b_uT)
+        s = self.settings
+        if t_s - self._disturbed_since < s.sensor_fixed_window_s or field_uT is None:
+            return None
+        if self.disturbed_buffer.coverage() < s.sensor_fixed_min_coverage or self.disturbed_buffer.count < s.min_samples:
+            return None
+        raw = self.disturbed_buffer.samples()
+        # A sensor-fixed change keeps the soft iron: fit a sphere to the readings
+        # compensated for the current soft iron only (centre removed after).
+        try:
+            pre = raw @ C.T
+            fit = fit_sphere(pre)
+        except FitError:
+            self._disturbed_since = t_s  # try again on the next window
+            self.disturbed_buffer.clear()
+            return None
+        radius_ok = abs(fit.field_uT - field_uT) < 0.1 * field_uT
+        # sphere centre c of C H is C b_new
+        new_b = np.linalg.solve(C, fit.calibration.b_uT)
+        moved = float(np.linalg.norm(new_b - b_uT))
+        if radius_ok and fit.residual_pct < 3.0 and moved > 3.0:
+            cal = HardSoftIron(C, new_b)
+            fit = FitResult(cal, "sphere", fit.field_uT, fit.residual_uT_rms, fit.b_sigma_uT, fit.n_samples)
+            self.fits_accepted += 1
+            self._set_state("learning", f"sensor-fixed hard-iron change of {moved:.1f} uT re-learned")
+            self.buffer.clear()
+            self.disturbed_buffer.clear()
+            self._disturbed_since = None
+            return SeedDecision(fit, cal, self.last_reason)
+        # an external disturbance (or a moving one): keep rejecting, start a new window
+        self._disturbed_since = t_s
+        self.disturbed_buffer.clear()
+        return None

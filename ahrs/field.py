@@ -1,0 +1,61 @@
+"""Earth magnetic field reference: from NOAA's World Magnetic Model or learned from data.
+
+The WMM comes from NOAA's own ``wmm-calculator`` package (module ``wmm``, WMM-2025
+coefficients shipped inside the package, works offline). Reference: NOAA NCEI / BGS,
+"The US/UK World Magnetic Model for 2025-2030", technical report, 2024.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ahrs.types import Location
+
+__all__ = ["FieldReference", "wmm_reference", "field_vector_uT"]
+
+
+@dataclass(frozen=True)
+class FieldReference:
+    """Field strength and geometry at the device.
+
+    ``dip_deg`` positive means the field points down (northern hemisphere, NED).
+    ``declination_deg`` positive means magnetic north is east of true north; None when
+    unknown (no location).
+    """
+
+    strength_uT: float
+    dip_deg: float
+    declination_deg: float | None
+    source: str  # "wmm", "learned", "settings"
+
+    def __post_init__(self) -> None:
+        if not (5.0 <= self.strength_uT <= 200.0):
+            raise ValueError(f"field strength {self.strength_uT} uT is implausible (5-200 uT)")
+        if not -90.0 <= self.dip_deg <= 90.0:
+            raise ValueError(f"dip {self.dip_deg} deg outside [-90, 90]")
+
+    def vector_magnetic_ned_uT(self) -> np.ndarray:
+        """Field in the magnetic-north NED frame: [F cos(dip), 0, F sin(dip)]."""
+        return field_vector_uT(self.strength_uT, self.dip_deg)
+
+
+def field_vector_uT(strength_uT: float, dip_deg: float) -> np.ndarray:
+    d = math.radians(dip_deg)
+    return np.array([strength_uT * math.cos(d), 0.0, strength_uT * math.sin(d)])
+
+
+def wmm_reference(location: Location) -> FieldReference:
+    """Field strength, dip and declination from WMM-2025 at ``location``."""
+    import wmm  # local import: only needed when a location is configured
+
+    model = wmm.wmm_calc()
+    model.setup_env(location.lat_deg, location.lon_deg, location.alt_m / 1000.0, unit="km")
+    model.setup_time(location.date.year, location.date.month, location.date.day)
+    r = model.get_all()
+    f_nT = float(np.asarray(r["f"]).reshape(-1)[0])
+    inc = float(np.asarray(r["inc"]).reshape(-1)[0])
+    dec = float(np.asarray(r["dec"]).reshape(-1)[0])
+    return FieldReference(strength_uT=f_nT / 1000.0, dip_deg=inc, declination_deg=dec, source="wmm")

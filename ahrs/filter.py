@@ -1,0 +1,633 @@
+"""Multiplicative (error-state) EKF for attitude with online magnetometer calibration.
+
+Nominal state: unit quaternion ``q`` (body FRD to world NED, world north = magnetic north
+inside the filter), gyro bias, hard iron ``b`` and the symmetric soft-iron distortion
+``D = C^-1`` of the VectorNav model ``M = C (H - b)``. The covariance lives on the 15-dof
+error state of :mod:`ahrs.index`. Built on filterpy's ``ExtendedKalmanFilter`` (its ``x``,
+``P``, ``Q`` and diagnostics ``y``, ``S``, ``K``); the update is filterpy's Joseph form,
+extended with a gain mask so that calibration states which the motion does not excite are
+*considered* but not moved (Schmidt-Kalman filter).
+
+References:
+  * J. Sola, "Quaternion kinematics for the error-state Kalman filter", arXiv:1711.02508.
+  * F. L. Markley, "Attitude error representations for Kalman filtering", JGCD 26(2), 2003.
+  * S. F. Schmidt, "Application of state-space methods to navigation problems", 1966
+    (consider states); see also filterpy's book, chapter on the EKF.
+  * VectorNav, "Magnetometer hard and soft iron calibration" (application note).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
+from ahrs.field import FieldReference, wmm_reference
+from ahrs.index import IDX
+from ahrs.models import soft_iron_jacobian
+from ahrs.quat import quat_from_rotvec, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat, skew
+from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
+from calib.model import SYM6_INDEX, HardSoftIron, mat_to_sym6, sym6_to_mat
+
+__all__ = ["AhrsFilter"]
+
+_RAD2DEG = 180.0 / math.pi
+_I3 = np.eye(3)
+_DIAG = np.diag_indices(IDX.dim)
+
+
+def _inv3(A: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by cofactors (cheaper than LAPACK for one small matrix)."""
+    a, b, c = float(A[0, 0]), float(A[0, 1]), float(A[0, 2])
+    d, e, f = float(A[1, 0]), float(A[1, 1]), float(A[1, 2])
+    g, h, i = float(A[2, 0]), float(A[2, 1]), float(A[2, 2])
+    co0, co1, co2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co0 + b * co1 + c * co2
+    if det == 0.0 or not math.isfinite(det):
+        raise np.linalg.LinAlgError("singular 3x3 matrix")
+    return np.array(
+        [
+            [co0, c * h - b * i, b * f - c * e],
+            [co1, a * i - c * g, c * d - a * f],
+            [co2, b * g - a * h, a * e - b * d],
+        ]
+    ) / det
+
+
+def _nis3(S: np.ndarray, y: np.ndarray) -> float:
+    """``y^T S^-1 y`` for a symmetric 3x3 ``S`` (cofactors; no LAPACK call on the hot path)."""
+    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
+    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+    A, B, Cc = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * Cc
+    if not det > 0.0:
+        return math.inf
+    y0, y1, y2 = float(y[0]), float(y[1]), float(y[2])
+    return (y0 * (A * y0 + B * y1 + Cc * y2) + y1 * (B * y0 + D * y1 + E * y2) + y2 * (Cc * y0 + E * y1 + F * y2)) / det
+
+
+class _ErrorStateEKF(ExtendedKalmanFilter):
+    """filterpy's EKF holding the error state, with a masked Joseph-form update."""
+
+    def __init__(self) -> None:
+        super().__init__(dim_x=IDX.dim, dim_z=3)
+        self.nis = 0.0
+
+    def innovation_cov(self, H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        PHT = self.P @ H.T
+        return PHT, H @ PHT + R
+
+    def update_masked(
+        self, y: np.ndarray, H: np.ndarray, R: np.ndarray, PHT: np.ndarray, S: np.ndarray, mask: np.ndarray | None
+    ) -> None:
+        """Joseph-form update ``P = (I-KH) P (I-KH)^T + K R K^T`` valid for any gain.
+
+        ``mask`` (dim,) of 0/1 zeroes the gain rows of considered states.
+        """
+        SI = np.linalg.inv(S)
+        K = PHT @ SI
+        if mask is not None:
+            K *= mask[:, None]
+        self.x = K @ y
+        I_KH = self._I - K @ H
+        P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
+        self.P = 0.5 * (P + P.T)
+        self.y, self.S, self.SI, self.K = y, S, SI, K
+        self.nis = float(y @ SI @ y)
+
+
+class AhrsFilter:
+    """Attitude and heading with online hard/soft-iron calibration.
+
+    Feed samples with :meth:`step`; each sensor may be absent (``None``) in any step.
+    """
+
+    def __init__(
+        self,
+        settings: FilterSettings = FilterSettings(),
+        calibration: HardSoftIron | None = None,
+        calibrator_settings: CalibratorSettings = CalibratorSettings(),
+    ) -> None:
+        self.settings = settings
+        self._ekf = _ErrorStateEKF()
+        self._cal = MagCalibrator(calibrator_settings)
+        # Field reference: fixed ("final") when it comes from the WMM, the settings, or a
+        # loaded calibration; otherwise provisional until the first accepted fit, then held.
+        self._ref: FieldReference | None = None
+        self._ref_final = False
+        self._m_world = np.zeros(3)
+        base = wmm_reference(settings.location) if settings.location is not None else None
+        if base is not None:
+            self._set_reference(base.strength_uT, base.dip_deg, base.declination_deg, "wmm", final=True)
+        if settings.field_strength_uT is not None:
+            self._set_reference(settings.field_strength_uT, base.dip_deg if base else 60.0,
+                                base.declination_deg if base else None, "settings", final=True)
+        self._dip_known = base is not None
+        self._base_ref = (self._ref, self._ref_final)
+        self._learning_enabled = settings.online_calibration
+        qd = np.zeros(IDX.dim)
+        qd[IDX.attitude] = settings.gyro_noise_rad_s_sqrt_hz**2
+        qd[IDX.gyro_bias] = settings.gyro_bias_walk_rad_s2_sqrt_hz**2
+        self._q_diag_fixed = qd.copy()
+        qd[IDX.hard_iron] = settings.hard_iron_walk_uT_sqrt_s**2
+        qd[IDX.soft_iron] = settings.soft_iron_walk_per_sqrt_s**2
+        qd[IDX.field_dip] = math.radians(settings.field_dip_walk_deg_sqrt_s) ** 2
+        self._q_diag_learning = qd
+        self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
+                      "accel_rejected": 0, "mag_rejected": 0, "seeds": 0}
+        self.calibration_revision = 0
+        self._reset_state(calibration)
+
+    # ------------------------------------------------------------------ state handling
+    def _reset_state(self, calibration: HardSoftIron | None) -> None:
+        self._q: np.ndarray | None = None
+        self._bg = np.zeros(3)
+        self._t: float | None = None
+        self._gyro: np.ndarray | None = None
+        self._gyro_interval: np.ndarray | None = None
+        self._yaw_from_mag = False
+        self._rest_s = 0.0
+        self._rest_sum = np.zeros(3)
+        self._rest_n = 0
+        self._rest_t0: float | None = None
+        self._motion_deg = 0.0  # decaying integral of rotation: "is the body moving?"
+        self._mag_bad_s = 0.0
+        self._resid_ewma: float | None = None
+        self._estimate_cache: CalibrationEstimate | None = None
+        self._estimate_t = -math.inf
+        P = np.zeros((IDX.dim, IDX.dim))
+        P[IDX.attitude, IDX.attitude] = np.eye(3) * math.radians(10.0) ** 2
+        P[IDX.gyro_bias, IDX.gyro_bias] = np.eye(3) * self.settings.gyro_bias_init_sigma_rad_s**2
+        self._ekf.P = P
+        self._ekf.x = np.zeros(IDX.dim)
+        self._set_calibration(calibration, loaded=calibration is not None)
+
+    def _set_calibration(self, cal: HardSoftIron | None, loaded: bool, b_sigma_uT: float = 2.0,
+                         D_sigma: float = 0.02) -> None:
+        if cal is None:
+            self._b = np.zeros(3)
+            self._D = np.eye(3)
+            b_sigma_uT, D_sigma = 30.0, 0.1
+            self._status = CalStatus.UNCALIBRATED
+        else:
+            self._b = np.array(cal.b_uT, dtype=float)
+            self._D = np.linalg.inv(cal.C)
+            self._D = 0.5 * (self._D + self._D.T)
+            self._status = CalStatus.GOOD if loaded else CalStatus.COARSE
+        self._C = np.linalg.inv(self._D)
+        P = self._ekf.P
+        P[IDX.calibration, :] = 0.0
+        P[:, IDX.calibration] = 0.0
+        P[IDX.hard_iron, IDX.hard_iron] = np.eye(3) * b_sigma_uT**2
+        P[IDX.soft_iron, IDX.soft_iron] = np.eye(6) * D_sigma**2
+        P[IDX.field_dip, IDX.field_dip] = math.radians(0.5 if self._dip_known else 3.0) ** 2
+        if loaded:
+            self._cal.mark_loaded()
+        if not self._learning_enabled:
+            self._cal.freeze(True)
+        self.calibration_revision += 1
+        self._estimate_cache = None
+
+    @property
+    def learning_enabled(self) -> bool:
+        return self._learning_enabled
+
+    def set_learning(self, enabled: bool) -> None:
+        """Freeze (False) or resume (True) online calibration learning."""
+        self._learning_enabled = bool(enabled)
+        self._cal.freeze(not self._learning_enabled)
+        self._estimate_cache = None
+
+    def reset_calibration(self) -> None:
+        """Forget the magnetometer calibration (identity, large uncertainty, collect anew)."""
+        self._cal.reset()
+        if not self._learning_enabled:
+            self._cal.freeze(True)
+        self._set_calibration(None, loaded=False)
+        self._ref, self._ref_final = self._base_ref
+        if self._ref is not None:
+            self._m_world = self._ref.vector_magnetic_ned_uT()
+
+    def load_calibration(self, cal: HardSoftIron, field_uT: float | None = None) -> None:
+        """Start from a saved calibration (e.g. loaded from a file)."""
+        if field_uT is not None and not self._ref_final:
+            dip = self._ref.dip_deg if self._ref is not None else 60.0
+            self._set_reference(float(field_uT), dip, None, "loaded", final=True)
+        self._set_calibration(cal, loaded=True)
+        self._yaw_from_mag = False
+
+    def _set_reference(self, strength_uT: float, dip_deg: float, declination_deg: float | None, source: str,
+                       final: bool | None = None) -> None:
+        self._ref = FieldReference(strength_uT, dip_deg, declination_deg, source)
+        self._dip_rad = math.radians(dip_deg)
+        self._m_world = self._ref.vector_magnetic_ned_uT()
+        if final is not None:
+            self._ref_final = final
+
+    def _dip_deg(self) -> float:
+        return math.degrees(self._dip_rad)
+
+    @property
+    def calibration(self) -> HardSoftIron:
+        return HardSoftIron(self._C, self._b)
+
+    @property
+    def field_reference(self) -> FieldReference | None:
+        """The reference field, with the dip as currently estimated."""
+        if self._ref is None:
+            return None
+        r = self._ref
+        return FieldReference(r.strength_uT, self._dip_deg(), r.declination_deg, r.source)
+
+    @property
+    def calibrator(self) -> MagCalibrator:
+        return self._cal
+
+    # ------------------------------------------------------------------ helpers
+    def _vec(self, v) -> np.ndarray | None:
+        """Boundary check of one sensor vector: 3 values; NaN/inf count as not sampled."""
+        if v is None:
+            return None
+        a = np.asarray(v, dtype=float).reshape(-1)
+        if a.shape != (3,):
+            raise ValueError(f"sensor vectors must have 3 values, got shape {np.shape(v)}")
+        if not math.isfinite(a[0] + a[1] + a[2]):
+            self.stats["nonfinite_inputs"] += 1
+            return None
+        return a
+
+    def _initialise(self, accel: np.ndarray, mag: np.ndarray | None) -> bool:
+        na = float(np.linalg.norm(accel))
+        if not na > 1e-3:
+            return False
+        down = -accel / na  # world z (down) seen in the body
+        ref = None
+        if mag is not None:
+            M = self._C @ (mag - self._b)
+            ref = M - (M @ down) * down
+        if ref is None or float(np.linalg.norm(ref)) < 1e-6:
+            ex = np.array([1.0, 0.0, 0.0]) if abs(down[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            ref = ex - (ex @ down) * down
+        north = ref / np.linalg.norm(ref)
+        east = np.cross(down, north)
+        # rows of R (body to world) are the world axes seen in the body
+        self._q = rotmat_to_quat(np.vstack([north, east, down]))
+        self._yaw_from_mag = mag is not None
+        if mag is not None and self._ref is None:
+            self._learn_reference_from(mag, down)
+        return True
+
+    def _learn_reference_from(self, mag: np.ndarray, down_body: np.ndarray) -> None:
+        M = self._C @ (mag - self._b)
+        F = float(np.linalg.norm(M))
+        if not 5.0 <= F <= 200.0:
+            return
+        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
+        self._set_reference(F, dip, None, "provisional", final=False)
+
+    def _snap_yaw_to_mag(self, mag: np.ndarray) -> None:
+        """Set the heading directly from the magnetometer (first fix, or after a re-seed)."""
+        R = quat_to_rotmat(self._q)
+        down = R[2, :]  # world z in body
+        M = self._C @ (mag - self._b)
+        h = M - (M @ down) * down
+        if float(np.linalg.norm(h)) < 1e-6:
+            return
+        north = h / np.linalg.norm(h)
+        east = np.cross(down, north)
+        self._q = rotmat_to_quat(np.vstack([north, east, down]))
+        P = self._ekf.P
+        # heading uncertainty after a snap: a few degrees about world down, in body axes
+        Pd = math.radians(5.0) ** 2 * np.outer(down, down)
+        P[IDX.attitude, IDX.attitude] += Pd
+        self._yaw_from_mag = True
+
+    # ------------------------------------------------------------------ the step
+    def step(
+        self,
+        t_s: float,
+        gyro_rad_s=None,
+        accel_m_s2=None,
+        mag_uT=None,
+        temp_C: float | None = None,
+    ) -> AhrsOutput | None:
+        """Process one sample (any sensor may be None). Returns None until initialised.
+
+        Non-finite sensor vectors count as "not sampled". ``t_s`` must be finite.
+        """
+        if not math.isfinite(t_s):
+            raise ValueError(f"time must be finite, got {t_s!r}")
+        gyro = self._vec(gyro_rad_s)
+        accel = self._vec(accel_m_s2)
+        mag = self._vec(mag_uT)
+        self.stats["steps"] += 1
+        if gyro is not None:
+            # the rate over the interval ending now: mean of the previous and this sample
+            # (trapezoid; point-sampled rates), or this sample alone after a gap
+            self._gyro_interval = gyro if self._gyro is None else 0.5 * (gyro + self._gyro)
+            self._gyro = gyro
+
+        if self._q is None:
+            if accel is None or not self._initialise(accel, mag):
+                return None
+            self._t = t_s
+            return self._output(t_s, None, None, None, None, False, False)
+
+        dt = t_s - self._t
+        if dt < 0.0:
+            self.stats["time_backwards"] += 1
+            dt = 0.0
+        elif dt > self.settings.max_dt_s:
+            self.stats["gaps"] += 1
+            self._gap(dt)
+            self._t = t_s
+            dt = 0.0
+        elif dt > 0.0:
+            self._predict(dt)
+            self._t = t_s
+        if gyro is not None:
+            self._update_rest(gyro, accel, dt, t_s)
+
+        s = self.settings
+        ekf = self._ekf
+        if mag is not None and not self._yaw_from_mag:
+            self._snap_yaw_to_mag(mag)
+        Rt = quat_to_rotmat(self._q).T
+
+        # ---- measurement stack: accel rows first, then mag rows
+        accel_nis = mag_nis = None
+        acc_y = mag_y = None
+        accel_disturbed = mag_disturbed = False
+        n_rows = (3 if accel is not None else 0) + (3 if mag is not None else 0)
+        mag_ok = False
+        if n_rows:
+            H = np.zeros((n_rows, IDX.dim))
+            y = np.empty(n_rows)
+            Rd = np.empty(n_rows)
+            r = 0
+            if accel is not None:
+                h = Rt[:, 2] * (-s.gravity_m_s2)
+                H[0:3, IDX.attitude] = skew(h)
+                acc_y = y[0:3] = accel - h
+                na = math.sqrt(float(accel @ accel))
+                sig = s.accel_noise_m_s2 + s.accel_motion_gain * abs(na - s.gravity_m_s2)
+                if self._rest_s > 0.5:
+                    sig *= 0.5
+                Rd[0:3] = sig * sig
+                r = 3
+            if mag is not None:
+                mag_disturbed, mag_ok, sig2 = self._mag_rows(mag, Rt, dt, H[r:r + 3], y[r:r + 3])
+                mag_y = y[r:r + 3].copy() if sig2 is not None else None
+                if sig2 is not None:
+                    Rd[r:r + 3] = sig2
+            PHT = ekf.P @ H.T
+            S = H @ PHT
+            S[np.diag_indices(n_rows)] += Rd
+            keep = []
+            if accel is not None:
+                accel_nis = _nis3(S[0:3, 0:3], acc_y)
+                if accel_nis > s.accel_gate_nis:
+                    accel_disturbed = True
+                    self.stats["accel_rejected"] += 1
+                else:
+                    keep.extend((0, 1, 2))
+            if mag is not None and mag_y is not None:
+                mag_nis = _nis3(S[r:r + 3, r:r + 3], mag_y)
+                if mag_ok and self._status >= CalStatus.COARSE and mag_nis > s.mag_gate_nis:
+                    mag_ok = False
+                    mag_disturbed = True
+                    self._mag_bad_s += dt
+                    self.stats["mag_rejected"] += 1
+                if mag_ok:
+                    keep.extend((r, r + 1, r + 2))
+            if keep:
+                if len(keep) != n_rows:
+                    H, y, Rd = H[keep], y[keep], Rd[keep]
+                    PHT = PHT[:, keep]
+                    S = S[np.ix_(keep, keep)]
+                mask = None if (mag_ok and self._learning_active()) else self._attitude_bias_mask
+                ekf.update_masked(y, H, np.diag(Rd), PHT, S, mask)
+                self._inject(ekf.x)
+
+        # ---- calibration seeding (background batch fits)
+        if mag is not None:
+            decision = self._cal.add(t_s, mag, self._C, self._b, mag_disturbed, self._motion_deg > 20.0,
+                                     self._ref.strength_uT if self._ref_final else None)
+            if decision is not None:
+                self._apply_seed(decision, mag)
+
+        return self._output(t_s, accel_nis, mag_nis, acc_y, mag_y, accel_disturbed, mag_disturbed,
+                            mag_used=mag_ok, accel_used=accel is not None and not accel_disturbed)
+
+    # ------------------------------------------------------------------ pieces
+    def _predict(self, dt: float) -> None:
+        s = self.settings
+        P = self._ekf.P
+        a, g = IDX.attitude, IDX.gyro_bias
+        if self._gyro is not None:
+            w = self._gyro_interval - self._bg
+            wdt = w * dt
+            self._q = quat_normalize(quat_mul(self._q, quat_from_rotvec(wdt)))
+            # first-order exp(-[w dt]x): the angle per step is small (< 0.05 rad)
+            Ftt = _I3 - skew(wdt)
+            self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
+            # structured F P F^T: F = I except the attitude rows [Ftt, -I dt, 0]
+            A = Ftt @ P[a, :] - dt * P[g, :]
+            Aa = A[:, a] @ Ftt.T - dt * A[:, g]
+        else:
+            A = P[a, :] - dt * P[g, :]
+            Aa = A[:, a] - dt * A[:, g]
+        P[a, :] = A
+        P[:, a] = A.T
+        P[a, a] = Aa
+        # process noise on the diagonal
+        qd = self._q_diag_learning if self._learning_active(rotating_only=False) else self._q_diag_fixed
+        P[_DIAG] += qd * dt
+
+    def _learning_active(self, rotating_only: bool = True) -> bool:
+        """Calibration states move only while learning is on, and, for the gain, while the
+        body rotates (the motion excites them); otherwise they are considered states."""
+        if not (self._learning_enabled and self._cal.state == "learning"):
+            return False
+        return self._motion_deg > 20.0 if rotating_only else True
+
+    def _gap(self, dt: float) -> None:
+        """No integration across a gap: attitude becomes more uncertain instead."""
+        P = self._ekf.P
+        grow = min(dt, 10.0) * (self.settings.gyro_noise_rad_s_sqrt_hz**2 + (0.5 * math.radians(1.0)) ** 2)
+        for i in range(3):
+            P[i, i] += grow
+        self._rest_s = 0.0
+        self._rest_n = 0
+
+    def _update_rest(self, gyro: np.ndarray | None, accel: np.ndarray | None, dt: float, t_s: float) -> None:
+        """Rest detection; at rest the mean gyro reading observes the gyro bias (ZARU)."""
+        if gyro is None:
+            return
+        s = self.settings
+        still = float(np.linalg.norm(gyro - self._bg)) < 0.05
+        if accel is not None:
+            still = still and abs(float(np.linalg.norm(accel)) - s.gravity_m_s2) < 0.5
+        if not still:
+            self._rest_s = 0.0
+            self._rest_n = 0
+            return
+        self._rest_s += dt
+        if self._rest_s < 1.0:
+            self._rest_n = 0
+            return
+        if self._rest_n == 0:
+            self._rest_t0 = t_s
+            self._rest_sum[:] = 0.0
+        self._rest_sum += gyro
+        self._rest_n += 1
+        span = t_s - self._rest_t0
+        if span >= 0.2 and self._rest_n >= 5:
+            mean = self._rest_sum / self._rest_n
+            H = np.zeros((3, IDX.dim))
+            H[:, IDX.gyro_bias] = np.eye(3)
+            var = s.gyro_noise_rad_s_sqrt_hz**2 / span + (2.0e-3) ** 2
+            R = np.eye(3) * var
+            y = mean - self._bg
+            ekf = self._ekf
+            PHT, S = ekf.innovation_cov(H, R)
+            ekf.update_masked(y, H, R, PHT, S, self._bias_only_mask)
+            self._inject(ekf.x)
+            self._rest_n = 0
+
+    _bias_only_mask = np.zeros(IDX.dim)
+    _bias_only_mask[IDX.gyro_bias] = 1.0
+    _attitude_bias_mask = np.zeros(IDX.dim)
+    _attitude_bias_mask[IDX.attitude] = 1.0
+    _attitude_bias_mask[IDX.gyro_bias] = 1.0
+
+    def _mag_rows(self, mag: np.ndarray, Rt: np.ndarray, dt: float, H: np.ndarray, y: np.ndarray):
+        """Fill the mag rows (``H``, ``y`` views) and run the field tests.
+
+        Returns ``(disturbed, usable, variance)``; variance None when no reference exists.
+        """
+        s = self.settings
+        M = self._C @ (mag - self._b)
+        F = math.sqrt(float(M @ M))
+        if self._ref is None:
+            self._learn_reference_from(mag, Rt[:, 2])
+            if self._ref is None:
+                return True, False, None
+        ref = self._ref
+        m_body = Rt @ self._m_world
+        h = self._D @ m_body + self._b
+        Ha = self._D @ skew(m_body)
+        if not s.mag_tilt_coupling:
+            # heading only: the magnetometer sees the attitude error about world down
+            down = Rt[:, 2]
+            Ha = np.outer(Ha @ down, down)
+        H[:, IDX.attitude] = Ha
+        H[:, IDX.hard_iron] = _I3
+        H[:, IDX.soft_iron] = soft_iron_jacobian(m_body)
+        F0 = ref.strength_uT
+        dm_ddip = Rt @ np.array([-F0 * math.sin(self._dip_rad), 0.0, F0 * math.cos(self._dip_rad)])
+        H[:, 15] = self._D @ dm_ddip  # IDX.field_dip
+        y[:] = mag - h
+        calibrated = self._status >= CalStatus.COARSE
+        sig2 = s.mag_noise_uT**2 if calibrated else max(s.mag_noise_uT**2, (0.05 * ref.strength_uT) ** 2)
+        if not calibrated or F <= 0.0:
+            return False, True, sig2
+        r = F / ref.strength_uT - 1.0
+        self._resid_ewma = r * r if self._resid_ewma is None else 0.995 * self._resid_ewma + 0.005 * r * r
+        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ Rt[:, 2]) / F))))
+        if abs(r) > s.mag_strength_tolerance or abs(dip - self._dip_deg()) > s.mag_dip_tolerance_deg:
+            self._mag_bad_s += dt
+            self.stats["mag_rejected"] += 1
+            return True, False, sig2
+        self._mag_bad_s = 0.0
+        return False, True, sig2
+
+    def _inject(self, dx: np.ndarray) -> None:
+        """Fold the error state into the nominal state and reset it."""
+        self._q = quat_normalize(quat_mul(self._q, quat_from_rotvec(dx[IDX.attitude])))
+        self._bg = self._bg + dx[IDX.gyro_bias]
+        if dx[6:].any():
+            ddip = float(dx[15])  # IDX.field_dip
+            if ddip:
+                self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
+                F0 = self._ref.strength_uT
+                self._m_world = np.array([F0 * math.cos(self._dip_rad), 0.0, F0 * math.sin(self._dip_rad)])
+            self._b = self._b + dx[IDX.hard_iron]
+            D = self._D + sym6_to_mat(dx[IDX.soft_iron])
+            self._D = D
+            self._C = _inv3(D)
+        self._ekf.x = np.zeros(IDX.dim)
+
+    def _apply_seed(self, decision: SeedDecision, mag: np.ndarray) -> None:
+        cal = decision.calibration
+        b_sig = float(max(np.max(decision.fit.b_sigma_uT), 0.3)) * 2.0
+        self._set_calibration(cal, loaded=False, b_sigma_uT=b_sig, D_sigma=0.01)
+        self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" else CalStatus.COARSE
+        self.stats["seeds"] += 1
+        if not self._ref_final:
+            # soft-iron scale is only observable relative to the field: learn it once, hold it
+            self._set_reference(decision.fit.field_uT, self._ref.dip_deg if self._ref else 60.0, None, "learned",
+                                final=True)
+        self._snap_yaw_to_mag(mag)
+        if not self._dip_known:
+            # a first dip from the seed's calibrated buffer and the current tilt; the EKF
+            # refines it as a state
+            down = quat_to_rotmat(self._q)[2, :]
+            M = self._C @ (mag - self._b)
+            dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down) / math.sqrt(float(M @ M))))))
+            self._set_reference(self._ref.strength_uT, dip, self._ref.declination_deg, self._ref.source)
+            self._ekf.P[IDX.field_dip, IDX.field_dip] = math.radians(3.0) ** 2
+
+    # ------------------------------------------------------------------ outputs
+    def calibration_estimate(self) -> CalibrationEstimate:
+        P = self._ekf.P
+        b_sig = np.sqrt(np.maximum(np.diag(P)[IDX.hard_iron], 0.0))
+        Dvar = np.diag(P)[IDX.soft_iron]
+        Dsig = np.zeros((3, 3))
+        for k, (i, j) in enumerate(SYM6_INDEX):
+            Dsig[i, j] = Dsig[j, i] = math.sqrt(max(Dvar[k], 0.0))
+        # first order: dC = -C dD C; entry-wise sigma bound from |C| |dD| |C|
+        Csig = np.abs(self._C) @ Dsig @ np.abs(self._C)
+        resid = None if self._resid_ewma is None else 100.0 * math.sqrt(self._resid_ewma)
+        status = self._status
+        cov = self._cal.coverage()
+        if status >= CalStatus.GOOD and resid is not None:
+            if resid < 1.5 and cov > 0.6 and float(np.max(b_sig)) < 1.0:
+                status = CalStatus.EXCELLENT
+            elif resid > 5.0:
+                status = CalStatus.COARSE
+        learning = self._cal.state
+        return CalibrationEstimate(
+            C=self._C.copy(), b_uT=self._b.copy(), b_sigma_uT=b_sig, C_sigma=Csig, status=status,
+            learning=learning, field_uT=self._ref.strength_uT if self._ref else None,
+            dip_deg=self._dip_deg() if self._ref else None, coverage=cov, residual_pct=resid,
+        )
+
+    def _output(self, t_s, accel_nis, mag_nis, acc_y, mag_y, accel_disturbed, mag_disturbed,
+                mag_used: bool = False, accel_used: bool = False) -> AhrsOutput:
+        if self._estimate_cache is None or t_s - self._estimate_t >= 0.1 or t_s < self._estimate_t:
+            self._estimate_cache = self.calibration_estimate()
+            self._estimate_t = t_s
+        dec = self._ref.declination_deg if self._ref is not None else None
+        q_mag = self._q
+        if dec is not None:
+            half = math.radians(dec) * 0.5
+            q_out = quat_normalize(quat_mul(np.array([math.cos(half), 0.0, 0.0, math.sin(half)]), q_mag))
+        else:
+            q_out = q_mag
+        yaw, pitch, roll = quat_to_euler_deg(q_out)
+        yaw_mag = yaw - dec if dec is not None else yaw  # ZYX yaw of Rz(dec) q is yaw(q) + dec
+        R = quat_to_rotmat(q_mag)
+        sig = np.sqrt(np.maximum(((R @ self._ekf.P[IDX.attitude, IDX.attitude]) * R).sum(axis=1), 0.0)) * _RAD2DEG
+        return AhrsOutput(
+            t_s=t_s, quat=q_out, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
+            heading_mag_deg=yaw_mag % 360.0,
+            heading_true_deg=None if dec is None else (yaw_mag + dec) % 360.0,
+            declination_deg=dec, attitude_sigma_deg=sig, gyro_bias_rad_s=self._bg.copy(),
+            calibration=self._estimate_cache, mag_disturbed=mag_disturbed, accel_disturbed=accel_disturbed,
+            mag_used=mag_used, accel_used=accel_used, mag_nis=mag_nis, accel_nis=accel_nis,
+            mag_innovation_uT=mag_y, accel_innovation_m_s2=acc_y, at_rest=self._rest_s >= 1.0,
+        )

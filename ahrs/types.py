@@ -1,0 +1,117 @@
+"""Settings and typed results of the estimation core.
+
+Settings are frozen dataclasses with units in field names; the filter state lives in the
+filter object (see :mod:`ahrs.filter`), never in the settings.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Location", "FilterSettings", "CalStatus", "CalibrationEstimate", "AhrsOutput"]
+
+
+@dataclass(frozen=True)
+class Location:
+    """Where the device is, for the World Magnetic Model (declination, field strength, dip)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    date: _dt.date
+
+    def __post_init__(self) -> None:
+        if not -90.0 <= self.lat_deg <= 90.0:
+            raise ValueError(f"latitude {self.lat_deg} deg outside [-90, 90]")
+        if not -180.0 <= self.lon_deg <= 360.0:
+            raise ValueError(f"longitude {self.lon_deg} deg outside [-180, 360]")
+        if not -10_000.0 <= self.alt_m <= 1_000_000.0:
+            raise ValueError(f"altitude {self.alt_m} m outside [-10 km, 1000 km]")
+
+
+class CalStatus(enum.IntEnum):
+    """Calibration status 0-3 (as NXP/ArduPilot report it)."""
+
+    UNCALIBRATED = 0  # nothing fitted yet, identity/defaults
+    COARSE = 1  # a seed fit exists but coverage or residual is poor
+    GOOD = 2  # accepted fit, refined online
+    EXCELLENT = 3  # accepted, full coverage, small residual and uncertainty
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Tuning of :class:`ahrs.filter.AhrsFilter`. Every field has its unit in its name.
+
+    Noise densities are continuous-time (per square-root hertz); per-sample standard
+    deviations are per sample at whatever rate the sensor runs.
+    """
+
+    gyro_noise_rad_s_sqrt_hz: float = 1.0e-3  # angular random walk
+    gyro_bias_walk_rad_s2_sqrt_hz: float = 2.0e-5  # gyro bias instability as a random walk
+    gyro_bias_init_sigma_rad_s: float = 0.02
+    accel_noise_m_s2: float = 0.3  # per sample, includes small unmodelled motion
+    accel_motion_gain: float = 4.0  # extra accel sigma per m/s^2 of |a| - g
+    accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
+    mag_noise_uT: float = 1.0  # per sample
+    mag_gate_nis: float = 40.0  # innovation test for magnetic disturbance (3 dof)
+    mag_tilt_coupling: bool = True  # False: the magnetometer corrects heading only, not tilt
+    mag_strength_tolerance: float = 0.12  # |M| outside (1 +- tol) * reference: disturbed
+    mag_dip_tolerance_deg: float = 6.0  # dip outside reference +- tol: disturbed
+    hard_iron_walk_uT_sqrt_s: float = 0.02  # slow drift allowed for b (temperature)
+    soft_iron_walk_per_sqrt_s: float = 2.0e-5  # slow drift allowed for C
+    field_dip_walk_deg_sqrt_s: float = 0.005  # slow change allowed for the reference dip
+    online_calibration: bool = True  # estimate b and C while running
+    location: Location | None = None  # enables WMM field reference and true heading
+    field_strength_uT: float | None = None  # override the reference field strength
+    gravity_m_s2: float = 9.80665
+    max_dt_s: float = 0.5  # larger steps are gaps: covariance grows, no integration across
+
+
+@dataclass(frozen=True)
+class CalibrationEstimate:
+    """The magnetometer calibration as the filter currently holds it."""
+
+    C: np.ndarray  # 3x3 soft iron, M = C (H - b)
+    b_uT: np.ndarray  # (3,) hard iron
+    b_sigma_uT: np.ndarray  # (3,) 1-sigma of b
+    C_sigma: np.ndarray  # (3, 3) 1-sigma of the entries of C
+    status: CalStatus
+    learning: str  # state of the calibration state machine
+    field_uT: float | None  # reference field strength the scale of C is tied to
+    dip_deg: float | None  # reference inclination (positive down, NED)
+    coverage: float  # share of direction bins visited, 0-1
+    residual_pct: float | None  # RMS of |M| - field, percent of field, recent samples
+
+
+@dataclass(frozen=True)
+class AhrsOutput:
+    """One step's result: attitude, heading, uncertainty, calibration and flags.
+
+    ``quat`` rotates body (FRD) to world (NED). The world's north is true north when a
+    declination is known (``location`` given), else magnetic north.
+    """
+
+    t_s: float
+    quat: np.ndarray  # [w, x, y, z]
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+    heading_mag_deg: float  # 0-360 from magnetic north
+    heading_true_deg: float | None  # 0-360 from true north, None without a location
+    declination_deg: float | None
+    attitude_sigma_deg: np.ndarray  # (3,) 1-sigma about world north, east, down axes
+    gyro_bias_rad_s: np.ndarray  # (3,)
+    calibration: CalibrationEstimate
+    mag_disturbed: bool
+    accel_disturbed: bool
+    mag_used: bool  # a magnetometer update was applied this step
+    accel_used: bool
+    mag_nis: float | None  # normalised innovation squared of this step's mag update
+    accel_nis: float | None
+    mag_innovation_uT: np.ndarray | None  # (3,)
+    accel_innovation_m_s2: np.ndarray | None  # (3,)
+    at_rest: bool

@@ -1,0 +1,313 @@
+"""Calibration files: JSON, written atomically, validated on load.
+
+Format (``schema_version`` 1)::
+
+    {
+      "schema_version": 1,
+      "units": {"b": "uT", "C": "1", "temperature": "degC"},
+      "C": [[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]],
+      "b": [b0, b1, b2],
+      "quality": {"residual_pct": .., "coverage": .., "condition_number": ..,
+                  "status": 0-3, "n_samples": .., "field_uT": ..} | null,
+      "device": "vn100-0123" | null,
+      "created_utc": "2025-01-01T12:00:00+00:00" | null,
+      "source": "fit:ellipsoid" | "online" | "vn100" | ...,
+      "field_uT": 49.8 | null,
+      "b_sigma_uT": [s0, s1, s2] | null,
+      "temperature_C": 31.5 | null,
+      "temperature_model": {"reference_C": 25.0, "coeffs": [[c0, c1, c2, c3] x 12],
+                            "range_C": [low, high] | null} | null
+    }
+
+The model is VectorNav's ``M = C (H - b)`` (:class:`calib.model.HardSoftIron`); the
+temperature model has one cubic per parameter in the order of
+:meth:`HardSoftIron.params` (C row-major, then b). Optional keys may be absent or null.
+
+Writing: temp file in the same directory, fsync, ``os.replace``, fsync of the directory,
+so that a crash or full disk leaves either the old or the new file, never a torn one.
+Loading: any defect (unreadable, not JSON, NaN/Infinity, wrong schema version or units,
+wrong shapes, singular C...) raises :class:`CalibrationFileError` naming the file.
+
+This module reads no clock: ``created_utc`` is whatever the caller passes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calib.model import HardSoftIron
+from calib.quality import Quality
+from calib.temperature import TemperatureModel
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "UNITS",
+    "CalibrationFileError",
+    "CalibrationRecord",
+    "save_calibration",
+    "load_calibration",
+    "record_to_dict",
+    "record_from_dict",
+]
+
+SCHEMA_VERSION = 1
+UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
+
+
+class CalibrationFileError(ValueError):
+    """A calibration file or payload that cannot be read or written; names the file."""
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """A calibration with its quality and provenance, as stored in a calibration file.
+
+    Attributes:
+        calibration: ``M = C (H - b)``.
+        quality: quality report at the time of saving, or None.
+        field_uT: field strength the scale of C is tied to, uT, or None.
+        b_sigma_uT: (3,) 1-sigma of b, uT, or None.
+        device: device name/serial, or None.
+        created_utc: ISO 8601 UTC time given by the caller, or None.
+        source: what produced it (``"fit:ellipsoid"``, ``"online"``, ``"vn100"``...).
+        temperature_C: sensor temperature the calibration holds at, or None.
+        temperature_model: cubic temperature model of the 12 parameters, or None.
+    """
+
+    calibration: HardSoftIron
+    quality: Quality | None = None
+    field_uT: float | None = None
+    b_sigma_uT: np.ndarray | None = None
+    device: str | None = None
+    created_utc: str | None = None
+    source: str = "unknown"
+    temperature_C: float | None = None
+    temperature_model: TemperatureModel | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.calibration, HardSoftIron):
+            raise ValueError("calibration must be a HardSoftIron")
+        if self.quality is not None and not isinstance(self.quality, Quality):
+            raise ValueError("quality must be a Quality or None")
+        if self.field_uT is not None:
+            f = float(self.field_uT)
+            if not (math.isfinite(f) and f > 0):
+                raise ValueError(f"field_uT must be positive and finite, got {self.field_uT!r}")
+            object.__setattr__(self, "field_uT", f)
+        if self.b_sigma_uT is not None:
+            s = np.array(self.b_sigma_uT, dtype=float).reshape(-1)
+            if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+                raise ValueError(f"b_sigma_uT must be 3 finite non-negative values, got {self.b_sigma_uT!r}")
+            s.setflags(write=False)
+            object.__setattr__(self, "b_sigma_uT", s)
+        if self.temperature_C is not None:
+            t = float(self.temperature_C)
+            if not math.isfinite(t):
+                raise ValueError("temperature_C must be finite")
+            object.__setattr__(self, "temperature_C", t)
+        if self.temperature_model is not None:
+            if not isinstance(self.temperature_model, TemperatureModel):
+                raise ValueError("temperature_model must be a TemperatureModel or None")
+            if self.temperature_model.n_params != 12:
+                raise ValueError(
+                    f"temperature_model must cover the 12 calibration parameters, has {self.temperature_model.n_params}"
+                )
+        for name in ("device", "created_utc"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, str):
+                raise ValueError(f"{name} must be a string or None")
+        if not isinstance(self.source, str) or not self.source:
+            raise ValueError("source must be a non-empty string")
+
+
+# -- dict <-> record -------------------------------------------------------------------------
+
+
+def record_to_dict(record: CalibrationRecord) -> dict:
+    """The JSON-ready dict of a record (schema version 1)."""
+    cal = record.calibration
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "units": dict(UNITS),
+        "C": [[float(v) for v in row] for row in cal.C],
+        "b": [float(v) for v in cal.b_uT],
+        "quality": None if record.quality is None else record.quality.to_dict(),
+        "device": record.device,
+        "created_utc": record.created_utc,
+        "source": record.source,
+        "field_uT": record.field_uT,
+        "b_sigma_uT": None if record.b_sigma_uT is None else [float(v) for v in record.b_sigma_uT],
+        "temperature_C": record.temperature_C,
+        "temperature_model": None if record.temperature_model is None else record.temperature_model.to_dict(),
+    }
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _numbers(v: Any, shape: tuple[int, ...], key: str, name: str) -> np.ndarray:
+    def bad(why: str) -> CalibrationFileError:
+        return CalibrationFileError(f"{name}: {key!r} {why}")
+
+    if len(shape) == 2:
+        if not isinstance(v, list) or len(v) != shape[0]:
+            raise bad(f"must be {shape[0]} rows of {shape[1]} numbers")
+        return np.stack([_numbers(row, shape[1:], key, name) for row in v])
+    if not isinstance(v, list) or len(v) != shape[0]:
+        raise bad(f"must be a list of {shape[0]} numbers, got {v!r}"[:200])
+    if not all(_is_number(x) for x in v):
+        raise bad(f"must contain only numbers, got {v!r}"[:200])
+    a = np.array(v, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise bad("contains NaN or infinite values")
+    return a
+
+
+def _opt_number(d: dict, key: str, name: str) -> float | None:
+    v = d.get(key)
+    if v is None:
+        return None
+    if not _is_number(v) or not math.isfinite(float(v)):
+        raise CalibrationFileError(f"{name}: {key!r} must be a finite number or null, got {v!r}")
+    return float(v)
+
+
+def _opt_str(d: dict, key: str, name: str) -> str | None:
+    v = d.get(key)
+    if v is not None and not isinstance(v, str):
+        raise CalibrationFileError(f"{name}: {key!r} must be a string or null, got {v!r}")
+    return v
+
+
+def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
+    """Validate a dict (e.g. a Zenoh payload or a parsed file) into a record.
+
+    Raises :class:`CalibrationFileError` whose message starts with ``name``.
+    """
+    if not isinstance(d, dict):
+        raise CalibrationFileError(f"{name}: expected a JSON object, got {type(d).__name__}")
+    if "schema_version" not in d:
+        raise CalibrationFileError(f"{name}: no 'schema_version' (expected {SCHEMA_VERSION})")
+    ver = d["schema_version"]
+    if not (isinstance(ver, int) and not isinstance(ver, bool)) or ver != SCHEMA_VERSION:
+        raise CalibrationFileError(f"{name}: unsupported schema_version {ver!r} (this version reads {SCHEMA_VERSION})")
+    units = d.get("units")
+    if units is not None:
+        if not isinstance(units, dict):
+            raise CalibrationFileError(f"{name}: 'units' must be an object like {UNITS}")
+        for k, want in UNITS.items():
+            if k in units and units[k] != want:
+                raise CalibrationFileError(f"{name}: units of {k!r} are {units[k]!r}, expected {want!r}")
+    for key in ("C", "b"):
+        if key not in d:
+            raise CalibrationFileError(f"{name}: missing {key!r}")
+    C = _numbers(d["C"], (3, 3), "C", name)
+    b = _numbers(d["b"], (3,), "b", name)
+    try:
+        cal = HardSoftIron(C, b)
+    except ValueError as e:
+        raise CalibrationFileError(f"{name}: invalid calibration: {e}") from None
+    quality = None
+    if d.get("quality") is not None:
+        try:
+            quality = Quality.from_dict(d["quality"])
+        except ValueError as e:
+            raise CalibrationFileError(f"{name}: {e}") from None
+    b_sigma = None if d.get("b_sigma_uT") is None else _numbers(d["b_sigma_uT"], (3,), "b_sigma_uT", name)
+    tm = None
+    if d.get("temperature_model") is not None:
+        try:
+            tm = TemperatureModel.from_dict(d["temperature_model"])
+        except ValueError as e:
+            raise CalibrationFileError(f"{name}: {e}") from None
+    source = d.get("source", "unknown")
+    if not isinstance(source, str) or not source:
+        raise CalibrationFileError(f"{name}: 'source' must be a non-empty string, got {source!r}")
+    try:
+        return CalibrationRecord(
+            calibration=cal,
+            quality=quality,
+            field_uT=_opt_number(d, "field_uT", name),
+            b_sigma_uT=b_sigma,
+            device=_opt_str(d, "device", name),
+            created_utc=_opt_str(d, "created_utc", name),
+            source=source,
+            temperature_C=_opt_number(d, "temperature_C", name),
+            temperature_model=tm,
+        )
+    except ValueError as e:
+        raise CalibrationFileError(f"{name}: {e}") from None
+
+
+# -- files ---------------------------------------------------------------------------------
+
+
+def _reject_constant(c: str) -> None:
+    raise ValueError(f"{c} is not allowed")
+
+
+def save_calibration(path: str | os.PathLike, record: CalibrationRecord) -> None:
+    """Write ``record`` to ``path`` atomically (temp file, fsync, rename, fsync of the dir).
+
+    The record is serialised and checked before anything is written; on any failure the
+    previous file at ``path`` is left as it was and no temp file remains. Raises
+    :class:`CalibrationFileError` naming the file.
+    """
+    path = os.fspath(path)
+    try:
+        text = json.dumps(record_to_dict(record), indent=2, allow_nan=False) + "\n"
+    except (TypeError, ValueError, AttributeError) as e:
+        raise CalibrationFileError(f"{path}: cannot serialise the calibration: {e}") from None
+    directory = os.path.dirname(os.path.abspath(path))
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            os.fchmod(f.fileno(), 0o644)
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        tmp = None
+        dfd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError as e:
+        raise CalibrationFileError(f"{path}: cannot write calibration: {e.strerror or e}") from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def load_calibration(path: str | os.PathLike) -> CalibrationRecord:
+    """Read and validate a calibration file; raises :class:`CalibrationFileError` naming it."""
+    name = os.fspath(path)
+    try:
+        with open(name, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise CalibrationFileError(f"{name}: cannot read calibration: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CalibrationFileError(f"{name}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        d = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as e:
+        raise CalibrationFileError(f"{name}:{e.lineno}:{e.colno}: not valid JSON: {e.msg}") from None
+    except ValueError as e:  # NaN / Infinity
+        raise CalibrationFileError(f"{name}: not valid calibration JSON: {e}") from None
+    return record_from_dict(d, name=name)

@@ -1,0 +1,292 @@
+"""``ahrs-calib``: batch magnetometer calibration from a recording, and calibration files.
+
+    ahrs-calib fit INPUT.csv --model sphere|ellipsoid|ellipse2d [--normalize MODE] -o CAL.json
+                [--device NAME] [--strict]
+    ahrs-calib show CAL.json
+    ahrs-calib apply CAL.json IN.csv -o OUT.csv
+
+Exit codes: 0 ok, 2 bad usage or bad input/output file (one-line error naming the file
+and line), 3 fit failed (degenerate data, or refused by the acceptance limits with
+``--strict``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import tempfile
+from datetime import datetime, timezone
+
+import numpy as np
+
+from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
+from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
+from calib.quality import Quality, quality_report
+from drivers.recording import RecordingError, read_recording
+
+__all__ = ["main", "parse_normalize", "EXIT_OK", "EXIT_USAGE", "EXIT_FIT"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_FIT = 3
+
+_STATUS_NAMES = {0: "uncalibrated/unusable", 1: "coarse", 2: "good", 3: "excellent"}
+_DEFAULT_NORMALIZE = {"ellipsoid": "field", "ellipse2d": "minor-axis"}
+
+
+class _UsageError(Exception):
+    """Bad arguments or input file: exit code 2 with a one-line message."""
+
+
+class _ArgParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # no SystemExit from inside main()
+        raise _UsageError(f"{message} (see {self.prog} --help)")
+
+
+def parse_normalize(text: str) -> str | float:
+    """``minor-axis``, ``unit``, ``field`` or ``field=UT`` (a field strength in uT)."""
+    t = text.strip()
+    if t in ("minor-axis", "unit", "field"):
+        return t
+    if t.startswith("field="):
+        try:
+            f = float(t[len("field=") :])
+        except ValueError:
+            f = math.nan
+        if math.isfinite(f) and f > 0:
+            return f
+        raise _UsageError(f"--normalize {text!r}: field strength must be a positive number of uT, e.g. field=50")
+    raise _UsageError(f"--normalize {text!r}: expected minor-axis, unit, field or field=UT")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _ArgParser(prog="ahrs-calib", description="Magnetometer hard/soft-iron calibration (M = C (H - b)).")
+    sub = p.add_subparsers(dest="command", metavar="{fit,show,apply}")
+    sub.required = True
+    f = sub.add_parser("fit", help="fit a calibration to the mx,my,mz columns of a recording")
+    f.add_argument("input", metavar="INPUT.csv")
+    f.add_argument("--model", required=True, choices=["sphere", "ellipsoid", "ellipse2d"])
+    f.add_argument(
+        "--normalize",
+        metavar="MODE",
+        help="scale of C: minor-axis | unit | field | field=UT (default: field for ellipsoid, "
+        "minor-axis for ellipse2d; not for sphere)",
+    )
+    f.add_argument("-o", "--output", required=True, metavar="CAL.json")
+    f.add_argument("--device", help="device name stored in the file")
+    f.add_argument("--strict", action="store_true", help="refuse (exit 3, nothing saved) a fit outside the acceptance limits")
+    s = sub.add_parser("show", help="print a calibration file")
+    s.add_argument("calfile", metavar="CAL.json")
+    a = sub.add_parser("apply", help="write a recording with calibrated mx,my,mz")
+    a.add_argument("calfile", metavar="CAL.json")
+    a.add_argument("input", metavar="IN.csv")
+    a.add_argument("-o", "--output", required=True, metavar="OUT.csv")
+    return p
+
+
+# -- formatting ------------------------------------------------------------------------------
+
+
+def _vec(v: np.ndarray, fmt: str = "{:9.4f}") -> str:
+    return "[" + ", ".join(fmt.format(float(x)) for x in v) + "]"
+
+
+def _print_calibration(rec: CalibrationRecord, out) -> None:
+    cal = rec.calibration
+    print("soft iron C (M = C (H - b)):", file=out)
+    for row in cal.C:
+        print("    " + _vec(row), file=out)
+    sig = "" if rec.b_sigma_uT is None else "  +- " + _vec(rec.b_sigma_uT, "{:.4f}")
+    print(f"hard iron b:  {_vec(cal.b_uT, '{:.4f}')} uT{sig}", file=out)
+    if rec.field_uT is not None:
+        print(f"field:        {rec.field_uT:.3f} uT", file=out)
+
+
+def _print_quality(q: Quality | None, out) -> None:
+    if q is None:
+        print("quality:      (none stored)", file=out)
+        return
+    rows = [
+        ("samples", f"{q.n_samples}"),
+        ("field", f"{q.field_uT:.3f} uT"),
+        ("residual RMS", f"{q.residual_pct:.3f} % of field ({q.residual_pct * q.field_uT / 100:.3f} uT)"),
+        ("coverage", f"{100 * q.coverage:.0f} % of direction bins"),
+        ("condition of C", f"{q.condition_number:.4f}"),
+        ("status", f"{q.status} ({_STATUS_NAMES.get(q.status, '?')})"),
+    ]
+    print("quality:", file=out)
+    for k, v in rows:
+        print(f"    {k:<16} {v}", file=out)
+
+
+def _print_provenance(rec: CalibrationRecord, out) -> None:
+    print("provenance:", file=out)
+    rows = [("source", rec.source), ("device", rec.device), ("created (UTC)", rec.created_utc)]
+    if rec.temperature_C is not None:
+        rows.append(("temperature", f"{rec.temperature_C:.2f} degC"))
+    if rec.temperature_model is not None:
+        tm = rec.temperature_model
+        rng = "" if tm.range_C is None else f", fitted {tm.range_C[0]:g} to {tm.range_C[1]:g} degC"
+        rows.append(("temperature model", f"cubic about {tm.reference_C:g} degC{rng}"))
+    for k, v in rows:
+        print(f"    {k:<16} {'-' if v is None else v}", file=out)
+
+
+# -- commands --------------------------------------------------------------------------------
+
+
+def _read_mag(path: str) -> tuple[np.ndarray, float | None]:
+    """Raw mag samples of a recording (rows without mag skipped) and their mean temperature."""
+    mags, temps = [], []
+    try:
+        for s in read_recording(path):
+            if s.mag_uT is not None:
+                mags.append(s.mag_uT)
+                if s.temp_C is not None:
+                    temps.append(s.temp_C)
+    except RecordingError as e:
+        raise _UsageError(str(e)) from None
+    except OSError as e:
+        raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+    if not mags:
+        raise _UsageError(f"{path}: no rows with all of mx, my, mz")
+    return np.array(mags), (float(np.mean(temps)) if temps else None)
+
+
+def _cmd_fit(args) -> int:
+    if args.model == "sphere" and args.normalize is not None:
+        raise _UsageError("--normalize does not apply to --model sphere (C = I)")
+    normalize = parse_normalize(args.normalize) if args.normalize is not None else _DEFAULT_NORMALIZE.get(args.model)
+    H, temp = _read_mag(args.input)
+    try:
+        if args.model == "sphere":
+            res = fit_sphere(H)
+        elif args.model == "ellipsoid":
+            res = fit_ellipsoid(H, normalize=normalize)
+        else:
+            res = fit_ellipse2d(H, normalize=normalize)
+    except FitError as e:
+        print(f"ahrs-calib: fit failed on {args.input}: {e}", file=sys.stderr)
+        return EXIT_FIT
+    q = quality_report(res.calibration, H)
+    ok, why = fit_acceptable(res, FitLimits())
+    rec = CalibrationRecord(
+        calibration=res.calibration,
+        quality=q,
+        field_uT=res.field_uT,
+        b_sigma_uT=res.b_sigma_uT,
+        device=args.device,
+        created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        source=f"fit:{res.model}",
+        temperature_C=temp,
+    )
+    out = sys.stdout
+    norm = "" if normalize is None else f", normalised {normalize if isinstance(normalize, str) else f'field={normalize:g} uT'}"
+    print(f"{res.model} fit of {res.n_samples} samples from {args.input}{norm}", file=out)
+    _print_calibration(rec, out)
+    _print_quality(q, out)
+    print(f"acceptance:   {'ok' if ok else 'REFUSED: ' + why} (ArduPilot-style limits)", file=out)
+    if not ok and args.strict:
+        print(f"ahrs-calib: fit refused (--strict): {why}; {args.output} not written", file=sys.stderr)
+        return EXIT_FIT
+    save_calibration(args.output, rec)
+    print(f"saved {args.output}", file=out)
+    return EXIT_OK
+
+
+def _cmd_show(args) -> int:
+    rec = load_calibration(args.calfile)
+    print(f"calibration file {args.calfile}", file=sys.stdout)
+    _print_calibration(rec, sys.stdout)
+    _print_quality(rec.quality, sys.stdout)
+    _print_provenance(rec, sys.stdout)
+    return EXIT_OK
+
+
+def _finite_cell(text: str) -> float | None:
+    t = text.strip()
+    if not t:
+        return None
+    v = float(t)  # validated beforehand by the recording reader
+    return v if math.isfinite(v) else None
+
+
+def _cmd_apply(args) -> int:
+    rec = load_calibration(args.calfile)
+    # First pass: validate the whole recording with the shared reader (errors name file:line).
+    _read_all(args.input)
+    directory = os.path.dirname(os.path.abspath(args.output))
+    tmp = None
+    n_cal = 0
+    try:
+        with open(args.input, newline="", encoding="utf-8") as fin:
+            reader = csv.reader(fin)
+            header = next(reader)
+            cols = {name.strip(): i for i, name in enumerate(header)}
+            idx = [cols.get(c) for c in ("mx", "my", "mz")]
+            fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(args.output) + ".", suffix=".tmp")
+            with os.fdopen(fd, "w", newline="", encoding="utf-8") as fout:
+                os.fchmod(fout.fileno(), 0o644)
+                writer = csv.writer(fout, lineterminator="\n")
+                writer.writerow(header)
+                for row in reader:
+                    if None not in idx and all(i < len(row) for i in idx):
+                        vals = [_finite_cell(row[i]) for i in idx]
+                        if None not in vals:
+                            m = rec.calibration.apply(np.array(vals))
+                            for i, v in zip(idx, m):
+                                row[i] = repr(float(v))
+                            n_cal += 1
+                    writer.writerow(row)
+                fout.flush()
+                os.fsync(fout.fileno())
+        os.replace(tmp, args.output)
+        tmp = None
+    except OSError as e:
+        raise _UsageError(f"{getattr(e, 'filename', None) or args.output}: {e.strerror or e}") from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+    print(f"calibrated {n_cal} magnetometer rows of {args.input} -> {args.output}", file=sys.stdout)
+    return EXIT_OK
+
+
+def _read_all(path: str) -> None:
+    try:
+        for _ in read_recording(path):
+            pass
+    except RecordingError as e:
+        raise _UsageError(str(e)) from None
+    except OSError as e:
+        raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ahrs-calib``; returns the exit code."""
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as e:
+        print(f"ahrs-calib: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except SystemExit as e:  # --help
+        return int(e.code or 0) if isinstance(e.code, int) else EXIT_USAGE
+    try:
+        return {"fit": _cmd_fit, "show": _cmd_show, "apply": _cmd_apply}[args.command](args)
+    except (_UsageError, CalibrationFileError) as e:
+        print(f"ahrs-calib: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

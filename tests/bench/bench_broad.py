@@ -1,0 +1,96 @@
+"""BROAD benchmark: real IMU data with optical ground truth (25 trials).
+
+Laidig, Caruso, Cereatti, Seel, "BROAD - A Benchmark for Robust Inertial Orientation
+Estimation", Data 6(7):72, 2021 (CC BY 4.0). Metric as the dataset README: per trial the
+RMSE over ``movement`` samples of the total / heading / inclination error of
+``e = q_est * q_true^-1`` (world ENU), NaN truth skipped; the figure is the plain mean
+over trials. One parameter set for all trials. Our filter's world is NED (magnetic
+north), mapped to ENU by a fixed rotation.
+
+Skips cleanly (exit 0, a message) when the data folder is absent.
+
+Run:  python tests/bench/bench_broad.py [--data DIR] [--vqf] [--jobs 2] [--no-online-calibration]
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
+
+from metrics import errors_deg, header, qmul, rmse  # noqa: E402
+
+from ahrs.filter import AhrsFilter  # noqa: E402
+from ahrs.quat import rotmat_to_quat  # noqa: E402
+from ahrs.types import FilterSettings  # noqa: E402
+
+DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
+_Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+
+
+def run_trial(path: str, settings: FilterSettings | None, use_vqf: bool = False) -> dict:
+    d = np.load(path)
+    gyr, acc, mag, truth = d["imu_gyr"], d["imu_acc"], d["imu_mag"], d["opt_quat"]
+    fs = float(d["sampling_rate"])
+    n = len(gyr)
+    t0 = time.perf_counter()
+    if use_vqf:
+        from vqf import VQF
+
+        v = VQF(1.0 / fs)
+        q_enu = v.updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc), np.ascontiguousarray(mag))["quat9D"]
+    else:
+        f = AhrsFilter(settings)
+        q = np.full((n, 4), np.nan)
+        for i in range(n):
+            out = f.step(i / fs, gyr[i], acc[i], mag[i])
+            if out is not None:
+                q[i] = out.quat
+        q_enu = qmul(np.tile(_Q_NED_TO_ENU, (n, 1)), q)
+    us = (time.perf_counter() - t0) / n * 1e6
+    sel = d["movement"].astype(bool) & np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(q_enu), axis=1)
+    tot, head, inc = errors_deg(q_enu[sel], truth[sel])
+    return {"trial": os.path.basename(path)[:-4], "total": rmse(tot), "heading": rmse(head),
+            "inclination": rmse(inc), "us": us}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=DEFAULT_DATA)
+    ap.add_argument("--vqf", action="store_true", help="run VQF (pip package vqf) instead, for reference")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--no-online-calibration", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="only the summary")
+    args = ap.parse_args(argv)
+    files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
+    if not files:
+        print(f"BROAD data not found in {args.data}: benchmark skipped")
+        return 0
+    settings = FilterSettings(online_calibration=not args.no_online_calibration)
+    print(header("BROAD (25 trials): mean RMSE over trials, degrees"))
+    print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}\n")
+    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+        results = list(ex.map(run_trial, files, [settings] * len(files), [args.vqf] * len(files)))
+    if not args.quiet:
+        print("| trial | total | heading | inclination | us/sample |")
+        print("|---|---|---|---|---|")
+        for r in results:
+            print(f"| {r['trial']} | {r['total']:.2f} | {r['heading']:.2f} | {r['inclination']:.2f} | {r['us']:.0f} |")
+    m = {k: float(np.mean([r[k] for r in results])) for k in ("total", "heading", "inclination", "us")}
+    print(f"\nmean over {len(results)} trials: total {m['total']:.2f}, heading {m['heading']:.2f}, "
+          f"inclination {m['inclination']:.2f} deg; {m['us']:.0f} us/sample")
+    print("reference (dataset README): VQF 2.1.2 9D defaults: total 2.18, heading 2.01, inclination 0.73")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

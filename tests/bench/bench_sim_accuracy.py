@@ -1,0 +1,109 @@
+"""Simulation accuracy benchmark: online calibration and heading against known truth.
+
+For each scenario: run :class:`ahrs.filter.AhrsFilter` from an uncalibrated start on the
+raw simulated data; after ``--learn`` seconds compare hard iron (uT, norm of the error)
+and soft iron (relative Frobenius error of C) with the truth; then compare the heading
+RMSE over the rest of the run with VQF 2.x (9D, defaults) fed *perfectly calibrated*
+magnetometer data (the truth applied), the target being within 1.2x of VQF.
+
+Run:  python tests/bench/bench_sim_accuracy.py [--duration 300] [--learn 60] [--seeds 1,2,3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
+
+from metrics import errors_deg, header, qmul, rmse  # noqa: E402
+
+from ahrs.filter import AhrsFilter  # noqa: E402
+from ahrs.quat import rotmat_to_quat  # noqa: E402
+from ahrs.sim import SimSettings, simulate  # noqa: E402
+from ahrs.types import FilterSettings  # noqa: E402
+
+# VQF's 9D world frame is ENU (checked: a NWU guess gives a 90 deg heading error)
+_Q_ENU_TO_NED = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+
+
+def run_ours(ch, settings: FilterSettings, learn_idx: int):
+    f = AhrsFilter(settings)
+    n = len(ch.t_s)
+    q = np.full((n, 4), np.nan)
+    cal_at_learn = None
+    mag_dist = np.zeros(n, bool)
+    t0 = time.perf_counter()
+    g, a, m, t = ch.gyro_rad_s, ch.accel_m_s2, ch.mag_uT, ch.t_s
+    for i in range(n):
+        mi = m[i]
+        out = f.step(float(t[i]), g[i], a[i], None if math.isnan(mi[0]) else mi)
+        if out is not None:
+            q[i] = out.quat
+            mag_dist[i] = out.mag_disturbed
+        if i == learn_idx:
+            cal_at_learn = f.calibration_estimate()
+    el = time.perf_counter() - t0
+    return q, cal_at_learn, f.calibration_estimate(), el / n * 1e6, mag_dist, f
+
+
+def run_vqf(ch):
+    from vqf import VQF
+
+    cal_true = [ch.true_calibration(i) for i in (0,)]
+    # apply the (possibly time-varying) true calibration per sample
+    C = ch.soft_iron_C_true
+    mag = (ch.mag_uT - ch.hard_iron_true_uT) @ C.T
+    mag = np.where(np.isnan(mag), 0.0, mag)  # VQF: zeros mean "no mag sample"
+    v = VQF(float(ch.t_s[1] - ch.t_s[0]))
+    out = v.updateBatch(np.ascontiguousarray(ch.gyro_rad_s), np.ascontiguousarray(ch.accel_m_s2), np.ascontiguousarray(mag))
+    del cal_true
+    return qmul(np.tile(_Q_ENU_TO_NED, (len(ch.t_s), 1)), out["quat9D"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--learn", type=float, default=60.0)
+    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--scenarios", default="mixed,tumble,strong_iron,temp_ramp,magnet,attached_magnet")
+    args = ap.parse_args(argv)
+    print(header("Simulation accuracy: online calibration vs truth, heading vs VQF on perfect calibration"))
+    print(f"duration {args.duration:g} s, calibration checked at {args.learn:g} s, heading RMSE over "
+          f"[{args.learn:g}, {args.duration:g}] s\n")
+    print("| scenario | seed | hard iron err (uT) | soft iron err (%) | heading RMSE ours (deg) | heading RMSE VQF* (deg) "
+          "| ratio | inclination RMSE ours / VQF* (deg) | us/sample |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ratios = []
+    worst_b = worst_c = 0.0
+    for scen in args.scenarios.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            ch = simulate(SimSettings(scenario=scen, seed=seed), args.duration)
+            li = int(args.learn * 200.0)
+            q, cal60, _, us, _, _ = run_ours(ch, FilterSettings(), li)
+            qv = run_vqf(ch)
+            sl = slice(li, None)
+            _, h, inc = errors_deg(q[sl], ch.quat_true[sl])
+            _, hv, incv = errors_deg(qv[sl], ch.quat_true[sl])
+            b_err = float(np.linalg.norm(cal60.b_uT - ch.hard_iron_true_uT[li]))
+            Ct = ch.soft_iron_C_true
+            c_err = 100.0 * float(np.linalg.norm(cal60.C - Ct) / np.linalg.norm(Ct))
+            r = rmse(h) / rmse(hv)
+            ratios.append(r)
+            worst_b, worst_c = max(worst_b, b_err), max(worst_c, c_err)
+            print(f"| {scen} | {seed} | {b_err:.3f} | {c_err:.2f} | {rmse(h):.3f} | {rmse(hv):.3f} | {r:.2f} | "
+                  f"{rmse(inc):.3f} / {rmse(incv):.3f} | {us:.0f} |", flush=True)
+    print(f"\nworst hard-iron error {worst_b:.3f} uT (target <= 1), worst soft-iron error {worst_c:.2f} % "
+          f"(target <= 2), median heading ratio {np.median(ratios):.2f}, worst {max(ratios):.2f} (target <= 1.2)")
+    print("VQF* = VQF 2.x 9D defaults fed the magnetometer corrected with the TRUE calibration.")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,73 @@
+"""Error metrics shared by the accuracy benchmarks (BROAD's definitions).
+
+Error quaternion in the world frame ``e = q_est * q_true^-1`` (both body -> world):
+total ``2 acos|e_w|``, heading ``2 atan(|e_z / e_w|)``, inclination
+``2 acos sqrt(e_w^2 + e_z^2)``. Reference: Laidig et al., "BROAD - A Benchmark for Robust
+Inertial Orientation Estimation", Data 6(7):72, 2021.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import sys
+
+import numpy as np
+
+
+def qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Row-wise Hamilton product of (N, 4) arrays."""
+    pw, px, py, pz = p.T
+    qw, qx, qy, qz = q.T
+    return np.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=1,
+    )
+
+
+def qconj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def errors_deg(q_est: np.ndarray, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(total, heading, inclination) errors in degrees, per sample."""
+    e = qmul(q_est, qconj(q_true))
+    w = np.abs(e[:, 0])
+    z = np.abs(e[:, 3])
+    total = 2 * np.degrees(np.arccos(np.clip(w, 0.0, 1.0)))
+    heading = 2 * np.degrees(np.arctan2(z, w))
+    incl = 2 * np.degrees(np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0.0, 1.0)))
+    return total, heading, incl
+
+
+def rmse(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+def machine_line() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{platform.node()} / {cpu} / {os.cpu_count()} cores / Python {platform.python_version()}"
+
+
+def header(title: str) -> str:
+    return (
+        f"# {title}\n"
+        f"command: {' '.join([os.path.basename(sys.executable)] + sys.argv)}\n"
+        f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}\n"
+        f"machine: {machine_line()}\n"
+    )
