@@ -46,6 +46,7 @@ class CalibratorSettings:
     refit_disagreement_uT: float = 8.0  # re-seed when a fresh fit's b differs this much
     sensor_fixed_window_s: float = 6.0  # disturbed this long while rotating: test for a new hard iron
     sensor_fixed_min_coverage: float = 0.15
+    min_radius_uT: float = 12.0  # readings nearer the bin centre are not binned
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,8 @@ class SeedDecision:
 class MagCalibrator:
     """Owns the direction buffers and decides when a batch fit seeds the EKF."""
 
-    def __init__(self, settings: CalibratorSettings = CalibratorSettings(), limits: FitLimits = FitLimits()) -> None:
+    def __init__(self, settings: CalibratorSettings = CalibratorSettings(),
+                 limits: FitLimits = FitLimits(hard_iron_max_uT=1000.0)) -> None:
         self.settings = settings
         self.limits = limits
         self.buffer = DirectionBuffer(settings.n_bins, settings.per_bin)
@@ -72,6 +74,9 @@ class MagCalibrator:
         self._next_fit_t: float | None = None
         self._disturbed_since: float | None = None
         self._loaded = False
+        self._lo: np.ndarray | None = None
+        self._hi: np.ndarray | None = None
+        self._bin_centre: np.ndarray | None = None
 
     # -- one setter for every transition -----------------------------------------------
     def _set_state(self, state: str, reason: str) -> None:
@@ -95,10 +100,32 @@ class MagCalibrator:
         self.fits_accepted = 0
         self._next_fit_t = None
         self._disturbed_since = None
+        self._lo = self._hi = self._bin_centre = None
         self._set_state("collecting", "calibration reset")
 
     def coverage(self) -> float:
         return self.buffer.coverage()
+
+    def _binning_centre(self, raw_uT: np.ndarray, b_uT: np.ndarray) -> np.ndarray:
+        """Centre the direction bins are taken around.
+
+        Before any calibration the current ``b`` may be hundreds of uT off, and every
+        reading would fall into the same few bins; the mid-range of the raw readings per
+        axis, (max + min) / 2, is then a robust first estimate of the hard iron.
+        """
+        if self.state != "collecting" or self._loaded:
+            return b_uT
+        if self._lo is None:
+            self._lo = raw_uT.copy()
+            self._hi = raw_uT.copy()
+        else:
+            np.minimum(self._lo, raw_uT, out=self._lo)
+            np.maximum(self._hi, raw_uT, out=self._hi)
+        mid = 0.5 * (self._lo + self._hi)
+        if self._bin_centre is None or float(np.abs(mid - self._bin_centre).max()) > 5.0:
+            self._bin_centre = mid
+            self.buffer.rebin(mid)
+        return self._bin_centre
 
     # -- per mag sample ------------------------------------------------------------------
     def add(
@@ -123,7 +150,12 @@ class MagCalibrator:
         self._disturbed_since = None
         if self.disturbed_buffer.count:
             self.disturbed_buffer.clear()
-        self.buffer.add(raw_uT, b_uT)
+        centre = self._binning_centre(raw_uT, b_uT)
+        d = raw_uT - centre
+        # a reading closer to the centre than any Earth field (>= 22 uT) says the centre
+        # is still wrong, or the body has not turned yet: it has no useful direction
+        if float(d @ d) >= self.settings.min_radius_uT**2:
+            self.buffer.add(raw_uT, centre)
         if self._next_fit_t is None:
             self._next_fit_t = t_s + self.settings.fit_interval_s
             return None
@@ -141,20 +173,31 @@ class MagCalibrator:
             return None
         raw = self.buffer.samples()
         self.fits_tried += 1
-        try:
-            if cov >= s.ellipsoid_min_coverage:
-                fit = fit_ellipsoid(raw, normalize=field_uT if field_uT else "field")
-            else:
-                fit = fit_sphere(raw)
-        except FitError as e:
-            self.last_reason = f"fit failed: {e}"
+        fit, why = None, ""
+        # sphere first; the ellipsoid when coverage allows (or when a sphere cannot
+        # explain the data: strong soft iron)
+        models = ("ellipsoid",) if cov >= s.ellipsoid_min_coverage else ("sphere", "ellipsoid")
+        for model in models:
+            try:
+                if model == "ellipsoid":
+                    cand = fit_ellipsoid(raw, normalize=field_uT if field_uT else "field")
+                else:
+                    cand = fit_sphere(raw)
+            except FitError as e:
+                why = f"fit failed: {e}"
+                continue
+            ok, reason = fit_acceptable(cand, self.limits)
+            if ok:
+                fit = cand
+                break
+            why = f"{model} fit refused: {reason}"
+        if fit is None:
+            self.last_reason = why
             return None
         cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
-        ok, why = fit_acceptable(fit, self.limits)
-        if not ok:
-            self.last_reason = f"fit refused: {why}"
-            return None
-        if self.state == "collecting":
+        if self.state == "collecting" or (field_uT is None and fit.model == "ellipsoid"):
+            # the first fit seeds the EKF; the first ellipsoid fit also fixes the scale
+            # (field strength) while no reference strength is known
             self.fits_accepted += 1
             self._set_state("learning", f"{fit.model} fit accepted ({fit.residual_pct:.1f} % residual, coverage {cov:.0%})")
             self.buffer.rebin(cal.b_uT)

@@ -26,7 +26,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, wmm_reference
 from ahrs.index import IDX
-from ahrs.models import soft_iron_jacobian
+from ahrs.models import accel_rows, attitude_transition, field_world, mag_rows
 from ahrs.quat import quat_from_rotvec, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat, skew
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
 from calib.model import SYM6_INDEX, HardSoftIron, mat_to_sym6, sym6_to_mat
@@ -81,16 +81,22 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
         return PHT, H @ PHT + R
 
     def update_masked(
-        self, y: np.ndarray, H: np.ndarray, R: np.ndarray, PHT: np.ndarray, S: np.ndarray, mask: np.ndarray | None
+        self, y: np.ndarray, H: np.ndarray, R: np.ndarray, PHT: np.ndarray, S: np.ndarray, mask: np.ndarray | None,
+        tilt_only_rows: int = 0, down_body: np.ndarray | None = None,
     ) -> None:
         """Joseph-form update ``P = (I-KH) P (I-KH)^T + K R K^T`` valid for any gain.
 
-        ``mask`` (dim,) of 0/1 zeroes the gain rows of considered states.
+        ``mask`` (dim,) of 0/1 zeroes the gain rows of considered states. The first
+        ``tilt_only_rows`` measurement rows (the accelerometer) may not turn the heading:
+        their attitude gain is projected off ``down_body`` (the world vertical in the body).
         """
         SI = np.linalg.inv(S)
         K = PHT @ SI
         if mask is not None:
             K *= mask[:, None]
+        if tilt_only_rows:
+            Ka = K[0:3, 0:tilt_only_rows]
+            Ka -= np.outer(down_body, down_body @ Ka)
         self.x = K @ y
         I_KH = self._I - K @ H
         P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
@@ -118,7 +124,7 @@ class AhrsFilter:
         # loaded calibration; otherwise provisional until the first accepted fit, then held.
         self._ref: FieldReference | None = None
         self._ref_final = False
-        self._m_world = np.zeros(3)
+        self._dip_rad = 0.0
         base = wmm_reference(settings.location) if settings.location is not None else None
         if base is not None:
             self._set_reference(base.strength_uT, base.dip_deg, base.declination_deg, "wmm", final=True)
@@ -137,7 +143,8 @@ class AhrsFilter:
         qd[IDX.field_dip] = math.radians(settings.field_dip_walk_deg_sqrt_s) ** 2
         self._q_diag_learning = qd
         self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
-                      "accel_rejected": 0, "mag_rejected": 0, "seeds": 0}
+                      "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
+                      "mag_repeats": 0, "seeds": 0}
         self.calibration_revision = 0
         self._reset_state(calibration)
 
@@ -149,12 +156,18 @@ class AhrsFilter:
         self._gyro: np.ndarray | None = None
         self._gyro_interval: np.ndarray | None = None
         self._yaw_from_mag = False
+        self._reinit_attitude = False
         self._rest_s = 0.0
         self._rest_sum = np.zeros(3)
         self._rest_n = 0
         self._rest_t0: float | None = None
+        self._gyro_lp: np.ndarray | None = None
+        self._accel_lp: np.ndarray | None = None
         self._motion_deg = 0.0  # decaying integral of rotation: "is the body moving?"
         self._mag_bad_s = 0.0
+        self._mag_nis_bad_s = 0.0
+        self._mag_learn_ok = False
+        self._last_mag: np.ndarray | None = None
         self._resid_ewma: float | None = None
         self._estimate_cache: CalibrationEstimate | None = None
         self._estimate_t = -math.inf
@@ -165,12 +178,14 @@ class AhrsFilter:
         self._ekf.x = np.zeros(IDX.dim)
         self._set_calibration(calibration, loaded=calibration is not None)
 
-    def _set_calibration(self, cal: HardSoftIron | None, loaded: bool, b_sigma_uT: float = 2.0,
+    def _set_calibration(self, cal: HardSoftIron | None, loaded: bool, b_sigma_uT: float | None = None,
                          D_sigma: float = 0.02) -> None:
+        if b_sigma_uT is None:
+            b_sigma_uT = self.settings.loaded_hard_iron_sigma_uT
         if cal is None:
             self._b = np.zeros(3)
             self._D = np.eye(3)
-            b_sigma_uT, D_sigma = 30.0, 0.1
+            b_sigma_uT, D_sigma = self.settings.uncalibrated_hard_iron_sigma_uT, 0.1
             self._status = CalStatus.UNCALIBRATED
         else:
             self._b = np.array(cal.b_uT, dtype=float)
@@ -190,6 +205,7 @@ class AhrsFilter:
             self._cal.freeze(True)
         self.calibration_revision += 1
         self._estimate_cache = None
+        self._resid_ewma = None
 
     @property
     def learning_enabled(self) -> bool:
@@ -209,12 +225,12 @@ class AhrsFilter:
         self._set_calibration(None, loaded=False)
         self._ref, self._ref_final = self._base_ref
         if self._ref is not None:
-            self._m_world = self._ref.vector_magnetic_ned_uT()
+            self._dip_rad = math.radians(self._ref.dip_deg)
 
     def load_calibration(self, cal: HardSoftIron, field_uT: float | None = None) -> None:
         """Start from a saved calibration (e.g. loaded from a file)."""
         if field_uT is not None and not self._ref_final:
-            dip = self._ref.dip_deg if self._ref is not None else 60.0
+            dip = self._dip_deg() if self._ref is not None else 60.0
             self._set_reference(float(field_uT), dip, None, "loaded", final=True)
         self._set_calibration(cal, loaded=True)
         self._yaw_from_mag = False
@@ -223,7 +239,6 @@ class AhrsFilter:
                        final: bool | None = None) -> None:
         self._ref = FieldReference(strength_uT, dip_deg, declination_deg, source)
         self._dip_rad = math.radians(dip_deg)
-        self._m_world = self._ref.vector_magnetic_ned_uT()
         if final is not None:
             self._ref_final = final
 
@@ -324,6 +339,14 @@ class AhrsFilter:
         accel = self._vec(accel_m_s2)
         mag = self._vec(mag_uT)
         self.stats["steps"] += 1
+        if mag is not None:
+            # a reading equal to the previous one to the last bit is a held value (sensor
+            # slower than the output rate), not a new measurement
+            last = self._last_mag
+            self._last_mag = mag
+            if last is not None and mag[0] == last[0] and mag[1] == last[1] and mag[2] == last[2]:
+                self.stats["mag_repeats"] += 1
+                mag = None
         if gyro is not None:
             # the rate over the interval ending now: mean of the previous and this sample
             # (trapezoid; point-sampled rates), or this sample alone after a gap
@@ -348,6 +371,12 @@ class AhrsFilter:
         elif dt > 0.0:
             self._predict(dt)
             self._t = t_s
+        if self._reinit_attitude and accel is not None:
+            self._reinit_attitude = not self._initialise(accel, mag)
+            P = self._ekf.P
+            P[IDX.attitude, :] = 0.0
+            P[:, IDX.attitude] = 0.0
+            P[IDX.attitude, IDX.attitude] = np.eye(3) * math.radians(10.0) ** 2
         if gyro is not None:
             self._update_rest(gyro, accel, dt, t_s)
 
@@ -369,8 +398,7 @@ class AhrsFilter:
             Rd = np.empty(n_rows)
             r = 0
             if accel is not None:
-                h = Rt[:, 2] * (-s.gravity_m_s2)
-                H[0:3, IDX.attitude] = skew(h)
+                h = accel_rows(Rt, s.gravity_m_s2, H[0:3])
                 acc_y = y[0:3] = accel - h
                 na = math.sqrt(float(accel @ accel))
                 sig = s.accel_noise_m_s2 + s.accel_motion_gain * abs(na - s.gravity_m_s2)
@@ -397,10 +425,20 @@ class AhrsFilter:
             if mag is not None and mag_y is not None:
                 mag_nis = _nis3(S[r:r + 3, r:r + 3], mag_y)
                 if mag_ok and self._status >= CalStatus.COARSE and mag_nis > s.mag_gate_nis:
-                    mag_ok = False
-                    mag_disturbed = True
-                    self._mag_bad_s += dt
-                    self.stats["mag_rejected"] += 1
+                    self._mag_nis_bad_s += dt
+                    if self._mag_nis_bad_s < s.mag_gate_timeout_s:
+                        mag_ok = False
+                        mag_disturbed = True
+                        self.stats["mag_rejected"] += 1
+                    else:
+                        # rejected for long by the innovation test alone while strength and
+                        # dip look right: the heading has drifted; re-acquire it
+                        self._mag_nis_bad_s = 0.0
+                        self.stats["mag_reacquired"] += 1
+                        self._reacquire_heading(Rt)
+                        mag_ok = False
+                else:
+                    self._mag_nis_bad_s = 0.0
                 if mag_ok:
                     keep.extend((r, r + 1, r + 2))
             if keep:
@@ -408,8 +446,9 @@ class AhrsFilter:
                     H, y, Rd = H[keep], y[keep], Rd[keep]
                     PHT = PHT[:, keep]
                     S = S[np.ix_(keep, keep)]
-                mask = None if (mag_ok and self._learning_active()) else self._attitude_bias_mask
-                ekf.update_masked(y, H, np.diag(Rd), PHT, S, mask)
+                mask = self._gain_mask(mag_ok and self._mag_learn_ok)
+                acc_rows = 3 if (accel is not None and not accel_disturbed) else 0
+                ekf.update_masked(y, H, np.diag(Rd), PHT, S, mask, acc_rows, Rt[:, 2])
                 self._inject(ekf.x)
 
         # ---- calibration seeding (background batch fits)
@@ -432,7 +471,7 @@ class AhrsFilter:
             wdt = w * dt
             self._q = quat_normalize(quat_mul(self._q, quat_from_rotvec(wdt)))
             # first-order exp(-[w dt]x): the angle per step is small (< 0.05 rad)
-            Ftt = _I3 - skew(wdt)
+            Ftt = attitude_transition(wdt)
             self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             # structured F P F^T: F = I except the attitude rows [Ftt, -I dt, 0]
             A = Ftt @ P[a, :] - dt * P[g, :]
@@ -444,22 +483,41 @@ class AhrsFilter:
         P[:, a] = A.T
         P[a, a] = Aa
         # process noise on the diagonal
-        qd = self._q_diag_learning if self._learning_active(rotating_only=False) else self._q_diag_fixed
+        learning = self._learning_enabled and self._cal.state == "learning"
+        qd = self._q_diag_learning if learning else self._q_diag_fixed
         P[_DIAG] += qd * dt
 
     def _learning_active(self, rotating_only: bool = True) -> bool:
         """Calibration states move only while learning is on, and, for the gain, while the
         body rotates (the motion excites them); otherwise they are considered states."""
-        if not (self._learning_enabled and self._cal.state == "learning"):
+        if not (self._learning_enabled and self._cal.state in ("learning", "collecting")):
             return False
         return self._motion_deg > 20.0 if rotating_only else True
 
-    def _gap(self, dt: float) -> None:
-        """No integration across a gap: attitude becomes more uncertain instead."""
+    def _gain_mask(self, mag_ok: bool) -> np.ndarray | None:
+        """Which states this update may move (None: all).
+
+        Learning (the motion excites the calibration): everything. Still collecting for
+        the first batch fit: hard iron and dip only (a soft iron learned around a wrong
+        centre would be wrong too). Otherwise attitude and gyro bias only (Schmidt).
+        """
+        if not (mag_ok and self._learning_active()):
+            return self._attitude_bias_mask
+        return None if self._cal.state == "learning" else self._collecting_mask
+
+    def _reacquire_heading(self, Rt: np.ndarray) -> None:
+        """Open the heading uncertainty (about world down) so the magnetometer pulls it back."""
+        down = Rt[:, 2]
         P = self._ekf.P
-        grow = min(dt, 10.0) * (self.settings.gyro_noise_rad_s_sqrt_hz**2 + (0.5 * math.radians(1.0)) ** 2)
-        for i in range(3):
-            P[i, i] += grow
+        P[IDX.attitude, IDX.attitude] += math.radians(20.0) ** 2 * np.outer(down, down)
+
+    def _gap(self, dt: float) -> None:
+        """No integration across a gap: the motion during it is unknown, so the attitude
+        is re-initialised from the next accelerometer (and magnetometer) reading; gyro
+        bias and calibration are kept."""
+        self._reinit_attitude = True
+        self._gyro = None
+        self._gyro_interval = None
         self._rest_s = 0.0
         self._rest_n = 0
 
@@ -468,15 +526,28 @@ class AhrsFilter:
         if gyro is None:
             return
         s = self.settings
-        still = float(np.linalg.norm(gyro - self._bg)) < 0.05
+        # low-passed gyro and accel (0.2 s): rest means a small *and* steady rate, and a
+        # steady specific force (slow but real rotation must not become "bias")
+        a_lp = min(1.0, dt / 0.2) if dt > 0.0 else 0.0
+        if self._gyro_lp is None:
+            self._gyro_lp = gyro.copy()
+        else:
+            self._gyro_lp += a_lp * (gyro - self._gyro_lp)
+        w = self._gyro_lp - self._bg
+        still = float(w @ w) < s.rest_gyro_rad_s**2
         if accel is not None:
-            still = still and abs(float(np.linalg.norm(accel)) - s.gravity_m_s2) < 0.5
+            if self._accel_lp is None:
+                self._accel_lp = accel.copy()
+            else:
+                self._accel_lp += a_lp * (accel - self._accel_lp)
+            da = accel - self._accel_lp
+            still = still and float(da @ da) < s.rest_accel_m_s2**2
         if not still:
             self._rest_s = 0.0
             self._rest_n = 0
             return
         self._rest_s += dt
-        if self._rest_s < 1.0:
+        if self._rest_s < s.rest_min_s:
             self._rest_n = 0
             return
         if self._rest_n == 0:
@@ -503,6 +574,9 @@ class AhrsFilter:
     _attitude_bias_mask = np.zeros(IDX.dim)
     _attitude_bias_mask[IDX.attitude] = 1.0
     _attitude_bias_mask[IDX.gyro_bias] = 1.0
+    _collecting_mask = _attitude_bias_mask.copy()
+    _collecting_mask[IDX.hard_iron] = 1.0
+    _collecting_mask[IDX.field_dip] = 1.0
 
     def _mag_rows(self, mag: np.ndarray, Rt: np.ndarray, dt: float, H: np.ndarray, y: np.ndarray):
         """Fill the mag rows (``H``, ``y`` views) and run the field tests.
@@ -510,26 +584,17 @@ class AhrsFilter:
         Returns ``(disturbed, usable, variance)``; variance None when no reference exists.
         """
         s = self.settings
+        self._mag_learn_ok = True
         M = self._C @ (mag - self._b)
         F = math.sqrt(float(M @ M))
         if self._ref is None:
             self._learn_reference_from(mag, Rt[:, 2])
             if self._ref is None:
-                return True, False, None
+                # no plausible field yet (e.g. a hard iron of hundreds of uT): only collect
+                # samples for the batch fit, do not use the reading
+                return False, False, None
         ref = self._ref
-        m_body = Rt @ self._m_world
-        h = self._D @ m_body + self._b
-        Ha = self._D @ skew(m_body)
-        if not s.mag_tilt_coupling:
-            # heading only: the magnetometer sees the attitude error about world down
-            down = Rt[:, 2]
-            Ha = np.outer(Ha @ down, down)
-        H[:, IDX.attitude] = Ha
-        H[:, IDX.hard_iron] = _I3
-        H[:, IDX.soft_iron] = soft_iron_jacobian(m_body)
-        F0 = ref.strength_uT
-        dm_ddip = Rt @ np.array([-F0 * math.sin(self._dip_rad), 0.0, F0 * math.cos(self._dip_rad)])
-        H[:, 15] = self._D @ dm_ddip  # IDX.field_dip
+        h = mag_rows(Rt, self._D, self._b, ref.strength_uT, self._dip_rad, H, s.mag_tilt_coupling)
         y[:] = mag - h
         calibrated = self._status >= CalStatus.COARSE
         sig2 = s.mag_noise_uT**2 if calibrated else max(s.mag_noise_uT**2, (0.05 * ref.strength_uT) ** 2)
@@ -540,8 +605,13 @@ class AhrsFilter:
         dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ Rt[:, 2]) / F))))
         if abs(r) > s.mag_strength_tolerance or abs(dip - self._dip_deg()) > s.mag_dip_tolerance_deg:
             self._mag_bad_s += dt
-            self.stats["mag_rejected"] += 1
-            return True, False, sig2
+            self._mag_learn_ok = False
+            if self._mag_bad_s < s.mag_disturbance_timeout_s:
+                self.stats["mag_rejected"] += 1
+                return True, False, sig2
+            # disturbed for long (a new place, not a passing magnet): lean on the
+            # magnetometer again for heading, with less weight, but learn nothing from it
+            return True, True, 9.0 * sig2
         self._mag_bad_s = 0.0
         return False, True, sig2
 
@@ -553,8 +623,6 @@ class AhrsFilter:
             ddip = float(dx[15])  # IDX.field_dip
             if ddip:
                 self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
-                F0 = self._ref.strength_uT
-                self._m_world = np.array([F0 * math.cos(self._dip_rad), 0.0, F0 * math.sin(self._dip_rad)])
             self._b = self._b + dx[IDX.hard_iron]
             D = self._D + sym6_to_mat(dx[IDX.soft_iron])
             self._D = D
@@ -568,9 +636,10 @@ class AhrsFilter:
         self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" else CalStatus.COARSE
         self.stats["seeds"] += 1
         if not self._ref_final:
-            # soft-iron scale is only observable relative to the field: learn it once, hold it
-            self._set_reference(decision.fit.field_uT, self._ref.dip_deg if self._ref else 60.0, None, "learned",
-                                final=True)
+            # Soft-iron scale is only observable relative to the field: learn the strength
+            # once, from the first ellipsoid fit (det C = 1 convention), and hold it.
+            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else 60.0, None, "learned",
+                                final=decision.fit.model == "ellipsoid")
         self._snap_yaw_to_mag(mag)
         if not self._dip_known:
             # a first dip from the seed's calibrated buffer and the current tilt; the EKF
@@ -629,5 +698,5 @@ class AhrsFilter:
             declination_deg=dec, attitude_sigma_deg=sig, gyro_bias_rad_s=self._bg.copy(),
             calibration=self._estimate_cache, mag_disturbed=mag_disturbed, accel_disturbed=accel_disturbed,
             mag_used=mag_used, accel_used=accel_used, mag_nis=mag_nis, accel_nis=accel_nis,
-            mag_innovation_uT=mag_y, accel_innovation_m_s2=acc_y, at_rest=self._rest_s >= 1.0,
+            mag_innovation_uT=mag_y, accel_innovation_m_s2=acc_y, at_rest=self._rest_s >= self.settings.rest_min_s,
         )

@@ -6,33 +6,43 @@ in the body frame), so a world vector seen in the body is
 Reference: J. Sola, "Quaternion kinematics for the error-state Kalman filter",
 arXiv:1711.02508, sections 6 and 7 (right/local error).
 
-Magnetometer: raw reading ``H = D R^T m_w + b`` with ``D = C^-1`` (symmetric) so the
-VectorNav model ``M = C (H - b)`` holds; linear in ``D`` and ``b``.
+Magnetometer: raw reading ``H = D R^T m_w(dip) + b`` with ``D = C^-1`` (symmetric) so the
+VectorNav model ``M = C (H - b)`` holds; linear in ``D`` and ``b``;
+``m_w = F [cos(dip), 0, sin(dip)]`` in magnetic-north NED.
 Accelerometer: specific force ``a = R^T g_w`` with ``g_w = [0, 0, -g]`` when there is no
 linear acceleration (NED, at rest reads ``[0, 0, -g]`` level).
 
-Every Jacobian here is checked against finite differences in ``tests/test_ahrs_models.py``.
+The filter fills its measurement rows with these functions; every Jacobian here is
+checked against finite differences of the nonlinear models in ``tests/test_ahrs_models.py``.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from ahrs.index import IDX
 from ahrs.quat import skew
 
-__all__ = ["accel_model", "mag_model", "soft_iron_jacobian", "attitude_transition"]
+__all__ = ["accel_rows", "mag_rows", "soft_iron_jacobian", "field_world", "attitude_transition"]
+
+_I3 = np.eye(3)
 
 
-def accel_model(Rt: np.ndarray, gravity_m_s2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted specific force and its Jacobian (3 x dim) w.r.t. the error state.
+def field_world(strength_uT: float, dip_rad: float) -> np.ndarray:
+    """Reference field in magnetic-north NED."""
+    return np.array([strength_uT * math.cos(dip_rad), 0.0, strength_uT * math.sin(dip_rad)])
+
+
+def accel_rows(Rt: np.ndarray, gravity_m_s2: float, H: np.ndarray) -> np.ndarray:
+    """Predicted specific force; fills ``H`` (3 x dim, zeroed by the caller).
 
     ``Rt`` is ``R(q_nom)^T`` (world to body).
     """
     h = Rt[:, 2] * (-gravity_m_s2)
-    H = np.zeros((3, IDX.dim))
     H[:, IDX.attitude] = skew(h)
-    return h, H
+    return h
 
 
 def soft_iron_jacobian(m_body: np.ndarray) -> np.ndarray:
@@ -47,30 +57,38 @@ def soft_iron_jacobian(m_body: np.ndarray) -> np.ndarray:
     )
 
 
-def mag_model(
-    Rt: np.ndarray, D: np.ndarray, b_uT: np.ndarray, field_world_uT: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predicted raw magnetometer reading, its Jacobian (3 x dim), and the body field.
+def mag_rows(
+    Rt: np.ndarray,
+    D: np.ndarray,
+    b_uT: np.ndarray,
+    strength_uT: float,
+    dip_rad: float,
+    H: np.ndarray,
+    tilt_coupling: bool = True,
+) -> np.ndarray:
+    """Predicted raw magnetometer reading ``D R^T m_w + b``; fills ``H`` (3 x dim).
 
-    ``H = D R^T m_w + b``.
+    With ``tilt_coupling`` False the attitude block keeps only the heading part (the
+    error about world down), so the magnetometer cannot tilt the estimate.
     """
-    m_body = Rt @ field_world_uT
-    h = D @ m_body + b_uT
-    H = np.zeros((3, IDX.dim))
-    H[:, IDX.attitude] = D @ skew(m_body)
-    H[:, IDX.hard_iron] = np.eye(3)
+    sd, cd = math.sin(dip_rad), math.cos(dip_rad)
+    m_world = np.array([strength_uT * cd, 0.0, strength_uT * sd])
+    m_body = Rt @ m_world
+    Ha = D @ skew(m_body)
+    if not tilt_coupling:
+        down = Rt[:, 2]
+        Ha = np.outer(Ha @ down, down)
+    H[:, IDX.attitude] = Ha
+    H[:, IDX.hard_iron] = _I3
     H[:, IDX.soft_iron] = soft_iron_jacobian(m_body)
-    return h, H, m_body
+    H[:, IDX.field_dip] = (D @ (Rt @ np.array([-strength_uT * sd, 0.0, strength_uT * cd])))[:, None]
+    return D @ m_body + b_uT
 
 
 def attitude_transition(omega_dt: np.ndarray) -> np.ndarray:
-    """Error-state transition of the attitude block over one step: ``exp(-[w dt]x)``.
+    """First-order error-state transition of the attitude block, ``I - [w dt]x``.
 
-    (Sola eq. 269, right error.) Returned as a 3x3 rotation matrix (Rodrigues).
+    (Sola eq. 269, right error; the exact form is ``exp(-[w dt]x)``; per step the angle
+    is small, so the first order keeps the covariance to ~1e-4 relative.)
     """
-    angle = float(np.linalg.norm(omega_dt))
-    K = skew(omega_dt)
-    if angle < 1e-8:
-        return np.eye(3) - K
-    Kn = K / angle
-    return np.eye(3) - np.sin(angle) * Kn + (1.0 - np.cos(angle)) * (Kn @ Kn)
+    return _I3 - skew(omega_dt)

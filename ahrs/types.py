@@ -50,23 +50,30 @@ class FilterSettings:
     deviations are per sample at whatever rate the sensor runs.
     """
 
-    gyro_noise_rad_s_sqrt_hz: float = 1.0e-3  # angular random walk
+    gyro_noise_rad_s_sqrt_hz: float = 3.0e-4  # angular random walk (incl. unmodelled errors)
     gyro_bias_walk_rad_s2_sqrt_hz: float = 2.0e-5  # gyro bias instability as a random walk
     gyro_bias_init_sigma_rad_s: float = 0.02
-    accel_noise_m_s2: float = 0.3  # per sample, includes small unmodelled motion
+    accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion
     accel_motion_gain: float = 4.0  # extra accel sigma per m/s^2 of |a| - g
     accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
     mag_noise_uT: float = 1.0  # per sample
     mag_gate_nis: float = 40.0  # innovation test for magnetic disturbance (3 dof)
+    mag_gate_timeout_s: float = 2.0  # rejected by the innovation test alone this long: re-acquire heading
+    mag_disturbance_timeout_s: float = 30.0  # strength/dip off this long: use it again (weakly), learn nothing
     mag_tilt_coupling: bool = True  # False: the magnetometer corrects heading only, not tilt
     mag_strength_tolerance: float = 0.12  # |M| outside (1 +- tol) * reference: disturbed
     mag_dip_tolerance_deg: float = 6.0  # dip outside reference +- tol: disturbed
     hard_iron_walk_uT_sqrt_s: float = 0.02  # slow drift allowed for b (temperature)
     soft_iron_walk_per_sqrt_s: float = 2.0e-5  # slow drift allowed for C
     field_dip_walk_deg_sqrt_s: float = 0.005  # slow change allowed for the reference dip
+    uncalibrated_hard_iron_sigma_uT: float = 30.0  # prior 1-sigma of b when no calibration is given
+    loaded_hard_iron_sigma_uT: float = 2.0  # prior 1-sigma of b for a given/loaded calibration
     online_calibration: bool = True  # estimate b and C while running
     location: Location | None = None  # enables WMM field reference and true heading
     field_strength_uT: float | None = None  # override the reference field strength
+    rest_gyro_rad_s: float = 0.015  # rest: low-passed rate (bias removed) below this
+    rest_accel_m_s2: float = 0.3  # rest: specific force within this of its low-passed value
+    rest_min_s: float = 1.0  # rest: that long before the rate is taken as gyro bias
     gravity_m_s2: float = 9.80665
     max_dt_s: float = 0.5  # larger steps are gaps: covariance grows, no integration across
 

@@ -73,8 +73,6 @@ def open_device(url: str) -> Device:
 
 
 def _open_sim(url: str, p: dict[str, object]) -> Device:
-    from dataclasses import replace
-
     from ahrs.sim import SimSettings
     from drivers.sim_device import SimDevice
 
@@ -94,5 +92,4 @@ def _open_sim(url: str, p: dict[str, object]) -> Device:
         raise DeviceUrlError(f"{url!r}: {e}") from None
     if p.get("noise") is False:
         settings = settings.without_noise()
-    settings = replace(settings)
     return SimDevice(url, settings, realtime=p.get("realtime", True), duration_s=p.get("duration"))  # type: ignore[arg-type]

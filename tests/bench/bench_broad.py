@@ -32,12 +32,13 @@ from metrics import errors_deg, header, qmul, rmse  # noqa: E402
 from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
+from calib.model import HardSoftIron  # noqa: E402
 
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
 
 
-def run_trial(path: str, settings: FilterSettings | None, use_vqf: bool = False) -> dict:
+def run_trial(path: str, settings: FilterSettings | None, use_vqf: bool = False, start_identity: bool = True) -> dict:
     d = np.load(path)
     gyr, acc, mag, truth = d["imu_gyr"], d["imu_acc"], d["imu_mag"], d["opt_quat"]
     fs = float(d["sampling_rate"])
@@ -49,7 +50,9 @@ def run_trial(path: str, settings: FilterSettings | None, use_vqf: bool = False)
         v = VQF(1.0 / fs)
         q_enu = v.updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc), np.ascontiguousarray(mag))["quat9D"]
     else:
-        f = AhrsFilter(settings)
+        # BROAD's magnetometer data were calibrated by its authors: start from the identity
+        # calibration (as a loaded file would be) and keep learning online
+        f = AhrsFilter(settings, calibration=HardSoftIron.identity() if start_identity else None)
         q = np.full((n, 4), np.nan)
         for i in range(n):
             out = f.step(i / fs, gyr[i], acc[i], mag[i])
@@ -70,6 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--no-online-calibration", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="only the summary")
+    ap.add_argument("--uncalibrated-start", action="store_true",
+                    help="start with no calibration at all instead of the identity (the data are pre-calibrated)")
     args = ap.parse_args(argv)
     files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
     if not files:
@@ -77,9 +82,12 @@ def main(argv=None) -> int:
         return 0
     settings = FilterSettings(online_calibration=not args.no_online_calibration)
     print(header("BROAD (25 trials): mean RMSE over trials, degrees"))
-    print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}\n")
+    start = "no calibration" if args.uncalibrated_start else "identity calibration (data pre-calibrated)"
+    print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}")
+    print(f"start: {start}\n")
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        results = list(ex.map(run_trial, files, [settings] * len(files), [args.vqf] * len(files)))
+        results = list(ex.map(run_trial, files, [settings] * len(files), [args.vqf] * len(files),
+                              [not args.uncalibrated_start] * len(files)))
     if not args.quiet:
         print("| trial | total | heading | inclination | us/sample |")
         print("|---|---|---|---|---|")

@@ -1,0 +1,369 @@
+"""The VectorNav VN-100 on a serial port: streaming, commands, magnetometer calibration.
+
+``vn100://`` streams ASCII sentences (:mod:`drivers.vn100_ascii`), ``vn100+binary://``
+binary packets (:mod:`drivers.vn100_binary`); command replies are ASCII in both modes.
+
+Configuration is sent only when the URL asks for it (``rate=``, ``output=``), after every
+(re)connect (a power-cycled VN-100 comes back with its saved settings), from a helper
+thread so that streaming never waits for it.  A device that does not answer (a
+listen-only tap on the TX line) still streams: a warning is logged and
+``config_no_response`` counted.
+
+Registers used (VN-100 user manual UM001):
+
+====  =========================================================================
+6     async data output type (ASCII): 0 off, 8 VNQMR, 13 VNMAR, 14 VNYMR, 19 VNIMU
+7     async data output frequency, Hz: 1 2 4 5 10 20 25 40 50 100 200
+23    magnetometer compensation: C (3x3, row-major), then b (Gauss): M = C (H - b)
+44    magnetometer calibration control (real-time HSI): mode, output, converge rate
+47    calculated magnetometer calibration (the real-time HSI estimate): C, b
+75    binary output 1: async mode, rate divisor (of 800 Hz), groups, field words (hex)
+====  =========================================================================
+
+``$VNWNV`` saves the current settings to flash.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.model import HardSoftIron
+from drivers.base import DeviceClosed, DeviceNotConnected, ParseError
+from drivers.framing import LineFramer
+from drivers.sample import Sample
+from drivers.serial_link import SerialDevice
+from drivers.vn100_ascii import (
+    ASYNC_OUTPUT_TYPES,
+    MAX_SENTENCE_BYTES,
+    VnResponse,
+    cmd_read_register,
+    cmd_write_register,
+    cmd_write_settings,
+    parse_sentence,
+)
+from drivers.vn100_binary import BINARY_OUTPUTS, IMU_RATE_HZ, BinaryDecoder
+
+__all__ = ["Vn100Device", "VnCommandError", "VnCommandTimeout", "HsiControl", "REG"]
+
+log = logging.getLogger(__name__)
+
+GAUSS_TO_UT = 100.0
+
+
+class REG:
+    """Register ids."""
+
+    MODEL = 1
+    SERIAL_NUMBER = 3
+    FIRMWARE = 4
+    ASYNC_TYPE = 6
+    ASYNC_RATE = 7
+    MAG_COMPENSATION = 23
+    HSI_CONTROL = 44
+    HSI_ESTIMATE = 47
+    BINARY_OUTPUT_1 = 75
+
+
+class VnCommandError(RuntimeError):
+    """The device answered a command with ``$VNERR``."""
+
+    def __init__(self, code: int | None, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class VnCommandTimeout(TimeoutError):
+    """No reply to a command within the timeout."""
+
+
+@dataclass(frozen=True)
+class HsiControl:
+    """Register 44.  ``mode``: 0 off, 1 run, 2 reset.  ``output``: 1 onboard HSI not
+    applied to the magnetic outputs, 3 applied.  ``converge_rate``: 1 (slow, ~60-90 s) to
+    5 (fast, ~15-20 s)."""
+
+    mode: int
+    output: int
+    converge_rate: int
+
+
+@dataclass
+class _Pending:
+    kind: str
+    register: int | None
+    event: threading.Event
+    response: VnResponse | None = None
+
+
+class Vn100Device(SerialDevice):
+    """A VN-100 (ASCII or binary output).
+
+    Args:
+        url: the device URL.
+        port: path or pyserial URL of the port.
+        baud: baud rate.
+        binary: decode binary packets (else ASCII sentences).
+        rate_hz: output rate to configure (None: leave the device as it is).
+        output: output to configure: ASCII ``imu`` / ``ymr`` / ``qmr`` / ``mar``, binary
+            ``imu`` / ``imu_quat`` (None: leave as it is).
+        command_timeout_s: how long to wait for a reply.
+        checksum: checksum appended to commands: ``"8"``, ``"16"`` or ``"none"``.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        port: str,
+        baud: int = 115200,
+        binary: bool = False,
+        rate_hz: float | None = None,
+        output: str | None = None,
+        command_timeout_s: float = 1.0,
+        checksum: str = "8",
+    ) -> None:
+        self._binary = binary
+        self._rate_cfg = rate_hz
+        self._output_cfg = output
+        self._timeout = command_timeout_s
+        self._checksum = checksum
+        self._cmd_lock = threading.Lock()
+        self._pending: _Pending | None = None
+        counters = ("device_errors", "config_no_response", "config_errors", "internal_errors")
+        if binary:
+            counters += ("packets", "resync_bytes", "text_lines", "ascii_data_ignored")
+        super().__init__(
+            url,
+            "vn100-binary" if binary else "vn100",
+            port,
+            baud,
+            rate_hz=rate_hz,
+            extra_counters=counters,
+        )
+
+    # -- stream --------------------------------------------------------------------------
+    def _init_parsers(self) -> None:
+        self._framer = LineFramer(MAX_SENTENCE_BYTES, self._counters)
+        self._decoder = BinaryDecoder(on_text=self._on_text_line, counters=self._counters)
+
+    def _on_connect(self) -> None:
+        if self._rate_cfg is not None or self._output_cfg is not None:
+            threading.Thread(target=self._configure, name=f"{self.name}-config", daemon=True).start()
+
+    def _reset_parser(self) -> None:
+        self._framer.reset()
+        self._decoder.reset()
+
+    def _process(self, data: bytes, t_arrival: float) -> list[Sample]:
+        if self._binary:
+            return self._decoder.feed(data, t_arrival)
+        out: list[Sample] = []
+        for line in self._framer.feed(data):
+            if line.count(b"$") > 1 or not line.startswith(b"$"):
+                # resynchronise on the last '$': what precedes it is noise or a cut sentence
+                head, sep, tail = line.rpartition(b"$")
+                if not sep:
+                    self._parse(line)  # not a sentence at all: dropped, counted under its reason
+                    continue
+                if head.strip():
+                    self._parse(head)  # noise or a cut sentence: dropped, counted under its reason
+                if not tail:
+                    continue
+                line = b"$" + tail
+            r = self._parse(line)
+            if isinstance(r, Sample):
+                out.append(r)
+        return out
+
+    def _on_text_line(self, line: bytes) -> None:
+        r = self._parse(line)
+        if isinstance(r, Sample):  # ASCII async output while in binary mode: not mixed in
+            self._counters.inc("ascii_data_ignored")
+
+    def _parse(self, line: bytes) -> Sample | VnResponse | None:
+        try:
+            r = parse_sentence(line)
+        except ParseError as e:
+            self._drop(e.reason, e.detail, line)
+            return None
+        if isinstance(r, VnResponse):
+            self._deliver(r)
+        return r
+
+    def _drop(self, reason: str, detail: str, raw: bytes) -> None:
+        self._counters.inc(f"drops_{reason}")
+        self._rlog.warning(reason, "%s: dropped (%s: %s): %r", self.name, reason, detail, raw[:300])
+
+    # -- commands ------------------------------------------------------------------------
+    def _deliver(self, r: VnResponse) -> None:
+        p = self._pending
+        if r.kind == "ERR":
+            self._counters.inc("device_errors")
+            self._rlog.warning(f"err{r.error_code}", "%s: device reports error %s (%s)", self.name,
+                               r.error_code, r.error_name)
+        if p is None:
+            return
+        if r.kind == "ERR" or (r.kind == p.kind and (p.register is None or r.register == p.register)):
+            p.response = r
+            p.event.set()
+
+    def _command(self, line: bytes, kind: str, register: int | None, timeout_s: float | None) -> VnResponse:
+        timeout = self._timeout if timeout_s is None else timeout_s
+        with self._cmd_lock:
+            if self._closed:
+                raise DeviceClosed(f"{self.name} is closed")
+            p = _Pending(kind, register, threading.Event())
+            self._pending = p
+            try:
+                self._write(line)
+                answered = p.event.wait(timeout)
+            finally:
+                self._pending = None
+        if self._closed:
+            raise DeviceClosed(f"{self.name} is closed")
+        text = line.decode(errors="replace").strip()
+        if not answered or p.response is None:
+            raise VnCommandTimeout(f"{self.name}: no reply to {text!r} within {timeout:g} s")
+        r = p.response
+        if r.kind == "ERR":
+            raise VnCommandError(r.error_code, f"{self.name}: {text!r} answered with error {r.error_code} ({r.error_name})")
+        return r
+
+    def _on_close(self) -> None:
+        p = self._pending
+        if p is not None:
+            p.event.set()
+
+    def send(self, line: bytes) -> None:
+        """Send raw bytes (e.g. a hand-made command ending in CR LF); replies are not awaited."""
+        self._write(line)
+
+    def read_register(self, reg: int, timeout_s: float | None = None) -> tuple[str, ...]:
+        """``$VNRRG``: the register's fields as text."""
+        return self._command(cmd_read_register(reg, self._checksum), "RRG", reg, timeout_s).values
+
+    def write_register(self, reg: int, values: list[str] | tuple[str, ...], timeout_s: float | None = None) -> tuple[str, ...]:
+        """``$VNWRG``: write the fields; returns what the device echoed."""
+        return self._command(cmd_write_register(reg, values, self._checksum), "WRG", reg, timeout_s).values
+
+    def save_settings(self, timeout_s: float | None = None) -> None:
+        """``$VNWNV``: store the current settings in flash (takes the device a moment)."""
+        self._command(cmd_write_settings(self._checksum), "WNV", None, 3.0 if timeout_s is None else timeout_s)
+
+    def set_async_output(self, output: str | None = None, rate_hz: float | None = None) -> str:
+        """Configure the output type and/or rate (ASCII: registers 6, 7; binary: 75)."""
+        done = []
+        if self._binary:
+            done.append(self._configure_binary(output, rate_hz))
+        else:
+            if output is not None:
+                code = ASYNC_OUTPUT_TYPES[output]
+                self.write_register(REG.ASYNC_TYPE, [str(code)])
+                done.append(f"register 6 = {code} ({output})")
+            if rate_hz is not None:
+                self.write_register(REG.ASYNC_RATE, [str(int(rate_hz))])
+                done.append(f"register 7 = {int(rate_hz)} Hz")
+        return "; ".join(done)
+
+    def _configure_binary(self, output: str | None, rate_hz: float | None) -> str:
+        if output is not None:
+            layout = BINARY_OUTPUTS[output]
+            groups = sum(1 << g for g in layout)
+            words = [f"{sum(1 << b for b in layout[g]):04X}" for g in sorted(layout)]
+            divisor = IMU_RATE_HZ // int(rate_hz) if rate_hz is not None else 4
+            self.write_register(REG.ASYNC_TYPE, ["0"])  # ASCII async off: binary only
+            self.write_register(REG.BINARY_OUTPUT_1, ["3", str(divisor), f"{groups:02X}", *words])
+            return f"register 6 = 0, register 75 = {output} at {IMU_RATE_HZ / divisor:g} Hz"
+        if rate_hz is not None:
+            cur = list(self.read_register(REG.BINARY_OUTPUT_1))
+            if len(cur) < 3:
+                raise VnCommandError(None, f"{self.name}: unexpected register 75 contents {cur!r}")
+            cur[1] = str(IMU_RATE_HZ // int(rate_hz))
+            self.write_register(REG.BINARY_OUTPUT_1, cur)
+            return f"register 75 rate divisor = {cur[1]}"
+        return ""
+
+    def _configure(self) -> None:
+        try:
+            what = self.set_async_output(self._output_cfg, self._rate_cfg)
+            log.info("%s: configured: %s", self.name, what)
+        except VnCommandTimeout as e:
+            self._counters.inc("config_no_response")
+            log.warning("%s: %s; the device does not answer (listen-only tap?): streaming what it sends "
+                        "without configuring it", self.name, e)
+        except VnCommandError as e:
+            self._counters.inc("config_errors")
+            log.error("%s: configuration refused: %s", self.name, e)
+        except (DeviceClosed, DeviceNotConnected):
+            pass
+
+    # -- magnetometer calibration --------------------------------------------------------
+    def _read_cal(self, reg: int) -> HardSoftIron:
+        vals = self.read_register(reg)
+        try:
+            p = np.array([float(v) for v in vals], dtype=float)
+        except ValueError:
+            raise VnCommandError(None, f"{self.name}: register {reg} is not 12 numbers: {vals!r}") from None
+        if p.shape != (12,):
+            raise VnCommandError(None, f"{self.name}: register {reg} has {p.size} values, expected 12")
+        p[9:] *= GAUSS_TO_UT
+        return HardSoftIron.from_params(p)
+
+    def read_mag_compensation(self) -> HardSoftIron:
+        """Register 23 as a calibration (b converted to uT)."""
+        return self._read_cal(REG.MAG_COMPENSATION)
+
+    def read_hsi_estimate(self) -> HardSoftIron:
+        """Register 47: the device's own real-time hard/soft-iron estimate (b in uT)."""
+        return self._read_cal(REG.HSI_ESTIMATE)
+
+    def read_hsi_control(self) -> HsiControl:
+        v = self.read_register(REG.HSI_CONTROL)
+        if len(v) != 3:
+            raise VnCommandError(None, f"{self.name}: register 44 has {len(v)} values, expected 3")
+        return HsiControl(*(int(x) for x in v))
+
+    def write_hsi_control(self, ctl: HsiControl) -> HsiControl:
+        if ctl.mode not in (0, 1, 2) or ctl.output not in (1, 3) or not 1 <= ctl.converge_rate <= 5:
+            raise ValueError(f"invalid HSI control {ctl}: mode 0/1/2, output 1/3, converge rate 1-5")
+        v = self.write_register(REG.HSI_CONTROL, [str(ctl.mode), str(ctl.output), str(ctl.converge_rate)])
+        return HsiControl(*(int(x) for x in v))
+
+    def write_mag_compensation(self, cal: HardSoftIron) -> tuple[str, ...]:
+        """Write register 23 (b converted uT -> Gauss); returns the device's echo."""
+        p = cal.params().astype(float)
+        p[9:] /= GAUSS_TO_UT
+        return self.write_register(REG.MAG_COMPENSATION, [f"{x:+.6f}" for x in p])
+
+    def write_mag_calibration(self, cal: HardSoftIron, save: bool = False) -> str:
+        """Write ``cal`` into register 23 and optionally save to flash ($VNWNV).
+
+        Returns a human-readable summary of what the device answered.  Raises
+        :class:`VnCommandTimeout`, :class:`VnCommandError` or
+        :class:`~drivers.base.DeviceNotConnected`.
+        """
+        echo = self.write_mag_compensation(cal)
+        try:
+            back = np.array([float(v) for v in echo], dtype=float)
+        except ValueError:
+            back = np.array([])
+        sent = cal.params().astype(float)
+        sent[9:] /= GAUSS_TO_UT
+        if back.shape == (12,) and np.allclose(back, sent, atol=2e-6, rtol=1e-5):
+            verdict = "the device echoed the values written"
+        else:
+            verdict = f"the device echoed different values: {','.join(echo)}"
+        b = cal.b_uT
+        summary = (
+            f"{self.name}: register 23 written (C = {np.array2string(cal.C, precision=5)}, "
+            f"b = [{b[0]:.3f}, {b[1]:.3f}, {b[2]:.3f}] uT); {verdict}"
+        )
+        if save:
+            self.save_settings()
+            summary += "; saved to flash ($VNWNV acknowledged)"
+        else:
+            summary += "; not saved to flash (lost at power-off)"
+        return summary

@@ -1,0 +1,170 @@
+"""The calibration that survives: load at start, save on change, keep the previous good one.
+
+One :class:`CalibrationStore` per device file (``<state_dir>/<device>.calibration.json`` or
+the device's ``calibration_file``):
+
+* :meth:`CalibrationStore.load`: the file, else ``<file>.bak``, else None. A file that
+  cannot be read as a calibration is moved aside to ``<file>.corrupt-<UTC timestamp>``
+  (with a warning), so the next save does not overwrite the evidence and the service goes
+  on from the last good one.
+* :meth:`CalibrationStore.save`: the current file becomes ``<file>.bak`` (hard link, or a
+  copy where links are not possible, so the file never disappears), then
+  :func:`calib.persistence.save_calibration` writes the new one atomically (temp file,
+  fsync, rename, fsync of the directory): a kill -9 at any moment leaves the old or the new
+  file, never a torn one.
+
+:class:`BackgroundSaver` runs the writes (fsync can take long on an SD card) on its own
+thread so that a save never stalls a device thread.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import queue
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
+
+__all__ = ["CalibrationStore", "BackgroundSaver", "utc_now_iso"]
+
+log = logging.getLogger("ahrsd.calibration")
+
+
+def utc_now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def _stamp() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+
+
+class CalibrationStore:
+    """Load and save one device's calibration file (thread-safe)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.bak = self.path.with_name(self.path.name + ".bak")
+        self._lock = threading.Lock()
+        self.last_saved_unix_s: float | None = None
+        self.saves = 0
+        self.save_errors = 0
+        self.loaded_from: Path | None = None
+
+    # -- loading --------------------------------------------------------------------------
+    def _move_aside(self, p: Path, why: str) -> None:
+        target = p.with_name(f"{p.name}.corrupt-{_stamp()}")
+        n = 1
+        while target.exists():
+            target = p.with_name(f"{p.name}.corrupt-{_stamp()}-{n}")
+            n += 1
+        try:
+            os.replace(p, target)
+            log.warning("calibration file %s is unusable (%s); moved aside to %s", p, why, target.name)
+        except OSError as e:
+            log.warning("calibration file %s is unusable (%s) and could not be moved aside: %s", p, why, e)
+
+    def load(self) -> CalibrationRecord | None:
+        """The saved calibration, the backup when the file is missing or corrupt, or None."""
+        with self._lock:
+            for p in (self.path, self.bak):
+                if not p.exists():
+                    continue
+                try:
+                    rec = load_calibration(p)
+                except CalibrationFileError as e:
+                    self._move_aside(p, str(e))
+                    continue
+                if p == self.bak:
+                    log.warning("using the previous calibration %s (the main file was missing or unusable)", p)
+                else:
+                    log.info("loaded calibration %s (source %s, created %s)", p, rec.source, rec.created_utc)
+                self.loaded_from = p
+                return rec
+            log.info("no saved calibration at %s: starting from defaults", self.path)
+            return None
+
+    # -- saving ---------------------------------------------------------------------------
+    def _backup_current(self) -> None:
+        if not self.path.exists():
+            return
+        tmp = self.bak.with_name(self.bak.name + ".tmp")
+        try:
+            if tmp.exists():
+                tmp.unlink()
+            try:
+                os.link(self.path, tmp)
+            except OSError:
+                shutil.copy2(self.path, tmp)
+                with open(tmp, "rb") as f:
+                    os.fsync(f.fileno())
+            os.replace(tmp, self.bak)
+        except OSError as e:
+            log.warning("could not keep a backup of %s: %s", self.path, e)
+
+    def save(self, record: CalibrationRecord) -> None:
+        """Write ``record`` (previous file kept as ``.bak``); raises CalibrationFileError."""
+        with self._lock:
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                self.save_errors += 1
+                raise CalibrationFileError(f"{self.path}: cannot create the directory: {e}") from None
+            self._backup_current()
+            try:
+                save_calibration(self.path, record)
+            except CalibrationFileError:
+                self.save_errors += 1
+                raise
+            self.last_saved_unix_s = time.time()
+            self.saves += 1
+
+
+class BackgroundSaver:
+    """One thread that performs saves submitted by the device threads, in order."""
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="ahrsd-saver", daemon=True)
+        self._started = False
+
+    def start(self) -> None:
+        if not self._started:
+            self._thread.start()
+            self._started = True
+
+    def submit(self, store: CalibrationStore, record: CalibrationRecord,
+               on_done: Callable[[Exception | None], None] | None = None) -> None:
+        if not self._started:
+            self.start()
+        self._q.put((store, record, on_done))
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            store, record, on_done = item
+            err: Exception | None = None
+            try:
+                store.save(record)
+                log.info("saved calibration %s", store.path)
+            except Exception as e:  # noqa: BLE001 - logged, reported, never fatal
+                err = e
+                log.error("could not save calibration: %s", e)
+            if on_done is not None:
+                try:
+                    on_done(err)
+                except Exception:  # noqa: BLE001
+                    log.exception("save completion callback failed")
+
+    def stop(self, timeout_s: float = 1.0) -> None:
+        """Finish the pending saves (up to ``timeout_s``) and end the thread."""
+        if self._started:
+            self._q.put(None)
+            self._thread.join(timeout_s)

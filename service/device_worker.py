@@ -1,0 +1,614 @@
+"""One device's thread: read samples, step the filter, hand results to the publishers.
+
+The thread owns the device and the filter: nothing else touches the filter, so commands
+from Zenoh are queued here and executed between two read batches. Everything slow goes
+elsewhere: encoding and putting to the publisher thread (:class:`service.zenoh_io.DeviceChannel`),
+file writes to :class:`service.calstore.BackgroundSaver`, Rerun to its own thread.
+
+States (``status.state``):
+
+``connecting``   opening the device;
+``opened``       open, no sample yet;
+``streaming``    samples arrive (liveliness token ``<prefix>/alive`` declared);
+``stalled``      open, but no sample for 1 s (token undeclared until samples resume);
+``disconnected`` the driver lost the port and is reopening it itself (token undeclared);
+``retrying``     opening failed, next attempt after a back-off (``retry_delay_s`` doubling
+                 up to ``retry_max_delay_s``; ``retry_max_attempts`` bounds the attempts);
+``failed``       given up (bad URL, or ``retry_max_attempts`` reached); the thread ends,
+                 the other devices go on;
+``ended``        a finite source (file, sim with a duration) reached its end;
+``stopped``      the daemon is stopping.
+
+Latency stamp: ``host_mono_s`` is ``time.monotonic()`` (CLOCK_MONOTONIC, shared by every
+process of the machine) taken right after ``read()`` returned the batch holding the
+sample; it travels in the attitude/imu message so a subscriber on the same machine
+computes the end-to-end latency as ``time.monotonic() - host_mono_s``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import math
+import queue
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from ahrs.filter import AhrsFilter
+from ahrs.types import AhrsOutput, CalStatus
+from calib.model import HardSoftIron
+from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration
+from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
+from service.config import DeviceConfig
+from service.payloads import Mounting, calibration_dict
+
+__all__ = ["DeviceWorker", "COMMANDS", "open_device_default"]
+
+log = logging.getLogger("ahrsd.device")
+
+COMMANDS = ("reset_calibration", "freeze", "unfreeze", "save", "load", "write_device")
+READ_TIMEOUT_S = 0.1
+STALL_TIMEOUT_S = 1.0
+ON_CHANGE_MIN_INTERVAL_S = 0.1  # calibration "on change" publications at most 10 Hz
+
+
+def open_device_default(url: str) -> Any:
+    """:func:`drivers.open_device`: a driver per URL scheme."""
+    from drivers import open_device
+
+    return open_device(url)
+
+
+def _permanent_error(e: BaseException) -> bool:
+    """Errors that no retry will cure: a bad URL or parameter."""
+    from drivers.base import DeviceUrlError
+
+    return isinstance(e, (DeviceUrlError, ValueError, TypeError)) and not isinstance(e, OSError)
+
+
+def _truthy(v: Any) -> bool:
+    if isinstance(v, bool):
+        return v
+    return str(v).strip().lower() in ("1", "true", "yes", "on")
+
+
+class DeviceWorker:
+    """The reader + filter thread of one device (see the module docstring)."""
+
+    def __init__(self, cfg: DeviceConfig, *, state_dir: Any, commands_enabled: bool, saver: BackgroundSaver,
+                 today: _dt.date | None = None, opener: Callable[[str], Any] = open_device_default,
+                 rerun_fn: Callable[[str, Any, Any], None] | None = None,
+                 rerun_text_fn: Callable[[str, str, str], None] | None = None, config_dict: dict[str, Any] | None = None,
+                 t0_mono: float | None = None):
+        self.cfg = cfg
+        self.name = cfg.name
+        self.commands_enabled = commands_enabled
+        self.saver = saver
+        self.opener = opener
+        self.rerun_fn = rerun_fn if cfg.rerun else None
+        self.rerun_text_fn = rerun_text_fn if cfg.rerun else None
+        self.config_dict = config_dict or {}
+        self.mounting = Mounting(cfg.mounting.quat_wxyz)
+        self.store = CalibrationStore(cfg.calibration_path(state_dir))
+        self.channel: Any = None
+        self._t0 = time.monotonic() if t0_mono is None else t0_mono
+        today = today or _dt.date.today()
+        self.settings = cfg.filter_settings(today)
+        self.filter = AhrsFilter(self.settings)
+        rec = self.store.load()
+        if rec is not None:
+            self.filter.load_calibration(rec.calibration, rec.field_uT)
+        self._loaded_record = rec
+        self._saved_revision = self.filter.calibration_revision
+        # the first save comes no earlier than save_interval_s after the start, like every
+        # later one (rate limit); a stop saves at once whatever the interval
+        self._last_save_mono = time.monotonic()
+        self._cmds: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._device: Any = None
+        self._device_lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name=f"ahrsd-dev-{cfg.name}", daemon=True)
+        # state, read by other threads (plain attribute writes are atomic under the GIL)
+        self._state = "connecting"
+        self._state_changed = False
+        self.last_error: str | None = None
+        self.heartbeat = time.monotonic()
+        self.samples = 0
+        self.filter_errors = 0
+        self.attempts = 0
+        self.last_out: AhrsOutput | None = None
+        self.last_sample_mono: float | None = None
+        self.last_t_s: float | None = None
+        self._last_temp: float | None = None
+        self._alive = False
+        self._status_snapshot: dict[str, Any] = {}
+        self._cal_snapshot: dict[str, Any] = {}
+        self._rate_prev: tuple[float, int] = (time.monotonic(), 0)
+        self._rate_hz = 0.0
+        self._period = None if cfg.attitude_rate_hz is None else 1.0 / cfg.attitude_rate_hz
+        self._next_pub_t: float | None = None
+        self._last_cal_rev = -1
+        self._last_cal_pub = -math.inf
+        self._next_status = 0.0
+        self._refresh_snapshots(time.monotonic())
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @state.setter
+    def state(self, value: str) -> None:
+        if value != self._state:
+            self._state = value
+            self._state_changed = True  # status goes out at once (device thread, _periodic)
+
+    # -- life cycle (daemon's thread) -------------------------------------------------------
+    def attach(self, channel: Any) -> None:
+        self.channel = channel
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Ask the thread to end; closes the device so a blocked read returns at once."""
+        self._stop.set()
+        with self._device_lock:
+            dev = self._device
+        if dev is not None:
+            try:
+                dev.close()
+            except Exception:  # noqa: BLE001
+                log.exception("%s: closing the device failed", self.name)
+
+    def join(self, timeout_s: float) -> bool:
+        if self._thread.ident is None:  # never started
+            return True
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def thread_alive(self) -> bool:
+        return self._thread.is_alive()
+
+    @property
+    def finished(self) -> bool:
+        return self.state in ("failed", "ended", "stopped") and not self._thread.is_alive()
+
+    # -- snapshots for the queryables (any thread) -------------------------------------------
+    def status_snapshot(self) -> dict[str, Any]:
+        return self._status_snapshot
+
+    def calibration_snapshot(self) -> dict[str, Any]:
+        return self._cal_snapshot
+
+    def config_snapshot(self) -> dict[str, Any]:
+        return self.config_dict
+
+    # -- commands (called on a Zenoh thread) ---------------------------------------------------
+    def submit_command(self, name: str, args: dict[str, Any], query: Any) -> None:
+        def refuse(why: str) -> None:
+            self.channel.reply(query, {"ok": False, "command": name, "device": self.name, "refused": why})
+
+        if not self.commands_enabled:
+            return refuse("commands are disabled; set [commands] enabled = true in the config")
+        if name not in COMMANDS:
+            return refuse(f"unknown command; known: {', '.join(COMMANDS)}")
+        if not self._thread.is_alive():
+            return refuse(f"device thread is not running (state {self.state})")
+        if name == "load":
+            path = args.get("path", args.get("value"))
+            if not isinstance(path, str) or not path:
+                return refuse("load needs a calibration file path: parameter path=FILE or payload {\"path\": FILE}")
+            try:
+                args = dict(args, _record=load_calibration(path))  # file I/O here, not on the device thread
+            except CalibrationFileError as e:
+                return refuse(str(e))
+        self._cmds.put((name, args, query))
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                name, args, query = self._cmds.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                reply = self._execute(name, args, query)
+            except Exception as e:  # noqa: BLE001 - a failed command is answered, never fatal
+                log.exception("%s: command %s failed", self.name, name)
+                reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
+            if reply is not None:
+                reply.setdefault("command", name)
+                reply.setdefault("device", self.name)
+                self.channel.reply(query, reply)
+
+    def _execute(self, name: str, args: dict[str, Any], query: Any) -> dict[str, Any] | None:
+        f = self.filter
+        if name == "reset_calibration":
+            f.reset_calibration()
+            self._after_cal_change()
+            log.info("%s: calibration reset by command", self.name)
+            return {"ok": True, "message": "calibration reset to defaults; learning starts anew",
+                    "revision": f.calibration_revision, "learning_enabled": f.learning_enabled}
+        if name in ("freeze", "unfreeze"):
+            f.set_learning(name == "unfreeze")
+            self._after_cal_change()
+            log.info("%s: calibration learning %s by command", self.name, "resumed" if name == "unfreeze" else "frozen")
+            return {"ok": True, "learning_enabled": f.learning_enabled,
+                    "message": "learning resumed" if f.learning_enabled else "learning frozen"}
+        if name == "save":
+            record = self._record()
+            rev = f.calibration_revision
+
+            def done(err: Exception | None) -> None:
+                if err is None:
+                    self._saved_revision = rev
+                    self.channel.reply(query, {"ok": True, "command": name, "device": self.name,
+                                               "file": str(self.store.path), "revision": rev, "message": "saved"})
+                else:
+                    self.channel.reply(query, {"ok": False, "command": name, "device": self.name,
+                                               "file": str(self.store.path), "error": str(err)})
+
+            self._last_save_mono = time.monotonic()
+            self.saver.submit(self.store, record, done)
+            return None
+        if name == "load":
+            rec: CalibrationRecord = args["_record"]
+            f.load_calibration(rec.calibration, rec.field_uT)
+            self._after_cal_change()
+            log.info("%s: calibration loaded by command from %s", self.name, args.get("path", args.get("value")))
+            return {"ok": True, "message": "calibration loaded", "path": args.get("path", args.get("value")),
+                    "C": rec.calibration.C.tolist(), "b_uT": rec.calibration.b_uT.tolist(),
+                    "revision": f.calibration_revision}
+        if name == "write_device":
+            with self._device_lock:
+                dev = self._device
+            if dev is None or not getattr(dev, "connected", False):
+                return {"ok": False, "refused": f"device not connected (state {self.state})"}
+            est = f.calibration_estimate()
+            cal = HardSoftIron(est.C, est.b_uT)
+            save = _truthy(args.get("save", False))
+            from drivers.base import DeviceNotConnected, NotSupportedError
+
+            try:
+                msg = dev.write_mag_calibration(cal, save=save)
+            except (NotSupportedError, DeviceNotConnected) as e:
+                return {"ok": False, "refused": str(e)}
+            log.info("%s: calibration written into the device (save=%s): %s", self.name, save, msg)
+            return {"ok": True, "message": str(msg), "saved_in_device": save, "C": cal.C.tolist(),
+                    "b_uT": cal.b_uT.tolist()}
+        return {"ok": False, "refused": f"unknown command; known: {', '.join(COMMANDS)}"}  # pragma: no cover
+
+    def _after_cal_change(self) -> None:
+        # the queryable shows the change before the command's reply goes out; the
+        # publication follows at once (at most 10 Hz)
+        self._cal_snapshot = self._calibration_dict()
+        self._last_cal_rev = -1
+
+    # -- calibration records -----------------------------------------------------------------
+    def _record(self) -> CalibrationRecord:
+        est = self.filter.calibration_estimate()
+        temp = self._last_temp
+        return CalibrationRecord(
+            calibration=HardSoftIron(est.C, est.b_uT),
+            field_uT=est.field_uT,
+            b_sigma_uT=np.asarray(est.b_sigma_uT, dtype=float),
+            device=self.name,
+            created_utc=utc_now_iso(),
+            source="online",
+            temperature_C=temp if temp is None else float(temp),
+        )
+
+    def _maybe_save(self, now: float) -> None:
+        rev = self.filter.calibration_revision
+        if rev == self._saved_revision or now - self._last_save_mono < self.cfg.save_interval_s:
+            return
+        try:
+            record = self._record()
+        except ValueError as e:  # e.g. a singular C: keep the last good file
+            log.warning("%s: not saving the calibration: %s", self.name, e)
+            self._last_save_mono = now
+            return
+        self._saved_revision = rev
+        self._last_save_mono = now
+
+        def done(err: Exception | None) -> None:
+            if err is not None and self._saved_revision == rev:
+                self._saved_revision = -1  # not saved: try again after save_interval_s
+
+        self.saver.submit(self.store, record, done)
+
+    def final_save(self) -> None:
+        """At shutdown, on the caller's thread: save if changed since the last save."""
+        if self.filter.calibration_revision == self._saved_revision:
+            return
+        try:
+            self.store.save(self._record())
+            self._saved_revision = self.filter.calibration_revision
+            log.info("%s: calibration saved to %s at shutdown", self.name, self.store.path)
+        except (CalibrationFileError, ValueError) as e:
+            log.error("%s: could not save the calibration at shutdown: %s", self.name, e)
+
+    # -- the thread ----------------------------------------------------------------------------
+    def _note(self, level: str, msg: str) -> None:
+        """A state change: to the log and, when Rerun is on, to ``<device>/log``."""
+        log.log(logging.WARNING if level == "warning" else logging.INFO, "%s: %s", self.name, msg)
+        if self.rerun_text_fn is not None:
+            try:
+                self.rerun_text_fn(self.name, level.upper(), msg)
+            except Exception:  # noqa: BLE001 - debugging aid only
+                pass
+
+    def _set_alive(self, alive: bool) -> None:
+        if alive != self._alive:
+            self._alive = alive
+            if self.channel is not None:
+                self.channel.set_alive(alive)
+
+    def _wait(self, seconds: float) -> None:
+        """Sleep (stoppable) while still answering commands and publishing status."""
+        end = time.monotonic() + seconds
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= end:
+                return
+            self.heartbeat = now
+            self._run_commands()
+            self._periodic(now)
+            self._stop.wait(min(0.1, end - now))
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as e:  # noqa: BLE001 - a bug in one device never takes the daemon down
+            log.exception("%s: device thread crashed", self.name)
+            self.state = "failed"
+            self.last_error = f"{type(e).__name__}: {e}"
+        finally:
+            self._set_alive(False)
+            if self.state not in ("failed", "ended"):
+                self.state = "stopped"
+            self._drain_commands()
+            self._refresh_snapshots(time.monotonic())
+            if self.channel is not None:
+                self.channel.publish_status(self._status_snapshot)
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                name, _args, query = self._cmds.get_nowait()
+            except queue.Empty:
+                return
+            self.channel.reply(query, {"ok": False, "command": name, "device": self.name,
+                                       "refused": f"device thread ended (state {self.state})"})
+
+    def _loop(self) -> None:
+        delay = self.cfg.retry_delay_s
+        while not self._stop.is_set():
+            self.state = "connecting"
+            self.attempts += 1
+            try:
+                dev = self.opener(self.cfg.url)
+            except Exception as e:  # noqa: BLE001 - classified below
+                self.last_error = f"{type(e).__name__}: {e}"
+                if _permanent_error(e):
+                    log.error("%s: cannot open %s: %s (not retrying)", self.name, self.cfg.url, e)
+                    self.state = "failed"
+                    return
+                if self.cfg.retry_max_attempts is not None and self.attempts >= self.cfg.retry_max_attempts:
+                    log.error("%s: cannot open %s after %d attempts: %s; giving up", self.name, self.cfg.url,
+                              self.attempts, e)
+                    self.state = "failed"
+                    return
+                log.warning("%s: cannot open %s: %s; retrying in %.1f s", self.name, self.cfg.url, e, delay)
+                self.state = "retrying"
+                self._wait(delay)
+                delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
+                continue
+            with self._device_lock:
+                self._device = dev
+            if self._stop.is_set():
+                dev.close()
+                return
+            log.info("%s: opened %s", self.name, self.cfg.url)
+            delay = self.cfg.retry_delay_s
+            try:
+                ended = self._stream(dev)
+            except Exception as e:  # noqa: BLE001 - e.g. OSError from a port that vanished
+                if self._stop.is_set():
+                    ended = False
+                else:
+                    self.last_error = f"{type(e).__name__}: {e}"
+                    log.warning("%s: device error: %s; reopening in %.1f s", self.name, e, delay)
+                    self._set_alive(False)
+                    self._close_device()
+                    self.state = "retrying"
+                    self._wait(delay)
+                    delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
+                    continue
+            self._close_device()
+            if ended:
+                log.info("%s: end of data from %s", self.name, self.cfg.url)
+                self.state = "ended"
+            return
+
+    def _close_device(self) -> None:
+        with self._device_lock:
+            dev, self._device = self._device, None
+        if dev is not None:
+            try:
+                dev.close()
+            except Exception:  # noqa: BLE001
+                log.exception("%s: closing the device failed", self.name)
+
+    def _stream(self, dev: Any) -> bool:
+        """Read until stop (False) or the end of a finite source (True)."""
+        from drivers.base import DeviceClosed
+
+        self.state = "opened"
+        f = self.filter
+        step = f.step
+        chan = self.channel
+        rerun = self.rerun_fn
+        publish_imu = self.cfg.publish_imu
+        period = self._period
+        name = self.name
+        mono_clock = time.monotonic
+        wall_clock = time.time
+        while not self._stop.is_set():
+            try:
+                batch = dev.read(READ_TIMEOUT_S)
+            except DeviceClosed:
+                return not self._stop.is_set()
+            mono = mono_clock()
+            unix = wall_clock()
+            self.heartbeat = mono
+            if batch:
+                self.last_sample_mono = mono
+                if not self._alive:
+                    self.state = "streaming"
+                    self._set_alive(True)
+                    self._note("info", "streaming")
+                for s in batch:
+                    try:
+                        out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+                    except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
+                        self.filter_errors += 1
+                        if self.filter_errors <= 3 or self.filter_errors % 1000 == 0:
+                            log.warning("%s: filter step failed (%d so far): %s", name, self.filter_errors, e)
+                        continue
+                    self.samples += 1
+                    self.last_t_s = s.t_s
+                    if s.temp_C is not None:
+                        self._last_temp = s.temp_C
+                    if out is not None:
+                        self.last_out = out
+                        if period is None:
+                            chan.publish_attitude(out, mono, unix)
+                        else:
+                            # decimation on sample time: publish when due; resync after a
+                            # gap or a time reset so that no burst follows
+                            t = out.t_s
+                            nxt = self._next_pub_t
+                            if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
+                                chan.publish_attitude(out, mono, unix)
+                                if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
+                                    nxt = t
+                                self._next_pub_t = nxt + period
+                    if publish_imu:
+                        chan.publish_imu(s, out, mono, unix)
+                    if rerun is not None:
+                        rerun(name, s, out)
+            elif not getattr(dev, "connected", True):
+                if self.state != "disconnected":
+                    self.state = "disconnected"
+                    self._set_alive(False)
+                    self._note("warning", "device disconnected; the driver is reopening it")
+            elif self._alive and self.last_sample_mono is not None and mono - self.last_sample_mono > STALL_TIMEOUT_S:
+                self.state = "stalled"
+                self._set_alive(False)
+                self._note("warning", f"no sample for {mono - self.last_sample_mono:.1f} s")
+            self._run_commands()
+            self._periodic(mono)
+        return False
+
+    # -- periodic work (device thread) -----------------------------------------------------------
+    def _periodic(self, now: float) -> None:
+        rev = self.filter.calibration_revision
+        if rev != self._last_cal_rev and now - self._last_cal_pub >= ON_CHANGE_MIN_INTERVAL_S:
+            self._publish_calibration(now)
+        if now >= self._next_status or self._state_changed:
+            self._state_changed = False
+            self._next_status = now + self.cfg.status_interval_s
+            self._refresh_snapshots(now)
+            if self.channel is not None:
+                self.channel.publish_status(self._status_snapshot)
+            if now - self._last_cal_pub >= self.cfg.status_interval_s * 0.5:
+                self._publish_calibration(now, refresh=False)
+        self._maybe_save(now)
+
+    def _publish_calibration(self, now: float, refresh: bool = True) -> None:
+        if refresh:
+            self._cal_snapshot = self._calibration_dict()
+        self._last_cal_rev = self.filter.calibration_revision
+        self._last_cal_pub = now
+        if self.channel is not None:
+            self.channel.publish_calibration(self._cal_snapshot)
+
+    def _calibration_dict(self) -> dict[str, Any]:
+        f = self.filter
+        return calibration_dict(self.name, f.calibration_estimate(), learning_enabled=f.learning_enabled,
+                                revision=f.calibration_revision, file=str(self.store.path),
+                                last_saved_unix_s=self.store.last_saved_unix_s)
+
+    def _refresh_snapshots(self, now: float) -> None:
+        t_prev, n_prev = self._rate_prev
+        if now - t_prev >= 0.5:
+            self._rate_hz = (self.samples - n_prev) / (now - t_prev)
+            self._rate_prev = (now, self.samples)
+        with self._device_lock:
+            dev = self._device
+        drv_stats: dict[str, int] = {}
+        connected = False
+        if dev is not None:
+            try:
+                drv_stats = dict(dev.stats)
+                connected = bool(dev.connected)
+            except Exception:  # noqa: BLE001
+                pass
+        out = self.last_out
+        est = self.filter.calibration_estimate()
+        self._cal_snapshot = calibration_dict(
+            self.name, est, learning_enabled=self.filter.learning_enabled, revision=self.filter.calibration_revision,
+            file=str(self.store.path), last_saved_unix_s=self.store.last_saved_unix_s)
+        pub = self.channel.stats if self.channel is not None else {}
+        drops = {k[len("drops_"):]: v for k, v in drv_stats.items() if k.startswith("drops_")}
+        for kind, n in (pub.get("dropped_oldest") or {}).items():
+            drops[f"publish_queue_{kind}"] = n
+        drops["filter_error"] = self.filter_errors
+        if out is None:
+            health = "initialising"
+        elif not self._alive:
+            health = "stale"
+        elif self.filter_errors and self.state == "streaming" and self.samples == 0:
+            health = "failing"
+        elif float(np.max(out.attitude_sigma_deg)) > 10.0:
+            health = "uncertain"
+        else:
+            health = "ok"
+        self._status_snapshot = {
+            "device": self.name,
+            "url": self.cfg.url,
+            "state": self.state,
+            "connected": connected,
+            "streaming": self._alive,
+            "uptime_s": now - self._t0,
+            "input_rate_hz": self._rate_hz,
+            "samples": self.samples,
+            "last_sample_age_s": None if self.last_sample_mono is None else max(0.0, now - self.last_sample_mono),
+            "t_s": self.last_t_s,
+            "drops": drops,
+            "driver": drv_stats,
+            "filter": {
+                "health": health,
+                "initialised": out is not None,
+                "errors": self.filter_errors,
+                "stats": dict(getattr(self.filter, "stats", {}) or {}),
+                "attitude_sigma_deg": None if out is None else [float(x) for x in out.attitude_sigma_deg],
+                "mag_disturbed": None if out is None else bool(out.mag_disturbed),
+                "accel_disturbed": None if out is None else bool(out.accel_disturbed),
+            },
+            "publish": pub,
+            "cal_status": int(est.status),
+            "cal_status_name": CalStatus(int(est.status)).name,
+            "learning": str(est.learning),
+            "learning_enabled": self.filter.learning_enabled,
+            "calibration_revision": self.filter.calibration_revision,
+            "calibration_file": str(self.store.path),
+            "calibration_saves": self.store.saves,
+            "open_attempts": self.attempts,
+            "last_error": self.last_error,
+            "host_unix_s": time.time(),
+        }

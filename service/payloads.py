@@ -1,0 +1,307 @@
+"""What goes on the wire: the JSON and binary payloads of ``ahrs/<device>/...``.
+
+JSON (``application/json``) is the default for everything. ``attitude`` and ``imu`` also
+have a compact binary form (``encoding = "binary"``): little-endian ``struct``, a 12-byte
+versioned header, then a fixed body; :func:`decode_binary` reads it back (``ahrs-echo``
+uses it). ``calibration`` and ``status`` are always JSON (1 Hz, nested).
+
+Binary header ``<4sBBHI`` (12 bytes): magic ``b"AHRS"``, version (1), message type
+(1 attitude, 2 imu), flags (u16, per type), sequence number (u32, per device and key).
+
+Attitude body ``<3d4d3d3d3d3dB3x`` (153 + 3 pad bytes): t_s, host_mono_s, host_unix_s;
+quat w x y z; yaw, pitch, roll deg; heading_mag_deg, heading_true_deg, declination_deg;
+sigma_deg (north, east, down); gyro_bias_rad_s x y z; cal_status (u8). Flags: bit 0
+mag_disturbed, 1 accel_disturbed, 2 heading_true valid, 3 declination valid, 4 mag_used,
+5 accel_used, 6 at_rest. Absent values are NaN *and* have their valid bit clear.
+
+IMU body ``<3d3d3d3dd`` (104 bytes): t_s, host_mono_s, host_unix_s; gyro_rad_s (bias
+removed), accel_m_s2, mag_uT (compensated, M = C (H - b)), all in the body frame; temp_C.
+Flags: bit 0 gyro, 1 accel, 2 mag, 3 temp present.
+
+Mounting: the filter runs in the sensor frame; :class:`Mounting` turns its output into the
+body frame (quaternion ``q_wb = q_ws * conj(q_bs)``, vectors ``v_b = R_bs v_s``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from typing import Any
+
+import numpy as np
+
+from ahrs.quat import quat_conj, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat
+from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
+
+__all__ = [
+    "Mounting",
+    "MAGIC",
+    "VERSION",
+    "MSG_ATTITUDE",
+    "MSG_IMU",
+    "HEADER",
+    "ATTITUDE_BODY",
+    "IMU_BODY",
+    "attitude_dict",
+    "imu_dict",
+    "encode_attitude",
+    "encode_imu",
+    "calibration_dict",
+    "decode_binary",
+    "is_binary",
+    "to_json",
+]
+
+MAGIC = b"AHRS"
+VERSION = 1
+MSG_ATTITUDE = 1
+MSG_IMU = 2
+HEADER = struct.Struct("<4sBBHI")
+ATTITUDE_BODY = struct.Struct("<3d4d3d3d3d3dB3x")
+IMU_BODY = struct.Struct("<3d3d3d3dd")
+
+ATT_MAG_DISTURBED = 1 << 0
+ATT_ACCEL_DISTURBED = 1 << 1
+ATT_TRUE_VALID = 1 << 2
+ATT_DECL_VALID = 1 << 3
+ATT_MAG_USED = 1 << 4
+ATT_ACCEL_USED = 1 << 5
+ATT_AT_REST = 1 << 6
+IMU_GYRO = 1 << 0
+IMU_ACCEL = 1 << 1
+IMU_MAG = 1 << 2
+IMU_TEMP = 1 << 3
+
+_NAN = float("nan")
+
+
+class Mounting:
+    """Sensor-to-body rotation applied to the filter's output.
+
+    ``q_bs`` rotates sensor vectors into the body frame (``v_b = R(q_bs) v_s``). The filter
+    estimates ``q_ws`` (sensor to world); the body's attitude is ``q_wb = q_ws * conj(q_bs)``
+    (Sola 2017, eq. 13 composition of rotations).
+    """
+
+    def __init__(self, q_bs: tuple[float, float, float, float] | np.ndarray = (1.0, 0.0, 0.0, 0.0)):
+        q = quat_normalize(np.asarray(q_bs, dtype=float))
+        self.identity = bool(abs(q[0]) >= 1.0 - 1e-12)
+        self.q_bs_conj = quat_conj(q)
+        self.R_bs = quat_to_rotmat(q)
+
+    def quat(self, q_ws: np.ndarray) -> np.ndarray:
+        return np.asarray(q_ws, dtype=float) if self.identity else quat_normalize(quat_mul(q_ws, self.q_bs_conj))
+
+    def vec(self, v: np.ndarray | None) -> np.ndarray | None:
+        if v is None:
+            return None
+        return np.asarray(v, dtype=float) if self.identity else self.R_bs @ np.asarray(v, dtype=float)
+
+
+def _f(x: float | None) -> float | None:
+    return None if x is None else float(x)
+
+
+def _wrap360(a: float) -> float:
+    a = math.fmod(a, 360.0)
+    return a + 360.0 if a < 0.0 else a
+
+
+def attitude_dict(device: str, seq: int, out: AhrsOutput, mount: Mounting, host_mono_s: float,
+                  host_unix_s: float) -> dict[str, Any]:
+    """The ``attitude`` message as plain data (the JSON schema, body frame)."""
+    if mount.identity:
+        q = np.asarray(out.quat, dtype=float)
+        yaw, pitch, roll = float(out.yaw_deg), float(out.pitch_deg), float(out.roll_deg)
+        hmag = float(out.heading_mag_deg)
+        htrue = _f(out.heading_true_deg)
+    else:
+        q = mount.quat(out.quat)
+        yaw, pitch, roll = quat_to_euler_deg(q)
+        hmag = _wrap360(yaw + (float(out.heading_mag_deg) - float(out.yaw_deg)))
+        htrue = None if out.heading_true_deg is None else _wrap360(yaw + (float(out.heading_true_deg) - float(out.yaw_deg)))
+    cal = out.calibration
+    return {
+        "device": device,
+        "seq": seq,
+        "t_s": float(out.t_s),
+        "host_mono_s": host_mono_s,
+        "host_unix_s": host_unix_s,
+        "quat_wxyz": [float(c) for c in q],
+        "yaw_deg": yaw,
+        "pitch_deg": pitch,
+        "roll_deg": roll,
+        "heading_mag_deg": hmag,
+        "heading_true_deg": htrue,
+        "declination_deg": _f(out.declination_deg),
+        "sigma_deg": [float(c) for c in out.attitude_sigma_deg],
+        "gyro_bias_rad_s": [float(c) for c in mount.vec(out.gyro_bias_rad_s)],
+        "mag_disturbed": bool(out.mag_disturbed),
+        "accel_disturbed": bool(out.accel_disturbed),
+        "mag_used": bool(out.mag_used),
+        "accel_used": bool(out.accel_used),
+        "at_rest": bool(out.at_rest),
+        "cal_status": int(cal.status),
+        "cal_status_name": CalStatus(int(cal.status)).name,
+    }
+
+
+def encode_attitude(d: dict[str, Any], binary: bool) -> bytes:
+    if not binary:
+        return _json(d)
+    flags = 0
+    flags |= ATT_MAG_DISTURBED if d["mag_disturbed"] else 0
+    flags |= ATT_ACCEL_DISTURBED if d["accel_disturbed"] else 0
+    flags |= ATT_TRUE_VALID if d["heading_true_deg"] is not None else 0
+    flags |= ATT_DECL_VALID if d["declination_deg"] is not None else 0
+    flags |= ATT_MAG_USED if d["mag_used"] else 0
+    flags |= ATT_ACCEL_USED if d["accel_used"] else 0
+    flags |= ATT_AT_REST if d["at_rest"] else 0
+    head = HEADER.pack(MAGIC, VERSION, MSG_ATTITUDE, flags, d["seq"] & 0xFFFFFFFF)
+    body = ATTITUDE_BODY.pack(
+        d["t_s"], d["host_mono_s"], d["host_unix_s"], *d["quat_wxyz"], d["yaw_deg"], d["pitch_deg"], d["roll_deg"],
+        d["heading_mag_deg"], _nan(d["heading_true_deg"]), _nan(d["declination_deg"]), *d["sigma_deg"],
+        *d["gyro_bias_rad_s"], d["cal_status"],
+    )
+    return head + body
+
+
+def imu_dict(device: str, seq: int, sample: Any, out: AhrsOutput | None, mount: Mounting, host_mono_s: float,
+             host_unix_s: float) -> dict[str, Any]:
+    """The ``imu`` message: the sample with the current calibration applied, body frame.
+
+    gyro: minus the estimated bias; mag: ``M = C (H - b)``; accel: as measured. Before the
+    filter is initialised (``out`` None) the raw values are sent and ``calibrated`` is false.
+    """
+    gyro = None if sample.gyro_rad_s is None else np.asarray(sample.gyro_rad_s, dtype=float)
+    mag = None if sample.mag_uT is None else np.asarray(sample.mag_uT, dtype=float)
+    if out is not None:
+        if gyro is not None:
+            gyro = gyro - np.asarray(out.gyro_bias_rad_s, dtype=float)
+        if mag is not None:
+            cal = out.calibration
+            mag = np.asarray(cal.C, dtype=float) @ (mag - np.asarray(cal.b_uT, dtype=float))
+    return {
+        "device": device,
+        "seq": seq,
+        "t_s": float(sample.t_s),
+        "host_mono_s": host_mono_s,
+        "host_unix_s": host_unix_s,
+        "gyro_rad_s": _list(mount.vec(gyro)),
+        "accel_m_s2": _list(mount.vec(sample.accel_m_s2)),
+        "mag_uT": _list(mount.vec(mag)),
+        "temp_C": _f(sample.temp_C),
+        "calibrated": out is not None,
+    }
+
+
+def encode_imu(d: dict[str, Any], binary: bool) -> bytes:
+    if not binary:
+        return _json(d)
+    flags = 0
+    vals = []
+    for bit, key in ((IMU_GYRO, "gyro_rad_s"), (IMU_ACCEL, "accel_m_s2"), (IMU_MAG, "mag_uT")):
+        v = d[key]
+        if v is not None:
+            flags |= bit
+            vals.extend(v)
+        else:
+            vals.extend((_NAN, _NAN, _NAN))
+    if d["temp_C"] is not None:
+        flags |= IMU_TEMP
+    head = HEADER.pack(MAGIC, VERSION, MSG_IMU, flags, d["seq"] & 0xFFFFFFFF)
+    return head + IMU_BODY.pack(d["t_s"], d["host_mono_s"], d["host_unix_s"], *vals, _nan(d["temp_C"]))
+
+
+def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled: bool, revision: int,
+                     file: str | None, last_saved_unix_s: float | None) -> dict[str, Any]:
+    """The ``calibration`` message (sensor frame, ``M = C (H - b)``)."""
+    return {
+        "device": device,
+        "C": np.asarray(est.C, dtype=float).tolist(),
+        "b_uT": np.asarray(est.b_uT, dtype=float).tolist(),
+        "b_sigma_uT": np.asarray(est.b_sigma_uT, dtype=float).tolist(),
+        "C_sigma": np.asarray(est.C_sigma, dtype=float).tolist(),
+        "status": int(est.status),
+        "status_name": CalStatus(int(est.status)).name,
+        "learning": str(est.learning),
+        "learning_enabled": bool(learning_enabled),
+        "field_uT": _f(est.field_uT),
+        "dip_deg": _f(est.dip_deg),
+        "coverage": float(est.coverage),
+        "residual_pct": _f(est.residual_pct),
+        "revision": int(revision),
+        "file": file,
+        "last_saved_unix_s": last_saved_unix_s,
+    }
+
+
+def is_binary(payload: bytes) -> bool:
+    return len(payload) >= HEADER.size and payload[:4] == MAGIC
+
+
+def decode_binary(payload: bytes) -> dict[str, Any]:
+    """Decode a binary ``attitude`` or ``imu`` payload into the JSON schema's fields."""
+    if not is_binary(payload):
+        raise ValueError("not an AHRS binary payload (bad magic)")
+    magic, version, mtype, flags, seq = HEADER.unpack_from(payload, 0)
+    if version != VERSION:
+        raise ValueError(f"unsupported binary version {version} (this reader knows {VERSION})")
+    body = payload[HEADER.size:]
+    if mtype == MSG_ATTITUDE:
+        if len(body) != ATTITUDE_BODY.size:
+            raise ValueError(f"attitude body has {len(body)} bytes, expected {ATTITUDE_BODY.size}")
+        v = ATTITUDE_BODY.unpack(body)
+        return {
+            "type": "attitude", "seq": seq, "t_s": v[0], "host_mono_s": v[1], "host_unix_s": v[2],
+            "quat_wxyz": list(v[3:7]), "yaw_deg": v[7], "pitch_deg": v[8], "roll_deg": v[9],
+            "heading_mag_deg": v[10], "heading_true_deg": v[11] if flags & ATT_TRUE_VALID else None,
+            "declination_deg": v[12] if flags & ATT_DECL_VALID else None, "sigma_deg": list(v[13:16]),
+            "gyro_bias_rad_s": list(v[16:19]), "mag_disturbed": bool(flags & ATT_MAG_DISTURBED),
+            "accel_disturbed": bool(flags & ATT_ACCEL_DISTURBED), "mag_used": bool(flags & ATT_MAG_USED),
+            "accel_used": bool(flags & ATT_ACCEL_USED), "at_rest": bool(flags & ATT_AT_REST),
+            "cal_status": v[19], "cal_status_name": CalStatus(v[19]).name if v[19] in CalStatus._value2member_map_ else None,
+        }
+    if mtype == MSG_IMU:
+        if len(body) != IMU_BODY.size:
+            raise ValueError(f"imu body has {len(body)} bytes, expected {IMU_BODY.size}")
+        v = IMU_BODY.unpack(body)
+        return {
+            "type": "imu", "seq": seq, "t_s": v[0], "host_mono_s": v[1], "host_unix_s": v[2],
+            "gyro_rad_s": list(v[3:6]) if flags & IMU_GYRO else None,
+            "accel_m_s2": list(v[6:9]) if flags & IMU_ACCEL else None,
+            "mag_uT": list(v[9:12]) if flags & IMU_MAG else None,
+            "temp_C": v[12] if flags & IMU_TEMP else None,
+        }
+    raise ValueError(f"unknown binary message type {mtype}")
+
+
+def _nan(x: float | None) -> float:
+    return _NAN if x is None else float(x)
+
+
+def _list(v: np.ndarray | None) -> list[float] | None:
+    return None if v is None else [float(c) for c in v]
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    return v
+
+
+def _json(d: dict[str, Any]) -> bytes:
+    """Compact JSON; a non-finite number (which JSON cannot carry) becomes null."""
+    try:
+        return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(d), separators=(",", ":"), allow_nan=False).encode()
+
+
+def to_json(d: dict[str, Any]) -> bytes:
+    return _json(d)

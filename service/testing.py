@@ -1,0 +1,87 @@
+"""Helpers for tests and benchmarks that talk to a real ``ahrsd`` over real Zenoh on loopback.
+
+Nothing here is used by the daemon itself.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from typing import Any, Callable
+
+import zenoh
+
+from service.echo_cli import client_config
+
+__all__ = ["free_port", "client_session", "wait_until", "query_json", "daemon_config_text"]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_session(port: int) -> zenoh.Session:
+    """A Zenoh peer connected to ``tcp/127.0.0.1:<port>``, listening nowhere, no multicast."""
+    return zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+
+
+def wait_until(cond: Callable[[], Any], timeout_s: float, interval_s: float = 0.02) -> Any:
+    """Poll ``cond`` until it returns something truthy (returned) or the timeout (None)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(interval_s)
+
+
+def query_json(session: zenoh.Session, selector: str, payload: bytes | str | None = None,
+               timeout_s: float = 3.0) -> list[dict[str, Any]]:
+    """``get`` with retries for Zenoh's ~0.2 s route discovery; the JSON of each reply.
+
+    Retries only while there is no reply at all (never re-sends a command that was answered).
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        kwargs: dict[str, Any] = {"timeout": 1.0, "consolidation": zenoh.ConsolidationMode.NONE}
+        if payload is not None:
+            kwargs["payload"] = payload.encode() if isinstance(payload, str) else payload
+        replies = []
+        for r in session.get(selector, **kwargs):
+            src = r.ok if r.ok is not None else r.err
+            replies.append(json.loads(src.payload.to_bytes()))
+        if replies or time.monotonic() >= deadline:
+            return replies
+        time.sleep(0.1)
+
+
+def daemon_config_text(port: int, state_dir: str, devices: list[dict[str, Any]], *, commands: bool = False,
+                       extra: str = "") -> str:
+    """A small TOML config for tests: Zenoh on ``127.0.0.1:<port>``, the given devices."""
+    lines = [
+        f'state_dir = "{state_dir}"',
+        'log_level = "warning"',
+        "",
+        "[zenoh]",
+        'mode = "peer"',
+        f'listen = ["tcp/127.0.0.1:{port}"]',
+        "scouting = false",
+        "",
+        "[commands]",
+        f"enabled = {'true' if commands else 'false'}",
+    ]
+    for d in devices:
+        lines += ["", "[[devices]]"]
+        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
+        for k, v in d.items():
+            if not isinstance(v, dict):
+                lines.append(f"{k} = {json.dumps(v)}")
+        for k, v in subs.items():
+            lines += [f"[devices.{k}]"] + [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n" + extra

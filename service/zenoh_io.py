@@ -1,0 +1,341 @@
+"""Zenoh, the product's interface: session, per-device publishers, queryables, liveliness.
+
+* :func:`build_zenoh_config`: ``zenoh.Config`` from :class:`service.config.ZenohConfig`
+  (optional passthrough file, then mode / listen / connect / multicast scouting, then the
+  ``json5`` key/value pairs).
+* :class:`DeviceChannel`: everything one device has on Zenoh. The device thread only
+  *enqueues* (``publish_*``): a bounded queue with drop-oldest feeds a publisher thread
+  that encodes and puts, so publishing never blocks the filter. Drops are counted per kind
+  (``stats``, published in ``status``). Replies to commands and the liveliness token go
+  through a small control queue on the same thread, never dropped.
+
+Keys under ``<prefix>`` (default ``ahrs/<device>``): publications ``attitude``, ``imu``,
+``calibration``, ``status``; queryables ``calibration``, ``status``, ``config`` and
+``cmd/<name>``; liveliness token ``alive``. The payload schemas are in
+:mod:`service.payloads`.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from typing import Any, Callable
+
+import zenoh
+
+from service.config import ConfigError, ZenohConfig
+from service.payloads import attitude_dict, encode_attitude, encode_imu, imu_dict, to_json
+
+__all__ = ["ZenohOpenError", "build_zenoh_config", "open_session", "DeviceChannel", "DropOldestQueue", "JSON", "BINARY"]
+
+log = logging.getLogger("ahrsd.zenoh")
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+BINARY = zenoh.Encoding.APPLICATION_OCTET_STREAM
+
+
+class ZenohOpenError(RuntimeError):
+    """The Zenoh session could not be opened (port in use, bad endpoint...)."""
+
+
+def build_zenoh_config(zc: ZenohConfig) -> zenoh.Config:
+    """The session config; raises :class:`ConfigError` naming the offending ``zenoh`` key."""
+    if zc.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(zc.config_file))
+        except Exception as e:  # zenoh.ZError and OSError
+            raise ConfigError(f"cannot load the Zenoh config file {zc.config_file}: {e}", key="zenoh.config_file") from None
+    else:
+        conf = zenoh.Config()
+    eff = zc.effective()
+    items: list[tuple[str, str, str]] = []
+    if eff["mode"] is not None:
+        items.append(("zenoh.mode", "mode", json.dumps(eff["mode"])))
+    if eff["listen"] is not None:
+        items.append(("zenoh.listen", "listen/endpoints", json.dumps(eff["listen"])))
+    if eff["connect"] is not None:
+        items.append(("zenoh.connect", "connect/endpoints", json.dumps(eff["connect"])))
+    if eff["scouting"] is not None:
+        items.append(("zenoh.scouting", "scouting/multicast/enabled", json.dumps(bool(eff["scouting"]))))
+    for k, v in zc.json5:
+        items.append((f"zenoh.json5.{k}", k, v))
+    for name, key, value in items:
+        try:
+            conf.insert_json5(key, value)
+        except Exception as e:  # zenoh.ZError
+            raise ConfigError(f"Zenoh rejected {key} = {value}: {e}", key=name) from None
+    return conf
+
+
+def open_session(zc: ZenohConfig) -> zenoh.Session:
+    conf = build_zenoh_config(zc)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # zenoh.ZError
+        raise ZenohOpenError(f"cannot open the Zenoh session: {e}") from None
+
+
+class DropOldestQueue:
+    """Bounded FIFO for the publisher thread: when full, the oldest item goes (counted).
+
+    A separate control FIFO (replies, liveliness) is never dropped and served first.
+    """
+
+    def __init__(self, maxlen: int):
+        self.maxlen = int(maxlen)
+        self._data: collections.deque = collections.deque()
+        self._ctrl: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self.dropped: dict[str, int] = {}
+        self.enqueued = 0
+        self.high_water = 0
+
+    def put(self, kind: str, item: Any) -> None:
+        with self._cond:
+            if len(self._data) >= self.maxlen:
+                old_kind, _ = self._data.popleft()
+                self.dropped[old_kind] = self.dropped.get(old_kind, 0) + 1
+            self._data.append((kind, item))
+            self.enqueued += 1
+            n = len(self._data)
+            if n > self.high_water:
+                self.high_water = n
+            self._cond.notify()
+
+    def put_control(self, kind: str, item: Any) -> None:
+        with self._cond:
+            self._ctrl.append((kind, item))
+            self._cond.notify()
+
+    def get(self, timeout_s: float) -> tuple[str, Any] | None:
+        with self._cond:
+            if not self._ctrl and not self._data:
+                self._cond.wait(timeout_s)
+            if self._ctrl:
+                return self._ctrl.popleft()
+            if self._data:
+                return self._data.popleft()
+            return None
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._data)
+
+
+# Called by the queryable callbacks (Zenoh threads); all must be cheap and thread-safe.
+SnapshotFn = Callable[[], dict[str, Any]]
+CommandFn = Callable[[str, dict[str, Any], Any], None]  # (name, args, reply handle)
+
+
+class DeviceChannel:
+    """One device's Zenoh entities and its publisher thread."""
+
+    def __init__(self, session: zenoh.Session, device: str, prefix: str, *, binary: bool, queue_size: int,
+                 publish_imu: bool, status_fn: SnapshotFn, calibration_fn: SnapshotFn, config_fn: SnapshotFn,
+                 command_fn: CommandFn, mounting: Any):
+        self.session = session
+        self.device = device
+        self.prefix = prefix
+        self.binary = binary
+        self.mounting = mounting
+        self._status_fn, self._calibration_fn, self._config_fn, self._command_fn = (
+            status_fn, calibration_fn, config_fn, command_fn)
+        self.queue = DropOldestQueue(queue_size)
+        self.published: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+        self._seq: dict[str, int] = {"attitude": 0, "imu": 0}
+        self._token: Any = None
+        self._stop = threading.Event()
+        data_enc = BINARY if binary else JSON
+        cc = zenoh.CongestionControl.DROP
+        self._pubs: dict[str, Any] = {
+            "attitude": session.declare_publisher(f"{prefix}/attitude", encoding=data_enc, congestion_control=cc),
+            "calibration": session.declare_publisher(f"{prefix}/calibration", encoding=JSON),
+            "status": session.declare_publisher(f"{prefix}/status", encoding=JSON),
+        }
+        if publish_imu:
+            self._pubs["imu"] = session.declare_publisher(f"{prefix}/imu", encoding=data_enc, congestion_control=cc)
+        self._queryables = [
+            session.declare_queryable(f"{prefix}/status", self._answer(self._status_fn, f"{prefix}/status")),
+            session.declare_queryable(f"{prefix}/calibration",
+                                      self._answer(self._calibration_fn, f"{prefix}/calibration")),
+            session.declare_queryable(f"{prefix}/config", self._answer(self._config_fn, f"{prefix}/config")),
+            session.declare_queryable(f"{prefix}/cmd/*", self._on_command),
+        ]
+        self._thread = threading.Thread(target=self._run, name=f"ahrsd-pub-{device}", daemon=True)
+        self._thread.start()
+
+    # -- from the device thread: enqueue only ------------------------------------------
+    def publish_attitude(self, out: Any, host_mono_s: float, host_unix_s: float) -> None:
+        self.queue.put("attitude", (out, host_mono_s, host_unix_s))
+
+    def publish_imu(self, sample: Any, out: Any, host_mono_s: float, host_unix_s: float) -> None:
+        if "imu" in self._pubs:
+            self.queue.put("imu", (sample, out, host_mono_s, host_unix_s))
+
+    def publish_calibration(self, d: dict[str, Any]) -> None:
+        self.queue.put("calibration", d)
+
+    def publish_status(self, d: dict[str, Any]) -> None:
+        self.queue.put("status", d)
+
+    def set_alive(self, alive: bool) -> None:
+        self.queue.put_control("alive", bool(alive))
+
+    def reply(self, query: Any, d: dict[str, Any]) -> None:
+        """Answer a query (from any thread): queued to the publisher thread."""
+        self.queue.put_control("reply", (query, d))
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        return {
+            "queue_len": len(self.queue),
+            "queue_size": self.queue.maxlen,
+            "queue_high_water": self.queue.high_water,
+            "dropped_oldest": dict(self.queue.dropped),
+            "published": dict(self.published),
+            "errors": dict(self.errors),
+        }
+
+    # -- Zenoh callbacks (Zenoh's threads) ----------------------------------------------
+    def _answer(self, fn: SnapshotFn, key: str) -> Callable[[Any], None]:
+        # reply on the concrete key: the query's may be a wildcard (ahrs/*/status)
+        def cb(query: Any) -> None:
+            try:
+                payload = to_json(fn())
+                query.reply(key, payload, encoding=JSON)
+            except Exception as e:  # noqa: BLE001 - a failing answer must not kill Zenoh's thread
+                log.exception("answering %s failed", query.key_expr)
+                try:
+                    query.reply_err(to_json({"ok": False, "error": str(e)}), encoding=JSON)
+                except Exception:  # noqa: BLE001
+                    pass
+
+        return cb
+
+    def _on_command(self, query: Any) -> None:
+        key = str(query.key_expr)
+        name = key.rsplit("/", 1)[-1]
+        if "*" in name or "$" in name:
+            self.reply(query, {"ok": False, "command": name, "refused": "name one command: <prefix>/cmd/<name>"})
+            return
+        args: dict[str, Any] = {}
+        try:
+            for k, v in query.parameters:
+                args[k] = v
+            if query.payload is not None:
+                raw = query.payload.to_bytes()
+                if raw.strip():
+                    try:
+                        body = json.loads(raw)
+                    except ValueError:
+                        body = raw.decode("utf-8", "replace").strip()
+                    if isinstance(body, dict):
+                        args.update(body)
+                    else:
+                        args["value"] = body
+        except Exception as e:  # noqa: BLE001
+            self.reply(query, {"ok": False, "command": name, "error": f"cannot read the query: {e}"})
+            return
+        try:
+            self._command_fn(name, args, query)
+        except Exception as e:  # noqa: BLE001
+            log.exception("command %s failed", name)
+            self.reply(query, {"ok": False, "command": name, "error": str(e)})
+
+    # -- the publisher thread -------------------------------------------------------------
+    def _count(self, table: dict[str, int], kind: str) -> None:
+        table[kind] = table.get(kind, 0) + 1
+
+    def _run(self) -> None:
+        while True:
+            item = self.queue.get(0.2)
+            if item is None:
+                if self._stop.is_set():
+                    return
+                continue
+            kind, payload = item
+            if kind == "stop":
+                self._drain(deadline=time.monotonic() + float(payload or 0.2))
+                return
+            try:
+                self._handle(kind, payload)
+            except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
+                self._count(self.errors, kind)
+                if self.errors[kind] <= 3 or self.errors[kind] % 1000 == 0:
+                    log.warning("%s: publishing %s failed (%d so far): %s", self.device, kind, self.errors[kind], e)
+
+    def _drain(self, deadline: float) -> None:
+        """At close: publish what is still queued (last status...) until ``deadline``."""
+        while time.monotonic() < deadline:
+            item = self.queue.get(0.0)
+            if item is None or item[0] == "stop":
+                return
+            try:
+                self._handle(*item)
+            except Exception:  # noqa: BLE001
+                self._count(self.errors, item[0])
+
+    def _handle(self, kind: str, payload: Any) -> None:
+        if kind == "attitude":
+            out, mono, unix = payload
+            seq = self._seq["attitude"]
+            self._seq["attitude"] = seq + 1
+            d = attitude_dict(self.device, seq, out, self.mounting, mono, unix)
+            self._pubs["attitude"].put(encode_attitude(d, self.binary))
+        elif kind == "imu":
+            sample, out, mono, unix = payload
+            seq = self._seq["imu"]
+            self._seq["imu"] = seq + 1
+            d = imu_dict(self.device, seq, sample, out, self.mounting, mono, unix)
+            self._pubs["imu"].put(encode_imu(d, self.binary))
+        elif kind in ("calibration", "status"):
+            self._pubs[kind].put(to_json(payload))
+        elif kind == "alive":
+            if payload and self._token is None:
+                self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+                log.debug("%s: streaming (liveliness %s/alive declared)", self.device, self.prefix)
+            elif not payload and self._token is not None:
+                tok, self._token = self._token, None
+                tok.undeclare()
+                log.debug("%s: not streaming (liveliness %s/alive undeclared)", self.device, self.prefix)
+        elif kind == "reply":
+            query, d = payload
+            query.reply(query.key_expr, to_json(d), encoding=JSON)
+            query.drop()
+        else:
+            raise ValueError(f"unknown queue item {kind!r}")
+        self._count(self.published, kind)
+
+    def close(self, timeout_s: float = 0.5) -> None:
+        """Flush the control queue (replies, liveliness), stop the thread, undeclare all."""
+        self.set_alive(False)
+        self.queue.put_control("stop", min(0.2, timeout_s / 2))
+        self._stop.set()
+        self._thread.join(timeout_s)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+            self._token = None
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._queryables = []
+        self._pubs = {}
+
+
+def now_pair() -> tuple[float, float]:
+    """(host monotonic s, host unix s) taken together."""
+    return time.monotonic(), time.time()

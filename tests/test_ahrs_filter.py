@@ -1,0 +1,182 @@
+"""Behaviour of the filter on simulated data with known truth (labelled segments)."""
+
+from __future__ import annotations
+
+import datetime
+import math
+
+import numpy as np
+import pytest
+
+from ahrs.filter import AhrsFilter
+from ahrs.sim import SimSettings, simulate
+from ahrs.types import CalStatus, FilterSettings, Location
+from calib.model import HardSoftIron
+
+
+def _run(ch, f: AhrsFilter, every=None):
+    outs = []
+    for i in range(len(ch.t_s)):
+        m = ch.mag_uT[i]
+        outs.append(f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], None if math.isnan(m[0]) else m))
+    return outs
+
+
+def _heading_err_deg(out, q_true):
+    # world-frame error about the vertical: e = q_est * q_true^-1
+    w1, x1, y1, z1 = out.quat
+    w2, x2, y2, z2 = q_true[0], -q_true[1], -q_true[2], -q_true[3]
+    ew = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    ez = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    return math.degrees(2 * math.atan2(abs(ez), abs(ew)))
+
+
+def _tilt_err_deg(out, q_true):
+    w1, x1, y1, z1 = out.quat
+    w2, x2, y2, z2 = q_true[0], -q_true[1], -q_true[2], -q_true[3]
+    ew = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    ez = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    return math.degrees(2 * math.acos(min(1.0, math.sqrt(ew * ew + ez * ez))))
+
+
+def _cal_errors(est, truth: HardSoftIron):
+    return (float(np.linalg.norm(est.b_uT - truth.b_uT)),
+            float(np.linalg.norm(est.C - truth.C) / np.linalg.norm(truth.C)))
+
+
+def test_learns_hard_and_soft_iron_from_an_uncalibrated_start():
+    ch = simulate(SimSettings(scenario="tumble", seed=4, rate_hz=100.0), 90.0)
+    f = AhrsFilter()
+    outs = _run(ch, f)
+    b_err, c_err = _cal_errors(f.calibration_estimate(), ch.true_calibration(len(ch.t_s) - 1))
+    assert b_err < 1.0 and c_err < 0.02
+    head = [_heading_err_deg(o, q) for o, q in zip(outs[-2000:], ch.quat_true[-2000:])]
+    assert float(np.sqrt(np.mean(np.square(head)))) < 1.0
+    assert outs[-1].calibration.status >= CalStatus.GOOD
+    assert outs[-1].calibration.learning == "learning"
+
+
+def test_strong_hard_iron_is_seeded_by_the_batch_fit():
+    ch = simulate(SimSettings(scenario="strong_iron", seed=2, rate_hz=100.0), 90.0)
+    f = AhrsFilter()
+    _run(ch, f)
+    b_err, c_err = _cal_errors(f.calibration_estimate(), ch.true_calibration(len(ch.t_s) - 1))
+    assert np.linalg.norm(ch.hard_iron_true_uT[-1]) > 250.0
+    assert b_err < 1.0 and c_err < 0.02
+    assert f.stats["seeds"] >= 1
+
+
+def test_an_hour_at_rest_does_not_drag_the_calibration():
+    ch = simulate(SimSettings(scenario="rest", seed=3, rate_hz=10.0), 3600.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=truth)
+    outs = _run(ch, f)
+    b_err, c_err = _cal_errors(f.calibration_estimate(), truth)
+    assert b_err < 0.2 and c_err < 0.002
+    assert outs[-1].at_rest
+    assert _tilt_err_deg(outs[-1], ch.quat_true[-1]) < 0.5
+    assert _heading_err_deg(outs[-1], ch.quat_true[-1]) < 1.0
+
+
+def test_a_vehicle_that_only_yaws_keeps_its_calibration():
+    ch = simulate(SimSettings(scenario="yaw_only", seed=5, rate_hz=50.0), 300.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=truth)
+    outs = _run(ch, f)
+    b_err, c_err = _cal_errors(f.calibration_estimate(), truth)
+    assert b_err < 1.0 and c_err < 0.01
+    head = [_heading_err_deg(o, q) for o, q in zip(outs[-500:], ch.quat_true[-500:])]
+    assert max(head) < 2.0
+
+
+def test_a_passing_magnet_is_flagged_and_does_not_enter_the_calibration():
+    ch = simulate(SimSettings(scenario="magnet", seed=6, rate_hz=100.0), 100.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=truth)
+    outs = _run(ch, f)
+    flagged = np.array([o.mag_disturbed for o in outs])
+    strong = ch.mag_disturbed_true & (np.linalg.norm(ch.mag_uT - ch.hard_iron_true_uT, axis=1) > 0)
+    assert strong.sum() > 100
+    # the strong part of each pass is flagged (the weak tails may pass the tests)
+    assert flagged[strong].mean() > 0.5
+    assert flagged[~ch.mag_disturbed_true].mean() < 0.05
+    b_err, c_err = _cal_errors(f.calibration_estimate(), truth)
+    assert b_err < 1.0 and c_err < 0.01
+    head = [_heading_err_deg(o, q) for o, q, d in zip(outs, ch.quat_true, ch.mag_disturbed_true) if d]
+    assert max(head) < 4.0  # the weak tails of a pass (< 12 % of the field) still leak in
+
+
+def test_a_magnet_clipped_onto_the_sensor_is_relearned():
+    ch = simulate(SimSettings(scenario="attached_magnet", seed=7, rate_hz=100.0), 150.0)
+    f = AhrsFilter(calibration=ch.true_calibration(0))
+    outs = _run(ch, f)
+    b_err, _ = _cal_errors(f.calibration_estimate(), ch.true_calibration(len(ch.t_s) - 1))
+    assert b_err < 1.5
+    assert not outs[-1].mag_disturbed
+
+
+def test_mag_slower_than_gyro_and_non_level_start():
+    ch = simulate(SimSettings(scenario="tumble", seed=8, rate_hz=200.0, mag_rate_hz=25.0), 60.0)
+    f = AhrsFilter(calibration=ch.true_calibration(0))
+    outs = _run(ch, f)
+    assert outs[0] is not None  # accel and mag in the first sample
+    assert _tilt_err_deg(outs[0], ch.quat_true[0]) < 2.0
+    used = sum(o.mag_used for o in outs)
+    assert 0 < used <= len(outs) / 8 + 1
+    assert max(_heading_err_deg(o, q) for o, q in zip(outs[-1000:], ch.quat_true[-1000:])) < 1.5
+
+
+def test_bad_inputs_gaps_and_time_going_backwards():
+    ch = simulate(SimSettings(scenario="tumble", seed=9, rate_hz=100.0), 30.0)
+    f = AhrsFilter(calibration=ch.true_calibration(0))
+    assert f.step(0.0, [0.0, 0.0, 0.0], None, None) is None  # no accel yet: not initialised
+    outs = []
+    for i in range(len(ch.t_s)):
+        t = float(ch.t_s[i])
+        g, a, m = ch.gyro_rad_s[i], ch.accel_m_s2[i], ch.mag_uT[i]
+        if i % 50 == 7:
+            g = np.array([np.nan, 0.0, 0.0])
+        if i == 1500:
+            t -= 0.5  # time goes backwards once
+        if 2000 <= i < 2060:
+            continue  # a 0.6 s gap
+        outs.append(f.step(t, g, a, m))
+    assert all(o is not None for o in outs)
+    assert f.stats["nonfinite_inputs"] > 0 and f.stats["time_backwards"] == 1 and f.stats["gaps"] == 1
+    assert _tilt_err_deg(outs[-1], ch.quat_true[-1]) < 2.0
+    with pytest.raises(ValueError):
+        f.step(float("nan"), None, None, None)
+    with pytest.raises(ValueError):
+        f.step(31.0, [1.0, 2.0], None, None)
+
+
+def test_wmm_location_gives_true_heading_and_field():
+    loc = Location(lat_deg=52.52, lon_deg=13.40, alt_m=40.0, date=datetime.date(2026, 6, 1))
+    f = AhrsFilter(FilterSettings(location=loc))
+    ref = f.field_reference
+    assert ref.source == "wmm" and 45.0 < ref.strength_uT < 55.0 and 60.0 < ref.dip_deg < 75.0
+    dec = ref.declination_deg
+    # a level body facing magnetic north, in Berlin's field
+    F, dip = ref.strength_uT, math.radians(ref.dip_deg)
+    out = f.step(0.0, [0.0, 0.0, 0.0], [0.0, 0.0, -9.80665], [F * math.cos(dip), 0.0, F * math.sin(dip)])
+    assert abs(out.heading_mag_deg) < 1e-6 or abs(out.heading_mag_deg - 360.0) < 1e-6
+    assert out.heading_true_deg == pytest.approx(dec % 360.0, abs=1e-6)
+    assert out.yaw_deg == pytest.approx(dec, abs=1e-6)
+
+
+def test_freeze_reset_and_load():
+    ch = simulate(SimSettings(scenario="tumble", seed=10, rate_hz=50.0), 40.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=HardSoftIron(truth.C, truth.b_uT + 3.0))
+    f.set_learning(False)
+    _run(ch, f)
+    assert np.allclose(f.calibration.b_uT, truth.b_uT + 3.0)  # frozen: not moved
+    assert f.calibration_estimate().learning == "frozen"
+    f.set_learning(True)
+    rev = f.calibration_revision
+    f.reset_calibration()
+    assert f.calibration_revision > rev
+    assert f.calibration_estimate().status == CalStatus.UNCALIBRATED
+    f.load_calibration(truth, field_uT=50.0)
+    assert f.calibration_estimate().status >= CalStatus.GOOD
+    assert np.allclose(f.calibration.C, truth.C)

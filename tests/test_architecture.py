@@ -1,0 +1,65 @@
+"""The wall: ahrs/ and calib/ know no I/O (drivers, service, serial, zenoh, rerun) and read
+no clock; drivers/ know no filter. Checked statically (AST) and at run time (sys.modules)."""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+IO_MODULES = {"drivers", "service", "serial", "zenoh", "rerun", "socket", "scipy"}
+CLOCK_CALLS = {"now", "utcnow", "today", "time", "monotonic", "perf_counter", "time_ns", "monotonic_ns"}
+
+
+def _imports_and_calls(path: pathlib.Path):
+    tree = ast.parse(path.read_text(), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield node.lineno, "import", a.name
+        elif isinstance(node, ast.ImportFrom):
+            yield node.lineno, "import", node.module or ""
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            yield node.lineno, "call", node.func.attr
+
+
+def _problems(package: str, forbidden: set[str], calls: set[str]) -> list[str]:
+    out = []
+    files = sorted((ROOT / package).glob("*.py"))
+    assert files, f"no files in {package}/"
+    for path in files:
+        for line, kind, name in _imports_and_calls(path):
+            if kind == "import" and name.split(".")[0] in forbidden:
+                out.append(f"{package}/{path.name}:{line} imports {name}")
+            if kind == "import" and name.split(".")[0] == "time":
+                out.append(f"{package}/{path.name}:{line} imports time (a clock)")
+            if kind == "call" and name in calls:
+                out.append(f"{package}/{path.name}:{line} calls .{name}()")
+    return out
+
+
+def test_estimation_core_and_calib_have_no_io_and_no_clock():
+    assert _problems("ahrs", IO_MODULES, CLOCK_CALLS) == []
+    assert _problems("calib", IO_MODULES, CLOCK_CALLS) == []
+
+
+def test_drivers_know_no_filter_or_service():
+    out = []
+    for path in sorted((ROOT / "drivers").glob("*.py")):
+        for line, kind, name in _imports_and_calls(path):
+            if kind == "import" and (name.startswith("ahrs.filter") or name.startswith("ahrs.calibrator")
+                                     or name.split(".")[0] == "service"):
+                out.append(f"drivers/{path.name}:{line} imports {name}")
+    assert out == []
+
+
+def test_importing_the_core_loads_no_io_module():
+    code = (
+        "import sys, ahrs.filter, ahrs.sim, calib.fit, calib.persistence, calib.temperature, calib.linear;"
+        "bad=[m for m in ('serial','zenoh','rerun','drivers','service') if m in sys.modules];"
+        "print(','.join(bad))"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == ""

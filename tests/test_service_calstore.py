@@ -1,0 +1,99 @@
+"""Calibration files that survive: backup of the previous good file, corrupt files moved aside,
+atomic writes even when the process is killed mid-save."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from calib.model import HardSoftIron
+from calib.persistence import CalibrationRecord, load_calibration
+from service.calstore import BackgroundSaver, CalibrationStore
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _rec(b0: float) -> CalibrationRecord:
+    return CalibrationRecord(HardSoftIron(np.eye(3) * 1.01, np.array([b0, 2.0, 3.0])), field_uT=50.0, source="online")
+
+
+def test_save_keeps_the_previous_good_file_as_bak(tmp_path):
+    store = CalibrationStore(tmp_path / "sub" / "imu0.calibration.json")
+    assert store.load() is None
+    store.save(_rec(1.0))
+    store.save(_rec(2.0))
+    assert load_calibration(store.path).calibration.b_uT[0] == 2.0
+    assert load_calibration(store.bak).calibration.b_uT[0] == 1.0
+    assert store.saves == 2 and store.last_saved_unix_s is not None
+    assert [p.name for p in store.path.parent.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_corrupt_file_is_moved_aside_and_the_backup_used(tmp_path, caplog):
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    store.save(_rec(1.0))
+    store.save(_rec(2.0))
+    store.path.write_text('{"schema_version": 1, "C": [[1, 0, 0], [0, 1')  # torn by hand
+    rec = CalibrationStore(store.path).load()
+    assert rec is not None and rec.calibration.b_uT[0] == 1.0  # the .bak
+    aside = [p for p in tmp_path.iterdir() if ".corrupt-" in p.name]
+    assert len(aside) == 1 and aside[0].read_text().startswith('{"schema_version": 1')
+    assert not store.path.exists()
+    assert any("moved aside" in r.message for r in caplog.records)
+
+
+def test_both_corrupt_means_defaults(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text("not json")
+    (tmp_path / "c.json.bak").write_text('{"schema_version": 1, "C": [[0,0,0],[0,0,0],[0,0,0]], "b": [0,0,0]}')
+    assert CalibrationStore(p).load() is None
+    assert len([x for x in tmp_path.iterdir() if ".corrupt-" in x.name]) == 2
+
+
+def test_background_saver_reports_completion_and_errors(tmp_path):
+    saver = BackgroundSaver()
+    saver.start()
+    results = []
+    good = CalibrationStore(tmp_path / "ok.json")
+    (tmp_path / "file").write_text("x")
+    bad = CalibrationStore(tmp_path / "file" / "cannot.json")  # parent is a file
+    saver.submit(good, _rec(5.0), results.append)
+    saver.submit(bad, _rec(5.0), results.append)
+    saver.stop(timeout_s=5.0)
+    assert results[0] is None and isinstance(results[1], Exception)
+    assert load_calibration(good.path).calibration.b_uT[0] == 5.0
+
+
+def test_kill_9_during_saves_never_leaves_a_torn_file(tmp_path):
+    """A child saves in a tight loop; it is SIGKILLed at random moments; what is on disk loads."""
+    path = tmp_path / "imu0.calibration.json"
+    code = textwrap.dedent(
+        f"""
+        import sys, numpy as np
+        sys.path.insert(0, {str(REPO)!r})
+        from calib.model import HardSoftIron
+        from calib.persistence import CalibrationRecord
+        from service.calstore import CalibrationStore
+        store = CalibrationStore({str(path)!r})
+        i = 0
+        print("ready", flush=True)
+        while True:
+            i += 1
+            store.save(CalibrationRecord(HardSoftIron(np.eye(3), np.array([float(i), 0.0, 0.0])), source="online"))
+        """
+    )
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+        assert proc.stdout.readline().strip() == b"ready"
+        time.sleep(float(rng.uniform(0.05, 0.25)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+        rec = CalibrationStore(path).load()
+        assert rec is not None
+        assert not [p for p in tmp_path.iterdir() if ".corrupt-" in p.name]

@@ -1,0 +1,210 @@
+"""Configuration: validation up front, errors that name the key and the line, overrides, printing."""
+
+from __future__ import annotations
+
+import datetime as dt
+import textwrap
+import tomllib
+
+import numpy as np
+import pytest
+
+from ahrs.quat import quat_to_rotmat
+from service.config import (
+    DEFAULT_DEVICE_URL,
+    ConfigError,
+    apply_overrides,
+    config_to_dict,
+    config_to_toml,
+    default_state_dir,
+    load_config,
+    load_default_config,
+    parse_config,
+)
+
+GOOD = textwrap.dedent(
+    """\
+    log_level = "debug"
+    state_dir = "/tmp/ahrsd-test-state"
+
+    [zenoh]
+    listen = ["tcp/127.0.0.1:7999"]
+    connect = ["tcp/127.0.0.1:7998"]
+
+    [zenoh.json5]
+    "transport/unicast/max_links" = "2"
+
+    [commands]
+    enabled = true
+
+    [[devices]]
+    name = "front"
+    url = "sim://?rate=200"
+    attitude_rate_hz = 50
+    publish_imu = true
+    encoding = "binary"
+
+    [devices.mounting]
+    yaw_deg = 90
+    pitch_deg = 0
+    roll_deg = 180
+
+    [devices.location]
+    lat_deg = 48.1
+    lon_deg = 11.6
+    alt_m = 520
+    date = "today"
+
+    [devices.filter]
+    mag_noise_uT = 1.5
+    online_calibration = false
+
+    [[devices]]
+    name = "rear"
+    url = "file://rec.csv"
+    key_prefix = "robot/ahrs/rear"
+    calibration_file = "/tmp/rear.json"
+    mounting = { quat_wxyz = [0.0, 0.0, 0.0, 1.0] }
+    """
+)
+
+
+def _write(tmp_path, text: str, name: str = "ahrs.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_good_config_is_read_into_typed_settings(tmp_path):
+    cfg = load_config(_write(tmp_path, GOOD))
+    assert cfg.log_level == "debug" and cfg.commands.enabled
+    front, rear = cfg.devices
+    assert front.attitude_rate_hz == 50.0 and front.publish_imu and front.encoding == "binary"
+    assert front.key_prefix == "ahrs/front"
+    assert str(front.calibration_path(cfg.state_dir)) == "/tmp/ahrsd-test-state/front.calibration.json"
+    # yaw 90 then roll 180: sensor x -> body y, sensor z -> body -z
+    R = quat_to_rotmat(np.array(front.mounting.quat_wxyz))
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R @ [0, 0, 1], [0, 0, -1], atol=1e-12)
+    settings = front.filter_settings(dt.date(2026, 3, 1))
+    assert settings.mag_noise_uT == 1.5 and settings.online_calibration is False
+    assert settings.location.date == dt.date(2026, 3, 1) and settings.location.lat_deg == 48.1
+    assert rear.key_prefix == "robot/ahrs/rear" and rear.mounting.given_as == "quat"
+    assert str(rear.calibration_path(cfg.state_dir)) == "/tmp/rear.json"
+    assert rear.filter_settings(dt.date(2026, 1, 1)).location is None
+    assert cfg.zenoh.effective() == {"mode": "peer", "listen": ["tcp/127.0.0.1:7999"],
+                                     "connect": ["tcp/127.0.0.1:7998"], "scouting": False}
+    assert dict(cfg.zenoh.json5) == {"transport/unicast/max_links": "2"}
+    assert config_to_dict(cfg, redact=True)["zenoh"]["json5"] == {"transport/unicast/max_links": "<redacted>"}
+
+
+@pytest.mark.parametrize(
+    "old, new, key, line, words",
+    [
+        ('mag_noise_uT = 1.5', 'mag_noise_uT = 1.5\nmag_nosie_uT = 2', "devices[0].filter.mag_nosie_uT", 34, "unknown"),
+        ('attitude_rate_hz = 50', 'attitude_rate_hz = "fast"', "devices[0].attitude_rate_hz", 17, "number"),
+        ('attitude_rate_hz = 50', 'attitude_rate_hz = -5', "devices[0].attitude_rate_hz", 17, "> 0"),
+        ('encoding = "binary"', 'encoding = "xml"', "devices[0].encoding", 19, "json, binary"),
+        ('pitch_deg = 0', 'pitch_deg = 95', "devices[0].mounting.pitch_deg", 23, "<= 90"),
+        ('lat_deg = 48.1', 'lat_deg = 91', "devices[0].location.lat_deg", 27, "<= 90"),
+        ('date = "today"', 'date = "yesterday"', "devices[0].location.date", 30, "YYYY-MM-DD"),
+        ('enabled = true', 'enabled = "yes"', "commands.enabled", 12, "true or false"),
+        ('log_level = "debug"', 'log_level = "loud"', "log_level", 1, "debug"),
+        ('[commands]', '[commands]\nenable = true', "commands.enable", 12, "unknown"),
+        ('name = "rear"', 'name = "front"', "devices[1].name", 37, "twice"),
+        ('mounting = { quat_wxyz = [0.0, 0.0, 0.0, 1.0] }', 'mounting = { quat_wxyz = [0.0, 0.0, 0.0, 2.0] }',
+         "devices[1].mounting.quat_wxyz", 41, "unit"),
+        ('key_prefix = "robot/ahrs/rear"', 'key_prefix = "robot/*/rear"', "devices[1].key_prefix", 39, "wildcards"),
+        ('"transport/unicast/max_links" = "2"', '"transport/unicast/max_links" = 2', "zenoh.json5.transport/unicast/max_links",
+         9, "JSON5"),
+    ],
+)
+def test_errors_name_the_key_and_the_line(tmp_path, old, new, key, line, words):
+    assert old in GOOD
+    text = GOOD.replace(old, new, 1)
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    e = ei.value
+    assert e.key == key
+    assert e.line == line, (str(e), text.splitlines()[line - 1] if line <= len(text.splitlines()) else None)
+    assert words in str(e)
+    assert str(e).startswith(f"{p}:{line}: key '{key}'")
+
+
+def test_toml_syntax_error_names_the_line(tmp_path):
+    p = _write(tmp_path, 'log_level = "info"\n[zenoh\nlisten = []\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert ei.value.line == 2 and "invalid TOML" in str(ei.value)
+
+
+def test_a_file_without_devices_is_an_error_not_a_simulator(tmp_path):
+    with pytest.raises(ConfigError, match="no device configured"):
+        load_config(_write(tmp_path, 'log_level = "info"\n'))
+
+
+def test_embedded_default_is_the_simulator_on_loopback():
+    cfg = load_default_config(env={"HOME": "/home/x"})
+    (dev,) = cfg.devices
+    assert dev.url == DEFAULT_DEVICE_URL == "sim://?rate=200&seed=1&scenario=mixed&realtime=1"
+    assert dev.filter_settings(dt.date(2026, 1, 1)).online_calibration is True
+    assert cfg.zenoh.effective() == {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [], "scouting": False}
+    assert cfg.rerun.spec is None and cfg.commands.enabled is False
+    assert cfg.state_dir.as_posix() == "/home/x/.local/state/ahrsd"
+
+
+def test_state_dir_follows_xdg():
+    assert default_state_dir({"XDG_STATE_HOME": "/var/st", "HOME": "/h"}).as_posix() == "/var/st/ahrsd"
+    assert default_state_dir({"XDG_STATE_HOME": "relative", "HOME": "/h"}).as_posix() == "/h/.local/state/ahrsd"
+    assert default_state_dir({"STATE_DIRECTORY": "/var/lib/ahrsd", "XDG_STATE_HOME": "/x"}).as_posix() == "/var/lib/ahrsd"
+
+
+def test_command_line_overrides(tmp_path):
+    cfg = load_config(_write(tmp_path, GOOD))
+    cfg2 = apply_overrides(cfg, devices=["vn100:///dev/ttyUSB0?baud=115200", "aux=sim://?rate=100&seed=3"],
+                           state_dir=str(tmp_path), zenoh_listen=["tcp/127.0.0.1:7001"], rerun="save:/tmp/x.rrd",
+                           log_level="WARNING", commands_enabled=False)
+    assert [d.name for d in cfg2.devices] == ["imu0", "aux"]
+    assert cfg2.devices[1].url == "sim://?rate=100&seed=3"
+    assert cfg2.state_dir == tmp_path and cfg2.log_level == "warning" and not cfg2.commands.enabled
+    assert cfg2.zenoh.effective()["listen"] == ["tcp/127.0.0.1:7001"]
+    assert cfg2.zenoh.effective()["connect"] == ["tcp/127.0.0.1:7998"]
+    assert cfg2.rerun.spec == "save:/tmp/x.rrd"
+    assert apply_overrides(cfg2, rerun="off").rerun.spec is None
+    with pytest.raises(ConfigError, match="--rerun"):
+        apply_overrides(cfg, rerun="bogus:1")
+    with pytest.raises(ConfigError, match="not a device URL"):
+        apply_overrides(cfg, devices=["/dev/ttyUSB0"])
+    with pytest.raises(ConfigError, match="twice"):
+        apply_overrides(cfg, devices=["a=sim://", "a=sim://?seed=2"])
+
+
+def test_printed_config_reads_back_to_the_same_effective_config(tmp_path):
+    cfg = load_config(_write(tmp_path, GOOD))
+    text = config_to_toml(cfg)
+    again = parse_config(tomllib.loads(text), text=text)
+    assert config_to_dict(again) == config_to_dict(cfg)
+    default = load_default_config()
+    assert config_to_dict(parse_config(tomllib.loads(config_to_toml(default)))) == config_to_dict(default)
+
+
+def test_passthrough_file_leaves_unset_keys_to_the_file(tmp_path):
+    cfg = parse_config({"zenoh": {"config_file": str(tmp_path / "z.json5")}, "devices": [{"url": "sim://"}]})
+    assert cfg.zenoh.effective() == {"mode": None, "listen": None, "connect": None, "scouting": None}
+    cfg = parse_config({"zenoh": {"config_file": "z.json5", "scouting": False}, "devices": [{"url": "sim://"}]})
+    assert cfg.zenoh.effective()["scouting"] is False
+
+
+def test_the_example_config_is_valid_and_close_to_the_default():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "ahrs.example.toml"
+    cfg = load_config(example, env={"HOME": "/home/x"})
+    default = load_default_config(env={"HOME": "/home/x"})
+    d1, d2 = config_to_dict(cfg), config_to_dict(default)
+    dev = d1["devices"][0]
+    assert dev.pop("mounting") == {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}
+    assert dev.pop("filter") == {"online_calibration": True}
+    assert cfg.devices[0].mounting.is_identity
+    assert d1 == d2  # otherwise the example spells out the embedded default

@@ -1,0 +1,378 @@
+"""The Rerun sink writes a real .rrd that rerun reads back (rerun.chunk.RrdReader, 0.41).
+
+Synthetic records: a body turning in a known field, seen by a magnetometer with known
+hard/soft iron; the AhrsOutput records are built directly from the truth, so every value
+read back can be checked against what was logged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from ahrs.quat import euler_deg_to_quat, quat_to_rotmat
+from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
+from drivers.sample import Sample
+from service.rerun_sink import RerunSettings, RerunSink, parse_spec, raw_ellipsoid, viewer_command
+
+FIELD_UT = 50.0
+DIP_DEG = 60.0
+C_TRUE = np.array([[1.10, 0.05, 0.00], [0.05, 0.92, 0.03], [0.00, 0.03, 1.02]])
+B_TRUE = np.array([12.0, -7.0, 20.0])
+
+
+def synthetic(duration_s: float, rate_hz: float, mag_every: int = 2, t0: float = 0.0,
+              disturbed_at: set[int] | None = None):
+    """(Sample, AhrsOutput) pairs of a body turning in yaw while rocking in pitch and roll."""
+    m_world = FIELD_UT * np.array([math.cos(math.radians(DIP_DEG)), 0.0, math.sin(math.radians(DIP_DEG))])
+    C_inv = np.linalg.inv(C_TRUE)
+    records = []
+    n = int(round(duration_s * rate_hz))
+    for k in range(n):
+        t = k / rate_hz
+        yaw, pitch, roll = (40.0 * t) % 360.0, 20.0 * math.sin(0.7 * t), 30.0 * math.sin(1.1 * t)
+        q = euler_deg_to_quat(yaw, pitch, roll)
+        R = quat_to_rotmat(q)
+        accel = R.T @ np.array([0.0, 0.0, -9.80665])
+        has_mag = k % mag_every == 0
+        H = C_inv @ (R.T @ m_world) + B_TRUE if has_mag else None
+        sample = Sample(t_s=t0 + t, gyro_rad_s=np.zeros(3), accel_m_s2=accel, mag_uT=H, temp_C=25.0 + t)
+        status = CalStatus.COARSE if t < duration_s / 2 else CalStatus.GOOD
+        cal = CalibrationEstimate(
+            C=C_TRUE, b_uT=B_TRUE, b_sigma_uT=np.full(3, 0.5), C_sigma=np.full((3, 3), 0.01),
+            status=status, learning="learning", field_uT=FIELD_UT, dip_deg=DIP_DEG,
+            coverage=min(1.0, t / duration_s), residual_pct=2.0)
+        disturbed = disturbed_at is not None and k in disturbed_at
+        out = AhrsOutput(
+            t_s=t0 + t, quat=q, yaw_deg=yaw if yaw <= 180 else yaw - 360, pitch_deg=pitch, roll_deg=roll,
+            heading_mag_deg=yaw, heading_true_deg=None, declination_deg=None,
+            attitude_sigma_deg=np.array([0.5, 0.5, 2.0]), gyro_bias_rad_s=np.array([1e-3, -2e-3, 5e-4]),
+            calibration=cal, mag_disturbed=disturbed, accel_disturbed=False, mag_used=has_mag and not disturbed,
+            accel_used=True, mag_nis=1.5 if has_mag else None, accel_nis=2.5,
+            mag_innovation_uT=np.array([0.1, -0.2, 0.3]) if has_mag else None,
+            accel_innovation_m_s2=np.array([0.01, 0.02, -0.01]), at_rest=False)
+        records.append((sample, out))
+    return records
+
+
+def read_rrd(path: Path) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, int], RrdReader]:
+    """Temporal rows per entity as (sensor_time_s, {component: value}), static row counts."""
+    rows: dict[str, list[tuple[float, dict]]] = defaultdict(list)
+    static: dict[str, int] = defaultdict(int)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # files streamed through a server have no footer
+        reader = RrdReader(path)
+        chunks = reader.stream().to_chunks()
+    for chunk in chunks:
+        if chunk.is_static:
+            static[chunk.entity_path] += chunk.num_rows
+            continue
+        rb = chunk.to_record_batch()
+        if "sensor_time" not in rb.schema.names:
+            continue
+        times_ns = rb.column("sensor_time").cast(pa.int64()).to_pylist()
+        comps = {k: rb.column(k).to_pylist() for k in rb.schema.names if ":" in k}
+        for i, t_ns in enumerate(times_ns):
+            rows[chunk.entity_path].append((t_ns * 1e-9, {c: v[i] for c, v in comps.items()}))
+    for r in rows.values():
+        r.sort(key=lambda x: x[0])
+    return rows, static, reader
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """4 s at 200 Hz, mag at 100 Hz, one single-step magnetic disturbance at k = 301."""
+    path = tmp_path_factory.mktemp("rerun") / "tmp.rrd"
+    settings = RerunSettings(pose_rate_hz=30.0, cloud_rate_hz=20.0, cloud_max_points=30,
+                             ellipsoid_period_s=1.0, series_send_period_s=1.0)
+    records = synthetic(4.0, 200.0, disturbed_at={301})
+    sink = RerunSink(f"save:{path}", app_id="ahrsd-test", recording_id="test-rec", settings=settings)
+    sink.log_text("imu0", "info", "sink test started")
+    for sample, out in records:
+        sink.log_step("imu0", sample, out)
+    sink.log_step("imu0", Sample(t_s=math.nan), None)  # dropped and counted
+    sink.log_text("imu0", "warning", "sink test finished")
+    sink.close()
+    rows, static, reader = read_rrd(path)
+    return {"path": path, "sink": sink, "records": records, "rows": rows, "static": static, "reader": reader,
+            "settings": settings}
+
+
+def test_entities_present_and_no_errors(recording):
+    sink, rows, static = recording["sink"], recording["rows"], recording["static"]
+    assert sink.errors == 0
+    assert sink.dropped_samples == 1
+    expected_temporal = [
+        "world/body", "world/gravity", "world/field", "world/field_reference",
+        "mag/raw", "mag/calibrated", "mag/ellipsoid", "mag/sphere", "mag/current",
+        "series/attitude/euler_deg", "series/attitude/sigma_deg", "series/heading_deg",
+        "series/gyro_bias_rad_s", "series/calib/hard_iron_uT", "series/calib/soft_iron_diag",
+        "series/calib/quality", "series/mag/field_uT",
+        "series/mag/innovation_uT", "series/mag/nis", "series/accel/innovation_m_s2", "series/accel/nis",
+        "series/flags", "series/temp_C", "log",
+    ]
+    missing = [e for e in expected_temporal if f"/imu0/{e}" not in rows]
+    assert not missing, f"missing entities: {missing}; have {sorted(rows)}"
+    for e in ["world", "world/axes", "world/body/box", "world/body/axes", "mag", "series/attitude/euler_deg"]:
+        assert static.get(f"/imu0/{e}", 0) >= 1, e
+    # No true heading without a location: one value per heading row.
+    assert {len(c["Scalars:scalars"]) for _, c in rows["/imu0/series/heading_deg"]} == {1}
+    assert {len(c["Scalars:scalars"]) for _, c in rows["/imu0/series/calib/quality"]} == {3}
+    assert {len(c["Scalars:scalars"]) for _, c in rows["/imu0/series/mag/field_uT"]} == {3}
+    # The expected field direction is constant here: one row.
+    assert len(rows["/imu0/world/field_reference"]) == 1
+    reader = recording["reader"]
+    assert [r.recording_id for r in reader.recordings()] == ["test-rec"]
+    assert reader.recordings()[0].application_id == "ahrsd-test"
+    # The default blueprint: the two 3-D views, time-series panels, the text log, sensor_time.
+    origins, timelines = set(), set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bp_chunks = reader.stream(store=reader.blueprints()[-1]).to_chunks()
+    for chunk in bp_chunks:
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            origins.update(v[0] for v in rb.column("ViewBlueprint:space_origin").to_pylist() if v)
+        if "TimePanelBlueprint:timeline" in rb.schema.names:
+            timelines.update(v[0] for v in rb.column("TimePanelBlueprint:timeline").to_pylist() if v)
+    assert {"/imu0/world", "/imu0/mag", "/imu0/log", "/imu0/series/heading_deg",
+            "/imu0/series/calib/hard_iron_uT", "/imu0/series/mag/nis"} <= origins
+    assert timelines == {"sensor_time"}
+
+
+def test_row_counts_follow_decimation(recording):
+    rows, records, settings = recording["rows"], recording["records"], recording["settings"]
+    t_last = records[-1][0].t_s
+    n_pose = math.floor(t_last * settings.pose_rate_hz) + 1  # one row per period, first at t = 0
+    for e in ["world/body", "series/attitude/euler_deg", "series/flags", "series/calib/hard_iron_uT",
+              "world/gravity", "series/temp_C"]:
+        assert abs(len(rows[f"/imu0/{e}"]) - n_pose) <= 1, e
+    # Mag-dependent rows only at pose times whose sample had a reading (mag at half the rate).
+    n_mag = len(rows["/imu0/series/mag/field_uT"])
+    assert 0.3 * n_pose <= n_mag <= 0.7 * n_pose
+    assert len(rows["/imu0/mag/current"]) == n_mag == len(rows["/imu0/world/field"])
+    # Clouds and ellipsoids once per ellipsoid period.
+    n_ell = math.floor(t_last / settings.ellipsoid_period_s) + 1
+    for e in ["mag/raw", "mag/calibrated", "mag/ellipsoid", "mag/sphere"]:
+        assert len(rows[f"/imu0/{e}"]) == n_ell, e
+    # The ring: cloud_rate_hz points per second, bounded by cloud_max_points.
+    raw = rows["/imu0/mag/raw"]
+    counts = [len(c["Points3D:positions"]) for _, c in raw]
+    assert counts[0] == 1
+    assert abs(counts[1] - (1 + settings.cloud_rate_hz * settings.ellipsoid_period_s)) <= 2
+    assert counts[-1] == settings.cloud_max_points
+    # Time series rows are multi-valued where documented.
+    assert all(len(c["Scalars:scalars"]) == 3 for _, c in rows["/imu0/series/attitude/euler_deg"])
+    assert all(len(c["Scalars:scalars"]) == 6 for _, c in rows["/imu0/series/calib/hard_iron_uT"])
+    assert all(len(c["Scalars:scalars"]) == 5 for _, c in rows["/imu0/series/flags"])
+
+
+def test_values_read_back(recording):
+    rows, records = recording["rows"], recording["records"]
+    by_t = {round(s.t_s, 6): (s, o) for s, o in records}
+    # Transform: rerun's quaternion is xyzw, ours wxyz.
+    for t, comps in rows["/imu0/world/body"][:10]:
+        _, out = by_t[round(t, 6)]
+        w, x, y, z = out.quat
+        np.testing.assert_allclose(comps["Transform3D:quaternion"][0], [x, y, z, w], atol=1e-6)
+    # Gravity in the world points down with unit length; the measured field lies on the expected one.
+    for _, comps in rows["/imu0/world/gravity"]:
+        np.testing.assert_allclose(comps["Arrows3D:vectors"][0], [0, 0, 1], atol=1e-5)
+    expected_field = [math.cos(math.radians(DIP_DEG)), 0.0, math.sin(math.radians(DIP_DEG))]
+    for _, comps in rows["/imu0/world/field"]:
+        np.testing.assert_allclose(comps["Arrows3D:vectors"][0], expected_field, atol=1e-5)
+    for _, comps in rows["/imu0/world/field_reference"]:
+        np.testing.assert_allclose(comps["Arrows3D:vectors"][0], expected_field, atol=1e-6)
+    # Euler angles and hard iron values.
+    t, comps = rows["/imu0/series/attitude/euler_deg"][5]
+    _, out = by_t[round(t, 6)]
+    np.testing.assert_allclose(comps["Scalars:scalars"], [out.yaw_deg, out.pitch_deg, out.roll_deg], atol=1e-9)
+    np.testing.assert_allclose(rows["/imu0/series/calib/hard_iron_uT"][0][1]["Scalars:scalars"],
+                               [12.0, -7.0, 20.0, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(rows["/imu0/series/calib/soft_iron_diag"][0][1]["Scalars:scalars"], np.diag(C_TRUE))
+    # Calibrated cloud on the sphere of the field; the raw cloud on the fitted ellipsoid.
+    _, cal = rows["/imu0/mag/calibrated"][-1]
+    norms = np.linalg.norm(np.array(cal["Points3D:positions"]), axis=1)
+    np.testing.assert_allclose(norms, FIELD_UT, rtol=1e-5)
+    _, ell = rows["/imu0/mag/ellipsoid"][-1]
+    np.testing.assert_allclose(ell["Ellipsoids3D:centers"][0], B_TRUE, atol=1e-5)
+    s = np.linalg.svd(np.linalg.inv(C_TRUE), compute_uv=False)
+    np.testing.assert_allclose(sorted(ell["Ellipsoids3D:half_sizes"][0]), sorted(FIELD_UT * s), rtol=1e-5)
+    _, sph = rows["/imu0/mag/sphere"][-1]
+    np.testing.assert_allclose(sph["Ellipsoids3D:half_sizes"][0], [FIELD_UT] * 3, rtol=1e-6)
+
+
+def test_raw_ellipsoid_contains_the_raw_readings():
+    centre, half, q = raw_ellipsoid(C_TRUE, B_TRUE, FIELD_UT)
+    R = quat_to_rotmat(q)
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(50, 3))
+    m *= FIELD_UT / np.linalg.norm(m, axis=1, keepdims=True)
+    H = m @ np.linalg.inv(C_TRUE).T + B_TRUE
+    local = (H - centre) @ R  # into the ellipsoid's axes
+    np.testing.assert_allclose(np.sum((local / half) ** 2, axis=1), 1.0, rtol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_disturbance_latched_and_text_lines(recording):
+    rows, records = recording["rows"], recording["records"]
+    t_dist = records[301][0].t_s  # one step only, between two pose rows
+    flags = rows["/imu0/series/flags"]
+    after = [c["Scalars:scalars"][0] for t, c in flags if t >= t_dist][0]
+    before = [c["Scalars:scalars"][0] for t, c in flags if t < t_dist]
+    assert after == 1.0 and set(before) == {0.0}
+    texts = [(t, c["TextLog:text"][0], c["TextLog:level"][0]) for t, c in rows["/imu0/log"]]
+    messages = [m for _, m, _ in texts]
+    assert "sink test finished" in messages
+    assert any(m.startswith("calibration none -> COARSE") for m in messages)
+    assert any("-> GOOD" in m for m in messages)
+    assert any(m.startswith("magnetic disturbance flagged") and lvl == "WARN" for _, m, lvl in texts)
+    assert ("sink test finished", "WARN") in [(m, lvl) for _, m, lvl in texts]
+
+
+def test_bad_specs_rejected(tmp_path):
+    for bad in ["", "file.rrd", "save:", "save:/nonexistent-dir-xyz/a.rrd", f"save:{tmp_path}",
+                "connect:http://127.0.0.1:9876", "connect:rerun+http://127.0.0.1:9876/", "spawn:abc",
+                "spawn:70000", "serve"]:
+        with pytest.raises(ValueError, match="Accepted forms: save:FILE.rrd"):
+            RerunSink(bad)
+    with pytest.raises(ValueError):
+        RerunSettings(pose_rate_hz=0.0)
+    with pytest.raises(ValueError):
+        RerunSettings(cloud_max_points=0)
+    assert parse_spec("connect").url == "rerun+http://127.0.0.1:9876/proxy"
+    assert parse_spec("spawn").port == 9876
+
+
+def test_connect_without_listener_is_a_clear_error():
+    port = _free_port()
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match=f"127.0.0.1:{port}"):
+        RerunSink(f"connect:rerun+http://127.0.0.1:{port}/proxy")
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_spawned_viewer_binds_loopback_only():
+    cmd = viewer_command("rerun", 9999)
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
+    assert "--port=9999" in cmd
+
+
+def test_close_idempotent_and_logging_after_close_ignored(tmp_path):
+    path = tmp_path / "tmp.rrd"
+    sink = RerunSink(f"save:{path}")
+    records = synthetic(1.0, 100.0)
+    for s, o in records:
+        sink.log_step("dev", s, o)
+    sink.close()
+    size = path.stat().st_size
+    sink.close()
+    for s, o in synthetic(1.0, 100.0, t0=1.0):
+        sink.log_step("dev", s, o)
+    sink.log_text("dev", "info", "late")
+    sink.close()
+    assert sink.closed and sink.errors == 0
+    assert path.stat().st_size == size
+    rows, _, _ = read_rrd(path)
+    assert max(t for t, _ in rows["/dev/world/body"]) < 1.0
+
+
+def test_two_devices_time_reset_and_no_filter_output(tmp_path):
+    path = tmp_path / "tmp.rrd"
+    with RerunSink(f"save:{path}", settings=RerunSettings(series_send_period_s=0.5)) as sink:
+        for s, o in synthetic(2.0, 100.0, t0=100.0):
+            sink.log_step("imu/a b", s, o)  # sanitised to imu_a_b
+        for s, o in synthetic(1.0, 100.0, t0=0.0):  # time went back (replay restarted)
+            sink.log_step("imu/a b", s, o)
+        for s, _ in synthetic(1.0, 100.0):
+            sink.log_step("imu1", s, None)  # filter not initialised yet: sensor rows only
+    assert sink.errors == 0
+    rows, _, reader = read_rrd(path)
+    body_t = [t for t, _ in rows["/imu_a_b/world/body"]]
+    assert min(body_t) < 1.0 and max(body_t) >= 101.9
+    assert any("sensor time went back" in c["TextLog:text"][0] for _, c in rows["/imu_a_b/log"])
+    assert "/imu1/world/body" not in rows
+    assert abs(len(rows["/imu1/series/temp_C"]) - 30) <= 1
+    assert "/imu1/series/mag/field_uT" not in rows  # |M| needs a calibration
+    assert len(rows["/imu1/mag/raw"]) >= 1
+    assert len(reader.blueprints()) >= 1
+
+
+def test_malformed_records_are_counted_not_fatal(tmp_path):
+    path = tmp_path / "tmp.rrd"
+    records = synthetic(2.0, 100.0)
+    bad = {50: lambda o: dataclasses.replace(o, attitude_sigma_deg=np.zeros(2)),  # wrong shape
+           80: lambda o: dataclasses.replace(o, calibration=dataclasses.replace(o.calibration, coverage="bad")),
+           110: lambda o: dataclasses.replace(o, quat=np.array([math.nan, 0.0, 0.0, 0.0]))}
+    with RerunSink(f"save:{path}", settings=RerunSettings(pose_rate_hz=1000.0)) as sink:
+        for k, (s, o) in enumerate(records):
+            sink.log_step("imu0", s, bad[k](o) if k in bad else o)
+    assert sink.errors == 2  # the NaN quaternion is no error: that row just has no pose
+    rows, _, _ = read_rrd(path)
+    assert len(rows["/imu0/world/body"]) == len(records) - 3
+    assert len(rows["/imu0/series/temp_C"]) == len(records) - 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_connect_streams_to_a_loopback_server(tmp_path):
+    """A real viewer-side process (``rerun --save``) on 127.0.0.1 receives the stream."""
+    rerun_exe = Path(sys.executable).with_name("rerun")
+    if not rerun_exe.exists():
+        pytest.skip("rerun executable not in the venv")
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    # Own process group: the venv's `rerun` is a launcher that starts the real binary as a child.
+    proc = subprocess.Popen([str(rerun_exe), "--bind", "127.0.0.1", f"--port={port}", "--save", str(received)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            pytest.fail("rerun server did not start")
+        with RerunSink(f"connect:rerun+http://127.0.0.1:{port}/proxy", recording_id="conn") as sink:
+            for s, o in synthetic(1.0, 100.0):
+                sink.log_step("imu0", s, o)
+        assert sink.errors == 0
+        rows: dict = {}
+        while time.monotonic() < deadline:
+            if received.exists() and received.stat().st_size > 0:
+                try:
+                    rows, _, _ = read_rrd(received)
+                except Exception:
+                    rows = {}
+                if len(rows.get("/imu0/world/body", [])) >= 29:
+                    break
+            time.sleep(0.2)
+        assert abs(len(rows["/imu0/world/body"]) - 30) <= 1
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)  # the group of the process this test started
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
