@@ -27,7 +27,7 @@ from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, wmm_reference
 from ahrs.index import IDX
 from ahrs.models import accel_rows, attitude_transition, field_world, mag_rows
-from ahrs.quat import quat_from_rotvec, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat, skew
+from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat, skew
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
 from calib.model import SYM6_INDEX, HardSoftIron, mat_to_sym6, sym6_to_mat
 
@@ -99,7 +99,11 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
             Ka -= np.outer(down_body, down_body @ Ka)
         self.x = K @ y
         I_KH = self._I - K @ H
-        P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
+        if R.ndim == 1:  # diagonal R given as its diagonal
+            KRKt = (K * R) @ K.T
+        else:
+            KRKt = K @ R @ K.T
+        P = I_KH @ self.P @ I_KH.T + KRKt
         self.P = 0.5 * (P + P.T)
         self.y, self.S, self.SI, self.K = y, S, SI, K
         self.nis = float(y @ SI @ y)
@@ -134,6 +138,9 @@ class AhrsFilter:
         self._dip_known = base is not None
         self._base_ref = (self._ref, self._ref_final)
         self._learning_enabled = settings.online_calibration
+        if not settings.update_rate_hz > 0.0:
+            raise ValueError(f"update_rate_hz must be positive, got {settings.update_rate_hz!r}")
+        self._update_period = 1.0 / settings.update_rate_hz
         qd = np.zeros(IDX.dim)
         qd[IDX.attitude] = settings.gyro_noise_rad_s_sqrt_hz**2
         qd[IDX.gyro_bias] = settings.gyro_bias_walk_rad_s2_sqrt_hz**2
@@ -157,6 +164,11 @@ class AhrsFilter:
         self._gyro_interval: np.ndarray | None = None
         self._yaw_from_mag = False
         self._reinit_attitude = False
+        self._pend_dt = 0.0
+        self._pend_w = np.zeros(3)
+        self._last_mag_update_t = -math.inf
+        self._accel_disturbed = False
+        self._mag_disturbed = False
         self._rest_s = 0.0
         self._rest_sum = np.zeros(3)
         self._rest_n = 0
@@ -369,7 +381,7 @@ class AhrsFilter:
             self._t = t_s
             dt = 0.0
         elif dt > 0.0:
-            self._predict(dt)
+            self._integrate(dt)
             self._t = t_s
         if self._reinit_attitude and accel is not None:
             self._reinit_attitude = not self._initialise(accel, mag)
@@ -382,6 +394,21 @@ class AhrsFilter:
 
         s = self.settings
         ekf = self._ekf
+        # Covariance prediction and measurement updates run at most at update_rate_hz (as
+        # PX4's EKF2 runs on a down-sampled IMU); the quaternion is integrated every sample.
+        # A magnetometer reading forces an update when none was fused for a period, so
+        # slow magnetometers lose nothing.
+        period = self._update_period
+        due = self._pend_dt >= period * 0.999 or (
+            mag is not None and t_s - self._last_mag_update_t >= period * 0.999)
+        if not due and self._yaw_from_mag:
+            return self._output(t_s, None, None, None, None, self._accel_disturbed, self._mag_disturbed)
+        if self._pend_dt > 0.0:
+            self._predict(self._pend_dt, self._pend_w)
+            self._pend_dt = 0.0
+            self._pend_w = np.zeros(3)
+        if mag is not None:
+            self._last_mag_update_t = t_s
         if mag is not None and not self._yaw_from_mag:
             self._snap_yaw_to_mag(mag)
         Rt = quat_to_rotmat(self._q).T
@@ -448,7 +475,7 @@ class AhrsFilter:
                     S = S[np.ix_(keep, keep)]
                 mask = self._gain_mask(mag_ok and self._mag_learn_ok)
                 acc_rows = 3 if (accel is not None and not accel_disturbed) else 0
-                ekf.update_masked(y, H, np.diag(Rd), PHT, S, mask, acc_rows, Rt[:, 2])
+                ekf.update_masked(y, H, Rd, PHT, S, mask, acc_rows, Rt[:, 2])
                 self._inject(ekf.x)
 
         # ---- calibration seeding (background batch fits)
@@ -458,27 +485,34 @@ class AhrsFilter:
             if decision is not None:
                 self._apply_seed(decision, mag)
 
-        return self._output(t_s, accel_nis, mag_nis, acc_y, mag_y, accel_disturbed, mag_disturbed,
+        if accel is not None:
+            self._accel_disturbed = accel_disturbed
+        if mag is not None:
+            self._mag_disturbed = mag_disturbed
+        return self._output(t_s, accel_nis, mag_nis, acc_y, mag_y, self._accel_disturbed, self._mag_disturbed,
                             mag_used=mag_ok, accel_used=accel is not None and not accel_disturbed)
 
     # ------------------------------------------------------------------ pieces
-    def _predict(self, dt: float) -> None:
+    def _integrate(self, dt: float) -> None:
+        """Nominal attitude over one sample interval; the rotation is kept for the next
+        covariance prediction."""
+        if self._gyro_interval is not None:
+            wdt = (self._gyro_interval - self._bg) * dt
+            self._q = quat_mul_exp(self._q, wdt)
+            self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
+            self._pend_w = self._pend_w + wdt
+        self._pend_dt += dt
+
+    def _predict(self, dt: float, wdt: np.ndarray) -> None:
+        """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
         s = self.settings
         P = self._ekf.P
         a, g = IDX.attitude, IDX.gyro_bias
-        if self._gyro is not None:
-            w = self._gyro_interval - self._bg
-            wdt = w * dt
-            self._q = quat_normalize(quat_mul(self._q, quat_from_rotvec(wdt)))
-            # first-order exp(-[w dt]x): the angle per step is small (< 0.05 rad)
-            Ftt = attitude_transition(wdt)
-            self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
-            # structured F P F^T: F = I except the attitude rows [Ftt, -I dt, 0]
-            A = Ftt @ P[a, :] - dt * P[g, :]
-            Aa = A[:, a] @ Ftt.T - dt * A[:, g]
-        else:
-            A = P[a, :] - dt * P[g, :]
-            Aa = A[:, a] - dt * A[:, g]
+        # first-order exp(-[w dt]x): the angle per prediction is small (< 0.05 rad)
+        Ftt = attitude_transition(wdt)
+        A = Ftt @ P[a, :] - dt * P[g, :]
+        Aa = A[:, a] @ Ftt.T - dt * A[:, g]
+        # structured F P F^T: F = I except the attitude rows [Ftt, -I dt, 0]
         P[a, :] = A
         P[:, a] = A.T
         P[a, a] = Aa
@@ -516,6 +550,8 @@ class AhrsFilter:
         is re-initialised from the next accelerometer (and magnetometer) reading; gyro
         bias and calibration are kept."""
         self._reinit_attitude = True
+        self._pend_dt = 0.0
+        self._pend_w = np.zeros(3)
         self._gyro = None
         self._gyro_interval = None
         self._rest_s = 0.0
@@ -617,7 +653,7 @@ class AhrsFilter:
 
     def _inject(self, dx: np.ndarray) -> None:
         """Fold the error state into the nominal state and reset it."""
-        self._q = quat_normalize(quat_mul(self._q, quat_from_rotvec(dx[IDX.attitude])))
+        self._q = quat_mul_exp(self._q, dx)  # the first 3 entries: IDX.attitude
         self._bg = self._bg + dx[IDX.gyro_bias]
         if dx[6:].any():
             ddip = float(dx[15])  # IDX.field_dip

@@ -146,3 +146,25 @@ def euler_deg_to_quat(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.n
             ]
         )
     )
+
+
+def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``normalize(q * exp(theta))`` in one pass of float arithmetic (the filter's hot path:
+    gyro integration and error injection), scalar part kept >= 0."""
+    tx, ty, tz = float(theta[0]), float(theta[1]), float(theta[2])
+    a2 = tx * tx + ty * ty + tz * tz
+    if a2 < 1e-18:
+        dw, s = 1.0 - a2 / 8.0, 0.5
+    else:
+        angle = math.sqrt(a2)
+        dw, s = math.cos(0.5 * angle), math.sin(0.5 * angle) / angle
+    dx, dy, dz = s * tx, s * ty, s * tz
+    pw, px, py, pz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    w = pw * dw - px * dx - py * dy - pz * dz
+    x = pw * dx + px * dw + py * dz - pz * dy
+    y = pw * dy - px * dz + py * dw + pz * dx
+    z = pw * dz + px * dy - py * dx + pz * dw
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return np.array([w / n, x / n, y / n, z / n])

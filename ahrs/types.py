@@ -75,6 +75,7 @@ class FilterSettings:
     rest_accel_m_s2: float = 0.3  # rest: specific force within this of its low-passed value
     rest_min_s: float = 1.0  # rest: that long before the rate is taken as gyro bias
     gravity_m_s2: float = 9.80665
+    update_rate_hz: float = 100.0  # covariance prediction and accel/mag updates at most this often
     max_dt_s: float = 0.5  # larger steps are gaps: covariance grows, no integration across
 
 
