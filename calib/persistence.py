@@ -36,12 +36,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from calib.atomicfile import atomic_text_writer
 from calib.model import HardSoftIron
 from calib.quality import Quality
 from calib.temperature import TemperatureModel
@@ -266,30 +266,11 @@ def save_calibration(path: str | os.PathLike, record: CalibrationRecord) -> None
         text = json.dumps(record_to_dict(record), indent=2, allow_nan=False) + "\n"
     except (TypeError, ValueError, AttributeError) as e:
         raise CalibrationFileError(f"{path}: cannot serialise the calibration: {e}") from None
-    directory = os.path.dirname(os.path.abspath(path))
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            os.fchmod(f.fileno(), 0o644)
+        with atomic_text_writer(path) as f:
             f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        tmp = None
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
     except OSError as e:
         raise CalibrationFileError(f"{path}: cannot write calibration: {e.strerror or e}") from None
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
 
 
 def load_calibration(path: str | os.PathLike) -> CalibrationRecord:

@@ -17,11 +17,11 @@ import csv
 import math
 import os
 import sys
-import tempfile
 from datetime import datetime, timezone
 
 import numpy as np
 
+from calib.atomicfile import atomic_text_writer
 from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
 from calib.quality import Quality, quality_report
@@ -220,41 +220,27 @@ def _cmd_apply(args) -> int:
     rec = load_calibration(args.calfile)
     # First pass: validate the whole recording with the shared reader (errors name file:line).
     _read_all(args.input)
-    directory = os.path.dirname(os.path.abspath(args.output))
-    tmp = None
     n_cal = 0
     try:
-        with open(args.input, newline="", encoding="utf-8") as fin:
+        with open(args.input, newline="", encoding="utf-8") as fin, \
+                atomic_text_writer(args.output, newline="") as fout:
             reader = csv.reader(fin)
             header = next(reader)
             cols = {name.strip(): i for i, name in enumerate(header)}
             idx = [cols.get(c) for c in ("mx", "my", "mz")]
-            fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(args.output) + ".", suffix=".tmp")
-            with os.fdopen(fd, "w", newline="", encoding="utf-8") as fout:
-                os.fchmod(fout.fileno(), 0o644)
-                writer = csv.writer(fout, lineterminator="\n")
-                writer.writerow(header)
-                for row in reader:
-                    if None not in idx and all(i < len(row) for i in idx):
-                        vals = [_finite_cell(row[i]) for i in idx]
-                        if None not in vals:
-                            m = rec.calibration.apply(np.array(vals))
-                            for i, v in zip(idx, m):
-                                row[i] = repr(float(v))
-                            n_cal += 1
-                    writer.writerow(row)
-                fout.flush()
-                os.fsync(fout.fileno())
-        os.replace(tmp, args.output)
-        tmp = None
+            writer = csv.writer(fout, lineterminator="\n")
+            writer.writerow(header)
+            for row in reader:
+                if None not in idx and all(i < len(row) for i in idx):
+                    vals = [_finite_cell(row[i]) for i in idx]
+                    if None not in vals:
+                        m = rec.calibration.apply(np.array(vals))
+                        for i, v in zip(idx, m):
+                            row[i] = repr(float(v))
+                        n_cal += 1
+                writer.writerow(row)
     except OSError as e:
         raise _UsageError(f"{getattr(e, 'filename', None) or args.output}: {e.strerror or e}") from None
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
     print(f"calibrated {n_cal} magnetometer rows of {args.input} -> {args.output}", file=sys.stdout)
     return EXIT_OK
 

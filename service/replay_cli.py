@@ -17,10 +17,10 @@ import csv
 import datetime as dt
 import os
 import sys
-import tempfile
 
 from ahrs.filter import AhrsFilter
 from ahrs.types import FilterSettings, Location
+from calib.atomicfile import atomic_text_writer
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
 from drivers.recording import RecordingError, RecordingReader
 
@@ -78,32 +78,23 @@ def replay(args) -> int:
     f = AhrsFilter(settings)
     if start is not None:
         f.load_calibration(start.calibration, field_uT=start.field_uT)
-    out_dir = os.path.dirname(os.path.abspath(args.output)) or "."
     rows = 0
     with open(args.input, newline="", encoding="utf-8") as fin, \
-            tempfile.NamedTemporaryFile("w", dir=out_dir, prefix=".replay-", suffix=".csv", delete=False,
-                                        newline="", encoding="utf-8") as fout:
-        tmp = fout.name
-        try:
-            reader = RecordingReader(fin, name=args.input)
-            w = csv.writer(fout, lineterminator="\n")
-            w.writerow(OUTPUT_COLUMNS)
-            for s in reader:
-                out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
-                rows += 1
-                if out is None:
-                    w.writerow([_fmt(s.t_s)] + [""] * (len(OUTPUT_COLUMNS) - 1))
-                    continue
-                heading = out.heading_true_deg if out.heading_true_deg is not None else out.heading_mag_deg
-                q = out.quat
-                w.writerow([_fmt(s.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(out.yaw_deg),
-                            _fmt(out.pitch_deg), _fmt(out.roll_deg), _fmt(heading), int(out.calibration.status),
-                            int(out.mag_disturbed)])
-        except BaseException:
-            fout.close()
-            os.unlink(tmp)
-            raise
-    os.replace(tmp, args.output)
+            atomic_text_writer(args.output, newline="") as fout:
+        reader = RecordingReader(fin, name=args.input)
+        w = csv.writer(fout, lineterminator="\n")
+        w.writerow(OUTPUT_COLUMNS)
+        for s in reader:
+            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+            rows += 1
+            if out is None:
+                w.writerow([_fmt(s.t_s)] + [""] * (len(OUTPUT_COLUMNS) - 1))
+                continue
+            heading = out.heading_true_deg if out.heading_true_deg is not None else out.heading_mag_deg
+            q = out.quat
+            w.writerow([_fmt(s.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(out.yaw_deg),
+                        _fmt(out.pitch_deg), _fmt(out.roll_deg), _fmt(heading), int(out.calibration.status),
+                        int(out.mag_disturbed)])
     st = reader.stats
     est = f.calibration_estimate()
     print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "
