@@ -56,14 +56,12 @@ def run_ours(ch, settings: FilterSettings, learn_idx: int):
 def run_vqf(ch):
     from vqf import VQF
 
-    cal_true = [ch.true_calibration(i) for i in (0,)]
     # apply the (possibly time-varying) true calibration per sample
     C = ch.soft_iron_C_true
     mag = (ch.mag_uT - ch.hard_iron_true_uT) @ C.T
     mag = np.where(np.isnan(mag), 0.0, mag)  # VQF: zeros mean "no mag sample"
     v = VQF(float(ch.t_s[1] - ch.t_s[0]))
     out = v.updateBatch(np.ascontiguousarray(ch.gyro_rad_s), np.ascontiguousarray(ch.accel_m_s2), np.ascontiguousarray(mag))
-    del cal_true
     return qmul(np.tile(_Q_ENU_TO_NED, (len(ch.t_s), 1)), out["quat9D"])
 
 
@@ -86,12 +84,16 @@ def main(argv=None) -> int:
         for seed in (int(s) for s in args.seeds.split(",")):
             ch = simulate(SimSettings(scenario=scen, seed=seed), args.duration)
             li = int(args.learn * 200.0)
-            q, cal60, _, us, _, _ = run_ours(ch, FilterSettings(), li)
+            q, cal60, cal_end, us, _, _ = run_ours(ch, FilterSettings(), li)
+            ci = li
+            if scen == "attached_magnet":
+                # the magnet is clipped on at 60 s: judge the re-learned calibration at the end
+                cal60, ci = cal_end, len(ch.t_s) - 1
             qv = run_vqf(ch)
             sl = slice(li, None)
             _, h, inc = errors_deg(q[sl], ch.quat_true[sl])
             _, hv, incv = errors_deg(qv[sl], ch.quat_true[sl])
-            b_err = float(np.linalg.norm(cal60.b_uT - ch.hard_iron_true_uT[li]))
+            b_err = float(np.linalg.norm(cal60.b_uT - ch.hard_iron_true_uT[ci]))
             Ct = ch.soft_iron_C_true
             c_err = 100.0 * float(np.linalg.norm(cal60.C - Ct) / np.linalg.norm(Ct))
             r = rmse(h) / rmse(hv)
@@ -102,6 +104,8 @@ def main(argv=None) -> int:
     print(f"\nworst hard-iron error {worst_b:.3f} uT (target <= 1), worst soft-iron error {worst_c:.2f} % "
           f"(target <= 2), median heading ratio {np.median(ratios):.2f}, worst {max(ratios):.2f} (target <= 1.2)")
     print("VQF* = VQF 2.x 9D defaults fed the magnetometer corrected with the TRUE calibration.")
+    print("attached_magnet: a sensor-fixed +(25,-15,10) uT hard iron appears at 60 s; its calibration "
+          "errors are taken at the end of the run (re-learned), not at 60 s.")
     return 0
 
 
