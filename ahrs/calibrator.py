@@ -39,6 +39,7 @@ class CalibratorSettings:
     fit_interval_s: float = 2.0  # how often a background fit is tried while collecting
     sphere_min_coverage: float = 0.25  # share of direction bins for a sphere fit
     ellipsoid_min_coverage: float = 0.45  # share of direction bins for an ellipsoid fit
+    ellipsoid_fallback_coverage: float = 0.35  # ... or this much when a sphere cannot explain the data
     min_samples: int = 60
     n_bins: int = 100
     per_bin: int = 6
@@ -176,13 +177,15 @@ class MagCalibrator:
         fit, why = None, ""
         # sphere first; the ellipsoid when coverage allows (or when a sphere cannot
         # explain the data: strong soft iron)
-        models = ("ellipsoid",) if cov >= s.ellipsoid_min_coverage else ("sphere", "ellipsoid")
+        if cov >= s.ellipsoid_min_coverage:
+            models: tuple[str, ...] = ("ellipsoid",)
+        elif cov >= s.ellipsoid_fallback_coverage:
+            models = ("sphere", "ellipsoid")
+        else:
+            models = ("sphere",)
         for model in models:
             try:
-                if model == "ellipsoid":
-                    cand = fit_ellipsoid(raw, normalize=field_uT if field_uT else "field")
-                else:
-                    cand = fit_sphere(raw)
+                cand, raw_used = self._robust_fit(model, raw, field_uT)
             except FitError as e:
                 why = f"fit failed: {e}"
                 continue
@@ -194,6 +197,7 @@ class MagCalibrator:
         if fit is None:
             self.last_reason = why
             return None
+        raw = raw_used
         cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
         if self.state == "collecting" or (field_uT is None and fit.model == "ellipsoid"):
             # the first fit seeds the EKF; the first ellipsoid fit also fixes the scale
@@ -211,6 +215,24 @@ class MagCalibrator:
             return SeedDecision(fit, cal, self.last_reason)
         self.last_reason = f"fresh {fit.model} fit agrees with the online estimate"
         return None
+
+    @staticmethod
+    def _fit(model: str, raw: np.ndarray, field_uT: float | None) -> FitResult:
+        if model == "ellipsoid":
+            return fit_ellipsoid(raw, normalize=field_uT if field_uT else "field")
+        return fit_sphere(raw)
+
+    def _robust_fit(self, model: str, raw: np.ndarray, field_uT: float | None) -> tuple[FitResult, np.ndarray]:
+        """Fit, drop the samples far off the fitted surface (a magnet that passed while
+        they were collected), fit again on the rest."""
+        fit = self._fit(model, raw, field_uT)
+        r = np.linalg.norm(fit.calibration.apply(raw), axis=1) - fit.field_uT
+        limit = max(3.0 * fit.residual_uT_rms, 0.02 * fit.field_uT)
+        keep = np.abs(r) <= limit
+        if keep.all() or keep.sum() < max(self.settings.min_samples, 0.8 * len(raw)):
+            return fit, raw
+        raw = raw[keep]
+        return self._fit(model, raw, field_uT), raw
 
     def _watch_sensor_fixed(
         self, t_s: float, raw_uT: np.ndarray, C: np.ndarray, b_uT: np.ndarray, rotating: bool, field_uT: float | None

@@ -637,9 +637,13 @@ class AhrsFilter:
         if not calibrated or F <= 0.0:
             return False, True, sig2
         r = F / ref.strength_uT - 1.0
-        self._resid_ewma = r * r if self._resid_ewma is None else 0.995 * self._resid_ewma + 0.005 * r * r
         dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ Rt[:, 2]) / F))))
-        if abs(r) > s.mag_strength_tolerance or abs(dip - self._dip_deg()) > s.mag_dip_tolerance_deg:
+        # the strength test tightens with the calibration's own residual: a good calibration
+        # in a clean field sees small disturbances that a coarse one must let through
+        tol = s.mag_strength_tolerance
+        if self._resid_ewma is not None:
+            tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self._resid_ewma)))
+        if abs(r) > tol or abs(dip - self._dip_deg()) > s.mag_dip_tolerance_deg:
             self._mag_bad_s += dt
             self._mag_learn_ok = False
             if self._mag_bad_s < s.mag_disturbance_timeout_s:
@@ -649,6 +653,7 @@ class AhrsFilter:
             # magnetometer again for heading, with less weight, but learn nothing from it
             return True, True, 9.0 * sig2
         self._mag_bad_s = 0.0
+        self._resid_ewma = r * r if self._resid_ewma is None else 0.995 * self._resid_ewma + 0.005 * r * r
         return False, True, sig2
 
     def _inject(self, dx: np.ndarray) -> None:

@@ -62,6 +62,7 @@ class FilterSettings:
     mag_disturbance_timeout_s: float = 30.0  # strength/dip off this long: use it again (weakly), learn nothing
     mag_tilt_coupling: bool = True  # False: the magnetometer corrects heading only, not tilt
     mag_strength_tolerance: float = 0.12  # |M| outside (1 +- tol) * reference: disturbed
+    mag_strength_tolerance_min: float = 0.04  # ... tightened down to this with a small residual
     mag_dip_tolerance_deg: float = 6.0  # dip outside reference +- tol: disturbed
     hard_iron_walk_uT_sqrt_s: float = 0.02  # slow drift allowed for b (temperature)
     soft_iron_walk_per_sqrt_s: float = 2.0e-5  # slow drift allowed for C
