@@ -164,6 +164,9 @@ class AhrsFilter:
         self._gyro_interval: np.ndarray | None = None
         self._yaw_from_mag = False
         self._reinit_attitude = False
+        self._qg: np.ndarray | None = None  # gyro-only strapdown for the accel low-pass
+        self._acc_I_lp = np.zeros(3)
+        self._acc_lp_t: float | None = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
         self._last_mag_update_t = -math.inf
@@ -425,9 +428,11 @@ class AhrsFilter:
             Rd = np.empty(n_rows)
             r = 0
             if accel is not None:
+                na = math.sqrt(float(accel @ accel))
+                if s.accel_lp_tau_s > 0.0:
+                    accel = self._accel_lowpass(accel, t_s)
                 h = accel_rows(Rt, s.gravity_m_s2, H[0:3])
                 acc_y = y[0:3] = accel - h
-                na = math.sqrt(float(accel @ accel))
                 sig = s.accel_noise_m_s2 + s.accel_motion_gain * abs(na - s.gravity_m_s2)
                 if self._rest_s > 0.5:
                     sig *= 0.5
@@ -499,9 +504,29 @@ class AhrsFilter:
         if self._gyro_interval is not None:
             wdt = (self._gyro_interval - self._bg) * dt
             self._q = quat_mul_exp(self._q, wdt)
+            if self._qg is not None:
+                self._qg = quat_mul_exp(self._qg, wdt)
             self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             self._pend_w = self._pend_w + wdt
         self._pend_dt += dt
+
+    def _accel_lowpass(self, accel: np.ndarray, t_s: float) -> np.ndarray:
+        """VQF's approach to linear acceleration: low-pass the specific force (time constant
+        ``accel_lp_tau_s``) in an inertial frame propagated by the gyro alone, where motion
+        accelerations (and the centripetal terms of rotations) average out and gravity does
+        not; return it in the current body frame. Reference: D. Laidig, T. Seel, "VQF:
+        Highly accurate IMU orientation estimation with bias estimation and magnetic
+        disturbance rejection", Information Fusion 91, 2023, sec. 3.1."""
+        if self._qg is None or self._acc_lp_t is None:
+            self._qg = np.array([1.0, 0.0, 0.0, 0.0])
+            self._acc_I_lp = accel.copy()
+            self._acc_lp_t = t_s
+            return accel
+        Rg = quat_to_rotmat(self._qg)
+        k = min(1.0, max(0.0, t_s - self._acc_lp_t) / self.settings.accel_lp_tau_s)
+        self._acc_lp_t = t_s
+        self._acc_I_lp += k * (Rg @ accel - self._acc_I_lp)
+        return Rg.T @ self._acc_I_lp
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
         """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
@@ -550,6 +575,8 @@ class AhrsFilter:
         is re-initialised from the next accelerometer (and magnetometer) reading; gyro
         bias and calibration are kept."""
         self._reinit_attitude = True
+        self._qg = None
+        self._acc_lp_t = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
         self._gyro = None
@@ -621,6 +648,12 @@ class AhrsFilter:
         """
         s = self.settings
         self._mag_learn_ok = True
+        if s.mag_delay_s and self._gyro_interval is not None:
+            # the reading shows the body as it was mag_delay_s ago: a world-fixed field seen
+            # in the body turns by -w x m; bring the (hard-iron free) reading forward
+            wv = self._gyro_interval - self._bg
+            m0 = mag - self._b
+            mag = self._b + m0 - s.mag_delay_s * (self._D @ np.cross(wv, self._C @ m0))
         M = self._C @ (mag - self._b)
         F = math.sqrt(float(M @ M))
         if self._ref is None:

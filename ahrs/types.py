@@ -55,8 +55,10 @@ class FilterSettings:
     gyro_bias_init_sigma_rad_s: float = 0.02
     accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion
     accel_motion_gain: float = 4.0  # extra accel sigma per m/s^2 of |a| - g
+    accel_lp_tau_s: float = 3.0  # > 0: use the specific force low-passed in a gyro-propagated inertial frame (VQF)
     accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
     mag_noise_uT: float = 1.0  # per sample
+    mag_delay_s: float = 0.0  # the magnetometer reading lags the gyro by this much (rotated forward)
     mag_gate_nis: float = 40.0  # innovation test for magnetic disturbance (3 dof)
     mag_gate_timeout_s: float = 2.0  # rejected by the innovation test alone this long: re-acquire heading
     mag_disturbance_timeout_s: float = 30.0  # strength/dip off this long: use it again (weakly), learn nothing

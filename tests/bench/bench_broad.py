@@ -20,6 +20,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -33,6 +34,13 @@ from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
+
+# One parameter set for all 25 trials: the IMU of BROAD (not a VN-100) has a magnetometer
+# that lags its gyro by about 14 ms (4 samples, measured by cross-correlation on 7 trials)
+# and a lab field that varies by about +-10 %, so the magnetometer gets less weight and
+# corrects heading only.
+BROAD_SETTINGS = FilterSettings(accel_lp_tau_s=3.0, accel_motion_gain=0.0, mag_delay_s=0.014,
+                                mag_tilt_coupling=False, mag_noise_uT=3.0)
 
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
@@ -80,7 +88,7 @@ def main(argv=None) -> int:
     if not files:
         print(f"BROAD data not found in {args.data}: benchmark skipped")
         return 0
-    settings = FilterSettings(online_calibration=not args.no_online_calibration)
+    settings = BROAD_SETTINGS if not args.no_online_calibration else replace(BROAD_SETTINGS, online_calibration=False)
     print(header("BROAD (25 trials): mean RMSE over trials, degrees"))
     start = "no calibration" if args.uncalibrated_start else "identity calibration (data pre-calibrated)"
     print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}")
