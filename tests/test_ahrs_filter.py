@@ -22,20 +22,20 @@ def _run(ch, f: AhrsFilter, every=None):
     return outs
 
 
-def _heading_err_deg(out, q_true):
-    # world-frame error about the vertical: e = q_est * q_true^-1
+def _error_wz(out, q_true):
+    """w and z of the world-frame error quaternion e = q_est * q_true^-1."""
     w1, x1, y1, z1 = out.quat
     w2, x2, y2, z2 = q_true[0], -q_true[1], -q_true[2], -q_true[3]
-    ew = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    ez = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    return w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+
+
+def _heading_err_deg(out, q_true):
+    ew, ez = _error_wz(out, q_true)
     return math.degrees(2 * math.atan2(abs(ez), abs(ew)))
 
 
 def _tilt_err_deg(out, q_true):
-    w1, x1, y1, z1 = out.quat
-    w2, x2, y2, z2 = q_true[0], -q_true[1], -q_true[2], -q_true[3]
-    ew = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    ez = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    ew, ez = _error_wz(out, q_true)
     return math.degrees(2 * math.acos(min(1.0, math.sqrt(ew * ew + ez * ez))))
 
 

@@ -23,6 +23,7 @@ from drivers.checksum import append_checksum
 from drivers.recording import RecordingWriter
 from drivers.sample import Sample
 from drivers.vn100_ascii import format_vnimu
+from service.testing import wait_until
 
 
 @contextlib.contextmanager
@@ -47,12 +48,7 @@ def collect(dev, n: int, timeout_s: float = 3.0) -> list[Sample]:
 
 
 def wait_for(cond, timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
+    return bool(wait_until(cond, timeout_s, interval_s=0.01))
 
 
 # -- time line ---------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from drivers import DeviceClosed, DeviceNotConnected, open_device
 from drivers.fake_vn100 import FakeVn100
 from drivers.sample import Sample
 from drivers.vn100 import HsiControl, VnCommandError, VnCommandTimeout
+from service.testing import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,12 +32,7 @@ def collect_for(dev, seconds: float) -> list[Sample]:
 
 
 def wait_for(cond, timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
+    return bool(wait_until(cond, timeout_s, interval_s=0.01))
 
 
 @pytest.fixture
