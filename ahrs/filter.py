@@ -26,15 +26,18 @@ from filterpy.kalman import ExtendedKalmanFilter
 from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, wmm_reference
 from ahrs.index import IDX
-from ahrs.models import accel_rows, attitude_transition, field_world, mag_rows
-from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat, skew
+from ahrs.models import accel_rows, attitude_transition, mag_rows
+from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
-from calib.model import SYM6_INDEX, HardSoftIron, mat_to_sym6, sym6_to_mat
+from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
 
 __all__ = ["AhrsFilter"]
 
 _RAD2DEG = 180.0 / math.pi
 _I3 = np.eye(3)
+# the body counts as rotating (the motion excites the calibration) while its decaying
+# rotation integral (time constant 2 s) exceeds this
+_ROTATING_DEG = 20.0
 _DIAG = np.diag_indices(IDX.dim)
 
 
@@ -485,7 +488,7 @@ class AhrsFilter:
 
         # ---- calibration seeding (background batch fits)
         if mag is not None:
-            decision = self._cal.add(t_s, mag, self._C, self._b, mag_disturbed, self._motion_deg > 20.0,
+            decision = self._cal.add(t_s, mag, self._C, self._b, mag_disturbed, self._motion_deg > _ROTATING_DEG,
                                      self._ref.strength_uT if self._ref_final else None)
             if decision is not None:
                 self._apply_seed(decision, mag)
@@ -530,7 +533,6 @@ class AhrsFilter:
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
         """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
-        s = self.settings
         P = self._ekf.P
         a, g = IDX.attitude, IDX.gyro_bias
         # first-order exp(-[w dt]x): the angle per prediction is small (< 0.05 rad)
@@ -546,12 +548,12 @@ class AhrsFilter:
         qd = self._q_diag_learning if learning else self._q_diag_fixed
         P[_DIAG] += qd * dt
 
-    def _learning_active(self, rotating_only: bool = True) -> bool:
+    def _learning_active(self) -> bool:
         """Calibration states move only while learning is on, and, for the gain, while the
         body rotates (the motion excites them); otherwise they are considered states."""
         if not (self._learning_enabled and self._cal.state in ("learning", "collecting")):
             return False
-        return self._motion_deg > 20.0 if rotating_only else True
+        return self._motion_deg > _ROTATING_DEG
 
     def _gain_mask(self, mag_ok: bool) -> np.ndarray | None:
         """Which states this update may move (None: all).
@@ -722,7 +724,6 @@ class AhrsFilter:
             M = self._C @ (mag - self._b)
             dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down) / math.sqrt(float(M @ M))))))
             self._set_reference(self._ref.strength_uT, dip, self._ref.declination_deg, self._ref.source)
-            self._ekf.P[IDX.field_dip, IDX.field_dip] = math.radians(3.0) ** 2
 
     # ------------------------------------------------------------------ outputs
     def calibration_estimate(self) -> CalibrationEstimate:

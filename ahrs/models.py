@@ -25,14 +25,9 @@ import numpy as np
 from ahrs.index import IDX
 from ahrs.quat import skew
 
-__all__ = ["accel_rows", "mag_rows", "soft_iron_jacobian", "field_world", "attitude_transition"]
+__all__ = ["accel_rows", "mag_rows", "soft_iron_jacobian", "attitude_transition"]
 
 _I3 = np.eye(3)
-
-
-def field_world(strength_uT: float, dip_rad: float) -> np.ndarray:
-    """Reference field in magnetic-north NED."""
-    return np.array([strength_uT * math.cos(dip_rad), 0.0, strength_uT * math.sin(dip_rad)])
 
 
 def accel_rows(Rt: np.ndarray, gravity_m_s2: float, H: np.ndarray) -> np.ndarray:

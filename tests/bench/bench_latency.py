@@ -33,6 +33,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from metrics import cpu_model  # noqa: E402
 
 import zenoh  # noqa: E402
 
@@ -48,14 +50,6 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _zenoh_version() -> str:
@@ -158,7 +152,7 @@ def main() -> int:
     print("# ahrsd end-to-end latency: Device.read() -> attitude received by a Zenoh subscriber (loopback)")
     print(f"# command: {shlex.join([sys.executable] + sys.argv)}")
     print(f"# date:    {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')}")
-    print(f"# machine: {platform.node()} {platform.platform()}, {_cpu_model()}, {os.cpu_count()} CPUs, "
+    print(f"# machine: {platform.node()} {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs, "
           f"load avg {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"# python {platform.python_version()}, eclipse-zenoh {_zenoh_version()}, "
           f"encoding {args.encoding}, {args.seconds:g} s per rate after {args.warmup:g} s warm-up")

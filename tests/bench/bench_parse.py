@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from metrics import cpu_model  # noqa: E402
 
 from drivers import open_device  # noqa: E402
 from drivers.vn100_ascii import format_vnimu, format_vnymr, parse_sentence  # noqa: E402
@@ -36,14 +38,6 @@ VN_ASCII_MAX_HZ = 200
 VN_BINARY_MAX_HZ = 800
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def ascii_lines(n: int, kind: str) -> list[bytes]:
@@ -122,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     n = args.n
     print(f"command: {shlex.join([sys.executable, *sys.argv])}")
     print(f"date:    {_dt.datetime.now().isoformat(timespec='seconds')}")
-    print(f"machine: {platform.platform()}; CPU: {cpu_name()} ({os.cpu_count()} logical); Python {platform.python_version()}")
+    print(f"machine: {platform.platform()}; CPU: {cpu_model()} ({os.cpu_count()} logical); Python {platform.python_version()}")
     print(f"line rate at 921,600 baud: {LINE_RATE_B_S:,.0f} B/s; VN-100 max output: ASCII {VN_ASCII_MAX_HZ} Hz, "
           f"binary {VN_BINARY_MAX_HZ} Hz")
     print()

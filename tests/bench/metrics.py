@@ -51,17 +51,20 @@ def rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
-def machine_line() -> str:
-    cpu = platform.processor() or platform.machine()
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{platform.node()} / {cpu} / {os.cpu_count()} cores / Python {platform.python_version()}"
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_line() -> str:
+    return f"{platform.node()} / {cpu_model()} / {os.cpu_count()} cores / Python {platform.python_version()}"
 
 
 def header(title: str) -> str:
