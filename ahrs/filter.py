@@ -38,6 +38,8 @@ _I3 = np.eye(3)
 # the body counts as rotating (the motion excites the calibration) while its decaying
 # rotation integral (time constant 2 s) exceeds this
 _ROTATING_DEG = 20.0
+_REF_AVERAGE_S = 2.0  # a given calibration's reference field: averaged this long
+_ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
 
 
@@ -187,6 +189,8 @@ class AhrsFilter:
         self._mag_learn_ok = False
         self._last_mag: np.ndarray | None = None
         self._resid_ewma: float | None = None
+        self._ref_sum = np.zeros(3)  # strength, dip (deg), count: averaged reference for a given calibration
+        self._ref_t0: float | None = None
         self._estimate_cache: CalibrationEstimate | None = None
         self._estimate_t = -math.inf
         P = np.zeros((IDX.dim, IDX.dim))
@@ -200,6 +204,10 @@ class AhrsFilter:
                          D_sigma: float = 0.02) -> None:
         if b_sigma_uT is None:
             b_sigma_uT = self.settings.loaded_hard_iron_sigma_uT
+        if loaded or cal is None:
+            self._cal_given = loaded
+            self._ref_sum = np.zeros(3)
+            self._ref_t0 = None
         if cal is None:
             self._b = np.zeros(3)
             self._D = np.eye(3)
@@ -321,6 +329,19 @@ class AhrsFilter:
         dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
         self._set_reference(F, dip, None, "provisional", final=False)
 
+    def _average_reference(self, F: float, sin_dip: float) -> None:
+        """A given calibration and no known field: the reference strength and dip are the
+        mean of the first ``_REF_AVERAGE_S`` of readings (within 10 % of the first), then
+        held, so that the given calibration's scale stands (no fit replaces it to fix it)."""
+        if self._ref is not None and abs(F / self._ref.strength_uT - 1.0) > 0.1:
+            return
+        self._ref_sum += (F, math.degrees(math.asin(max(-1.0, min(1.0, sin_dip)))), 1.0)
+        if self._ref_t0 is None:
+            self._ref_t0 = self._t
+        if self._t - self._ref_t0 >= _REF_AVERAGE_S and self._ref_sum[2] >= 10:
+            n = self._ref_sum[2]
+            self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, "learned", final=True)
+
     def _snap_yaw_to_mag(self, mag: np.ndarray) -> None:
         """Set the heading directly from the magnetometer (first fix, or after a re-seed)."""
         R = quat_to_rotmat(self._q)
@@ -366,9 +387,11 @@ class AhrsFilter:
                 self.stats["mag_repeats"] += 1
                 mag = None
         if gyro is not None:
-            # the rate over the interval ending now: mean of the previous and this sample
-            # (trapezoid; point-sampled rates), or this sample alone after a gap
-            self._gyro_interval = gyro if self._gyro is None else 0.5 * (gyro + self._gyro)
+            # the rate over the interval ending now: this reading (IMUs deliver the mean
+            # rate over the sample interval), or, for point-sampled rates, the mean of the
+            # previous and this reading (trapezoid)
+            trapezoid = self.settings.gyro_point_sampled and self._gyro is not None
+            self._gyro_interval = 0.5 * (gyro + self._gyro) if trapezoid else gyro
             self._gyro = gyro
 
         if self._q is None:
@@ -443,6 +466,11 @@ class AhrsFilter:
                 r = 3
             if mag is not None:
                 mag_disturbed, mag_ok, sig2 = self._mag_rows(mag, Rt, dt, H[r:r + 3], y[r:r + 3])
+                if self._status >= CalStatus.GOOD and not (self._mag_learn_ok and self._learning_active()):
+                    # calibration not estimated by this update: use it as known (its error
+                    # is in mag_noise_uT), so its prior uncertainty, through correlations,
+                    # does not cap how far the magnetometer can correct the heading
+                    H[r:r + 3, IDX.calibration] = 0.0
                 mag_y = y[r:r + 3].copy() if sig2 is not None else None
                 if sig2 is not None:
                     Rd[r:r + 3] = sig2
@@ -547,6 +575,11 @@ class AhrsFilter:
         learning = self._learning_enabled and self._cal.state == "learning"
         qd = self._q_diag_learning if learning else self._q_diag_fixed
         P[_DIAG] += qd * dt
+        k = self.settings.gyro_scale_noise_sqrt_s
+        if k > 0.0 and dt > 0.0:
+            # gyro scale-factor and misalignment errors grow with the rate: attitude noise
+            # density proportional to |w| (as an angle random walk over this interval)
+            P[_ATT_DIAG] += (k * k) * float(wdt @ wdt) / dt
 
     def _learning_active(self) -> bool:
         """Calibration states move only while learning is on, and, for the gain, while the
@@ -664,6 +697,8 @@ class AhrsFilter:
                 # no plausible field yet (e.g. a hard iron of hundreds of uT): only collect
                 # samples for the batch fit, do not use the reading
                 return False, False, None
+        if not self._ref_final and self._cal_given and F > 0.0:
+            self._average_reference(F, float(M @ Rt[:, 2]) / F)
         ref = self._ref
         h = mag_rows(Rt, self._D, self._b, ref.strength_uT, self._dip_rad, H, s.mag_tilt_coupling)
         y[:] = mag - h

@@ -326,6 +326,9 @@ def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     )
 
 
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+
+
 def _qexp(theta: np.ndarray) -> np.ndarray:
     """Exponential map of (N, 3) rotation vectors to unit quaternions (N, 4)."""
     angle = np.linalg.norm(theta, axis=-1)
@@ -334,6 +337,16 @@ def _qexp(theta: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         s = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     return np.concatenate([np.cos(half)[:, None], s[:, None] * theta], axis=1)
+
+
+def _qlog(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of unit quaternions (N, 4), the shorter way round."""
+    q = q * np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    vn = np.linalg.norm(q[:, 1:], axis=1)
+    small = vn < 1e-9
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(small, 2.0 / np.maximum(q[:, 0], 1e-300), 2.0 * np.arctan2(vn, q[:, 0]) / np.where(small, 1.0, vn))
+    return k[:, None] * q[:, 1:]
 
 
 def _prefix_qmul(dq: np.ndarray) -> np.ndarray:
@@ -506,6 +519,7 @@ class Simulator:
         # state
         self._i = 0
         self._q = self._initial_attitude()
+        self._q_prev_sample: np.ndarray | None = None
         self._walk = np.zeros(3)
         self._seg: _Segment | None = None
         self._seg_params: _SegParams | None = None
@@ -716,7 +730,6 @@ class Simulator:
         t = idx / r
         tau = t - t0_seg
         w_all = self._omega(np.concatenate([tau_mid, tau]))  # one evaluation: midpoints, then samples
-        omega = w_all[n * S :]
         dq = _qexp(w_all[: n * S] * (1.0 / (r * S)))
         P = _prefix_qmul(dq)
         q0 = self._q
@@ -726,6 +739,16 @@ class Simulator:
             q[1:] = _qmul(q0[None, :], P[S - 1 : (n - 1) * S : S])
         q = _qnormalize(q)
         self._q = _qnormalize(_qmul(q0, P[-1]))
+        # the gyro measures the mean rate over the sample interval ending at each sample
+        # (as IMUs with internal filtering and decimation do): the rotation vector of the
+        # attitude change over that interval times the rate
+        prev = np.empty((n, 4))
+        prev[0] = self._q_prev_sample if self._q_prev_sample is not None else q0
+        prev[1:] = q[:-1]
+        omega = _qlog(_qmul(prev * _CONJ, q)) * r
+        if self._q_prev_sample is None:
+            omega[0] = w_all[n * S]  # the very first sample: no interval before it
+        self._q_prev_sample = q[-1].copy()
 
         R = _rotmats(q)
         z = self._noise(i0, n)

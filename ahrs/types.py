@@ -51,6 +51,8 @@ class FilterSettings:
     """
 
     gyro_noise_rad_s_sqrt_hz: float = 3.0e-4  # angular random walk (incl. unmodelled errors)
+    gyro_scale_noise_sqrt_s: float = 0.0  # extra angle noise density per rad/s of rate (scale/misalignment)
+    gyro_point_sampled: bool = False  # True: readings are instantaneous rates (trapezoid); False: mean over the interval
     gyro_bias_walk_rad_s2_sqrt_hz: float = 2.0e-5  # gyro bias instability as a random walk
     gyro_bias_init_sigma_rad_s: float = 0.02
     accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion

@@ -180,3 +180,74 @@ def test_freeze_reset_and_load():
     f.load_calibration(truth, field_uT=50.0)
     assert f.calibration_estimate().status >= CalStatus.GOOD
     assert np.allclose(f.calibration.C, truth.C)
+
+
+def _turn_heading(f: AhrsFilter, deg: float) -> None:
+    """Put a heading error into the filter: turn its attitude about the world vertical."""
+    half = math.radians(deg) / 2.0
+    dq = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
+    w1, x1, y1, z1 = dq
+    w2, x2, y2, z2 = f._q
+    f._q = np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def test_a_given_calibration_corrects_the_heading_without_rotation():
+    # At rest (nothing excites the calibration), a given calibration is used as known: the
+    # magnetometer must pull a 10 deg heading error back, not be capped by the prior
+    # uncertainty of the calibration it is not estimating.
+    ch = simulate(SimSettings(scenario="rest", seed=2, rate_hz=50.0), 130.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=truth)
+    n0 = int(10 * 50)
+    for i in range(n0):
+        f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], ch.mag_uT[i])
+    _turn_heading(f, 10.0)
+    assert _heading_err_deg(f.step(float(ch.t_s[n0]), ch.gyro_rad_s[n0], ch.accel_m_s2[n0], None), ch.quat_true[n0]) > 9.0
+    rest = [f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], ch.mag_uT[i]) for i in range(n0 + 1, len(ch.t_s))]
+    assert _heading_err_deg(rest[-1], ch.quat_true[-1]) < 1.0
+    assert f.stats["seeds"] == 0
+
+
+def test_a_given_calibration_keeps_its_scale_and_learns_the_field_from_it():
+    # No location and no field given: the reference strength is averaged from the first
+    # seconds of readings through the given calibration and held; no batch fit replaces
+    # the given calibration just to fix the scale.
+    ch = simulate(SimSettings(scenario="tumble", seed=3, rate_hz=100.0, field_strength_uT=48.0), 60.0)
+    truth = ch.true_calibration(0)
+    f = AhrsFilter(calibration=truth)
+    _run(ch, f)
+    ref = f.field_reference
+    assert ref is not None and ref.source == "learned"
+    assert ref.strength_uT == pytest.approx(48.0, rel=0.01)
+    assert f.stats["seeds"] == 0
+    b_err, c_err = _cal_errors(f.calibration_estimate(), truth)
+    assert b_err < 0.5 and c_err < 0.01
+
+
+def test_gyro_readings_are_integrated_as_interval_means_or_point_samples():
+    acc = np.array([0.0, 0.0, -9.80665])
+    angles = {}
+    for point in (False, True):
+        f = AhrsFilter(FilterSettings(gyro_point_sampled=point, update_rate_hz=1000.0))
+        f.step(0.0, np.zeros(3), acc, None)
+        f.step(0.1, np.array([0.0, 0.0, 1.0]), acc, None)  # 1 rad/s about z over 0.1 s
+        q = f.step(0.1, None, acc, None).quat
+        angles[point] = 2.0 * math.atan2(q[3], q[0])
+    assert angles[False] == pytest.approx(0.1, abs=1e-3)  # the reading is the interval's mean rate
+    assert angles[True] == pytest.approx(0.05, abs=1e-3)  # trapezoid of 0 and 1 rad/s
+
+
+def test_rate_proportional_gyro_noise_opens_the_attitude_uncertainty_while_turning():
+    acc = np.array([0.0, 0.0, -9.80665])
+    sig = {}
+    for k in (0.0, 0.01):
+        f = AhrsFilter(FilterSettings(gyro_scale_noise_sqrt_s=k))
+        t = 0.0
+        for _ in range(500):  # 5 s turning at 2 rad/s about z, no accel or mag update
+            out = f.step(t, np.array([0.0, 0.0, 2.0]), acc if t == 0.0 else None, None)
+            t += 0.01
+        sig[k] = float(out.attitude_sigma_deg[2])
+    # heading variance grows by k^2 |w|^2 t on top of the white-noise part
+    extra = math.degrees(math.sqrt(0.01**2 * 4.0 * 4.99))
+    assert sig[0.01] ** 2 - sig[0.0] ** 2 == pytest.approx(extra**2, rel=0.05)

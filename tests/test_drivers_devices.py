@@ -304,7 +304,8 @@ def test_sim_fast_equals_the_simulator():
     assert len(got) == 400
     np.testing.assert_array_equal([s.t_s for s in got], c.t_s)
     np.testing.assert_allclose(np.array([s.mag_uT for s in got]), c.mag_uT, rtol=1e-12)
-    np.testing.assert_allclose(np.array([s.gyro_rad_s for s in got]), c.gyro_rad_s, rtol=1e-12)
+    # the rate is the rotation over each sample interval: a chunked run rounds differently
+    np.testing.assert_allclose(np.array([s.gyro_rad_s for s in got]), c.gyro_rad_s, rtol=1e-12, atol=1e-12)
     assert all(s.device_time and s.source == "sim" and not s.time_flags.gap for s in got)
 
 

@@ -101,10 +101,12 @@ def test_gyro_integration_reproduces_truth(scenario):
     dt = 1.0 / s.rate_hz
     q = c.quat_true[0]
     worst = 0.0
+    # each reading is the mean rate over the interval ending at its sample (as an IMU with
+    # internal filtering delivers): integrating it over that interval gives the truth
     for i in range(len(c) - 1):
-        q = quat_normalize(quat_mul(q, quat_from_rotvec(0.5 * (w[i] + w[i + 1]) * dt)))
+        q = quat_normalize(quat_mul(q, quat_from_rotvec(w[i + 1] * dt)))
         worst = max(worst, _angle(q, c.quat_true[i + 1]))
-    assert worst < 2e-4  # rad, over 10 s
+    assert worst < 1e-9  # rad, over 10 s
     assert np.linalg.norm(c.gyro_true_rad_s, axis=1).max() > 0.1  # it did move
 
 

@@ -34,12 +34,14 @@ from ahrs.quat import rotmat_to_quat  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
 
-# One parameter set for all 25 trials: the IMU of BROAD (not a VN-100) has a magnetometer
+# One parameter set for all 25 trials. The IMU of BROAD (not a VN-100) has a magnetometer
 # that lags its gyro by about 14 ms (4 samples, measured by cross-correlation on 7 trials)
-# and a lab field that varies by about +-10 %, so the magnetometer gets much less weight
-# (mag_noise_uT swept 3-25 on all trials: 15 best) and corrects heading only.
+# and a lab field that varies by about +-10 %, so the magnetometer gets less weight
+# (mag_noise_uT swept 2-12 on all trials: 5 best) and corrects heading only; its gyro has
+# scale/misalignment errors that show at hundreds of deg/s, so the attitude noise grows with
+# the rate (gyro_scale_noise_sqrt_s swept 0.0008-0.006: 0.0015 best).
 BROAD_SETTINGS = FilterSettings(accel_lp_tau_s=3.0, accel_motion_gain=0.0, mag_delay_s=0.014,
-                                mag_tilt_coupling=False, mag_noise_uT=15.0)
+                                mag_tilt_coupling=False, mag_noise_uT=5.0, gyro_scale_noise_sqrt_s=0.0015)
 
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
