@@ -143,6 +143,8 @@ class AhrsFilter:
         self._dip_known = base is not None
         self._base_ref = (self._ref, self._ref_final)
         self._learning_enabled = settings.online_calibration
+        if settings.accel_lp_order not in (1, 2):
+            raise ValueError(f"accel_lp_order must be 1 or 2, got {settings.accel_lp_order!r}")
         if not settings.update_rate_hz > 0.0:
             raise ValueError(f"update_rate_hz must be positive, got {settings.update_rate_hz!r}")
         self._update_period = 1.0 / settings.update_rate_hz
@@ -171,6 +173,7 @@ class AhrsFilter:
         self._reinit_attitude = False
         self._qg: np.ndarray | None = None  # gyro-only strapdown for the accel low-pass
         self._acc_I_lp = np.zeros(3)
+        self._acc_I_lp1 = np.zeros(3)  # first stage of a second-order low-pass
         self._acc_lp_t: float | None = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
@@ -423,6 +426,8 @@ class AhrsFilter:
 
         s = self.settings
         ekf = self._ekf
+        # the accel low-pass runs at every sample (decimating first would alias vibration)
+        accel_lp = self._accel_lowpass(accel, t_s) if accel is not None and s.accel_lp_tau_s > 0.0 else accel
         # Covariance prediction and measurement updates run at most at update_rate_hz (as
         # PX4's EKF2 runs on a down-sampled IMU); the quaternion is integrated every sample.
         # A magnetometer reading forces an update when none was fused for a period, so
@@ -455,8 +460,7 @@ class AhrsFilter:
             r = 0
             if accel is not None:
                 na = math.sqrt(float(accel @ accel))
-                if s.accel_lp_tau_s > 0.0:
-                    accel = self._accel_lowpass(accel, t_s)
+                accel = accel_lp
                 h = accel_rows(Rt, s.gravity_m_s2, H[0:3])
                 acc_y = y[0:3] = accel - h
                 sig = s.accel_noise_m_s2 + s.accel_motion_gain * abs(na - s.gravity_m_s2)
@@ -551,12 +555,18 @@ class AhrsFilter:
         if self._qg is None or self._acc_lp_t is None:
             self._qg = np.array([1.0, 0.0, 0.0, 0.0])
             self._acc_I_lp = accel.copy()
+            self._acc_I_lp1 = accel.copy()
             self._acc_lp_t = t_s
             return accel
         Rg = quat_to_rotmat(self._qg)
         k = min(1.0, max(0.0, t_s - self._acc_lp_t) / self.settings.accel_lp_tau_s)
         self._acc_lp_t = t_s
-        self._acc_I_lp += k * (Rg @ accel - self._acc_I_lp)
+        x = Rg @ accel
+        if self.settings.accel_lp_order == 2:
+            # two first-order stages: -40 dB/decade for vibration
+            self._acc_I_lp1 += k * (x - self._acc_I_lp1)
+            x = self._acc_I_lp1
+        self._acc_I_lp += k * (x - self._acc_I_lp)
         return Rg.T @ self._acc_I_lp
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:

@@ -58,6 +58,7 @@ class FilterSettings:
     accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion
     accel_motion_gain: float = 4.0  # extra accel sigma per m/s^2 of |a| - g
     accel_lp_tau_s: float = 3.0  # > 0: use the specific force low-passed in a gyro-propagated inertial frame (VQF)
+    accel_lp_order: int = 1  # 1: one first-order stage of accel_lp_tau_s; 2: two such stages in series
     accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
     mag_noise_uT: float = 1.0  # per sample
     mag_delay_s: float = 0.0  # the magnetometer reading lags the gyro by this much (rotated forward)

@@ -251,3 +251,31 @@ def test_rate_proportional_gyro_noise_opens_the_attitude_uncertainty_while_turni
     # heading variance grows by k^2 |w|^2 t on top of the white-noise part
     extra = math.degrees(math.sqrt(0.01**2 * 4.0 * 4.99))
     assert sig[0.01] ** 2 - sig[0.0] ** 2 == pytest.approx(extra**2, rel=0.05)
+
+
+@pytest.mark.parametrize("order, expected", [(1, 1.0 - math.exp(-1.0)), (2, 1.0 - 2.0 * math.exp(-1.0))])
+def test_accel_low_pass_step_response_first_and_second_order(order, expected):
+    # one first-order stage reaches 63 % of a step after one time constant; two in series 26 %
+    f = AhrsFilter(FilterSettings(accel_lp_tau_s=1.0, accel_lp_order=order))
+    f._accel_lowpass(np.array([0.0, 0.0, -9.8]), 0.0)  # initialises (gyro frame at rest)
+    for i in range(1, 1001):
+        out = f._accel_lowpass(np.array([1.0, 0.0, -9.8]), i * 0.001)
+    assert out[0] == pytest.approx(expected, abs=0.005)
+
+
+def test_accel_low_pass_sees_every_sample_not_only_the_decimated_updates():
+    # vibration at the sample rate's Nyquist frequency: every 10th sample (the 100 Hz update
+    # instants at 1 kHz) reads +2 m/s^2 sideways; averaged over all samples it is zero
+    settings = FilterSettings(update_rate_hz=100.0)
+    f = AhrsFilter(settings)
+    g = np.array([0.0, 0.0, -9.80665])
+    out = None
+    for i in range(22000):
+        a = g + ((-1) ** i) * np.array([2.0, 0.0, 0.0]) if i >= 2000 else g  # 2 s quiet, then 20 s shaking
+        out = f.step(i * 0.001, np.zeros(3), a, np.array([20.0, 0.0, 45.0]) + 1e-6 * (i % 7))
+    assert abs(out.pitch_deg) < 0.2 and abs(out.roll_deg) < 0.2
+
+
+def test_accel_low_pass_order_is_validated():
+    with pytest.raises(ValueError, match="accel_lp_order"):
+        AhrsFilter(FilterSettings(accel_lp_order=3))

@@ -34,14 +34,18 @@ from ahrs.quat import rotmat_to_quat  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
 
-# One parameter set for all 25 trials. The IMU of BROAD (not a VN-100) has a magnetometer
-# that lags its gyro by about 14 ms (4 samples, measured by cross-correlation on 7 trials)
-# and a lab field that varies by about +-10 %, so the magnetometer gets less weight
-# (mag_noise_uT swept 2-12 on all trials: 5 best) and corrects heading only; its gyro has
-# scale/misalignment errors that show at hundreds of deg/s, so the attitude noise grows with
-# the rate (gyro_scale_noise_sqrt_s swept 0.0008-0.006: 0.0015 best).
-BROAD_SETTINGS = FilterSettings(accel_lp_tau_s=3.0, accel_motion_gain=0.0, mag_delay_s=0.014,
-                                mag_tilt_coupling=False, mag_noise_uT=5.0, gyro_scale_noise_sqrt_s=0.0015)
+# One parameter set for all 25 trials, from sweeps over all of them (mean figures in
+# RESULTS.md). The IMU of BROAD (not a VN-100) has a magnetometer that lags its gyro by
+# about 14 ms (4 samples, measured by cross-correlation on 7 trials) and a lab field that
+# varies by about +-10 %, so the magnetometer gets less weight (mag_noise_uT 2-12: 5 best)
+# and corrects heading only; its gyro has scale/misalignment errors that show at hundreds
+# of deg/s, so the attitude noise grows with the rate (gyro_scale_noise_sqrt_s
+# 0.0008-0.006: 0.0015 best). The accel low-pass is second order, two 0.9 s stages (one
+# 3 s stage: inclination 0.752 instead of 0.737), and the bias may wander faster
+# (gyro_bias_walk 2e-5 -> 1e-4: inclination 0.743 -> 0.737).
+BROAD_SETTINGS = FilterSettings(accel_lp_tau_s=0.9, accel_lp_order=2, accel_motion_gain=0.0, mag_delay_s=0.014,
+                                mag_tilt_coupling=False, mag_noise_uT=5.0, gyro_scale_noise_sqrt_s=0.0015,
+                                gyro_bias_walk_rad_s2_sqrt_hz=1.0e-4)
 
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
