@@ -16,7 +16,10 @@ Model
   The products are evaluated as a vectorised prefix product (Hillis-Steele scan).
 * Specific force (accelerometer truth): ``f_body = R^T (a_world - g_world)`` with
   ``g_world = [0, 0, +g]`` (gravity points down in NED); at rest ``f = R^T [0, 0, -g]``.
-* Gyro: ``omega_true + b_g(T) + noise``, ``b_g(T) = b_g0 + k_T (T - 25) + walk``; the
+* Gyro: ``omega_true + b_g(T) + noise`` where ``omega_true`` of sample i is the mean rate
+  over the interval ending at it, ``log(q_{i-1}^-1 q_i) * rate_hz`` (what an IMU with
+  internal filtering and decimation delivers; sample 0 has no interval and reads
+  ``omega(0)``), ``b_g(T) = b_g0 + k_T (T - 25) + walk``; the
   walk is a rate random walk of density ``q`` (rad/s^2/sqrt(Hz)), step std
   ``q * sqrt(dt)`` (IEEE Std 952-1997, Annex C).
 * Magnetometer (VectorNav hard/soft-iron model ``M = C (H - b)`` inverted, see
@@ -267,7 +270,7 @@ class SimChunk:
         field_world_uT: (3,) undisturbed Earth field, true-north NED.
         mag_disturbed_true: (N,) an external disturbance exceeds 2 uT.
         phase: (N,) phase code, see :data:`PHASES`.
-        gyro_true_rad_s: (N, 3) true body angular rate (no bias, no noise).
+        gyro_true_rad_s: (N, 3) true body angular rate, mean over the interval ending at each sample (no bias, no noise).
         accel_true_m_s2: (N, 3) true specific force (with drive vibration, no sensor noise).
     """
 

@@ -12,6 +12,7 @@ Run:  python tests/bench/bench_sim_accuracy.py [--duration 300] [--learn 60] [--
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import math
 import os
 import sys
@@ -65,14 +66,41 @@ def run_vqf(ch):
     return qmul(np.tile(_Q_ENU_TO_NED, (len(ch.t_s), 1)), out["quat9D"])
 
 
+def _parse_overrides(items: list[str]) -> dict:
+    """``FIELD=VALUE`` strings to FilterSettings overrides, typed like the field's default."""
+    defaults = FilterSettings()
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not hasattr(defaults, key):
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with a FilterSettings field")
+        current = getattr(defaults, key)
+        if isinstance(current, bool):
+            out[key] = value.lower() in ("1", "true", "yes")
+        elif isinstance(current, (int, float)):
+            out[key] = type(current)(value)
+        else:
+            raise SystemExit(f"--set {key}: only numeric and boolean fields can be set here")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--learn", type=float, default=60.0)
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--scenarios", default="mixed,tumble,strong_iron,temp_ramp,magnet,attached_magnet")
+    ap.add_argument("--field-known", action="store_true",
+                    help="give the filter the field strength (as a WMM location would) instead of learning it")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a FilterSettings field (repeatable), e.g. gyro_scale_noise_sqrt_s=0.0015")
     args = ap.parse_args(argv)
+    overrides = _parse_overrides(args.set)
     print(header("Simulation accuracy: online calibration vs truth, heading vs VQF on perfect calibration"))
+    if overrides:
+        print(f"FilterSettings overrides: {overrides}")
+    if args.field_known:
+        print("field strength given to the filter (FilterSettings.field_strength_uT = the simulator's)")
     print(f"duration {args.duration:g} s, calibration checked at {args.learn:g} s, heading RMSE over "
           f"[{args.learn:g}, {args.duration:g}] s\n")
     print("| scenario | seed | hard iron err (uT) | soft iron err (%) | heading RMSE ours (deg) | heading RMSE VQF* (deg) "
@@ -82,9 +110,12 @@ def main(argv=None) -> int:
     worst_b = worst_c = 0.0
     for scen in args.scenarios.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            ch = simulate(SimSettings(scenario=scen, seed=seed), args.duration)
+            sim_settings = SimSettings(scenario=scen, seed=seed)
+            ch = simulate(sim_settings, args.duration)
             li = int(args.learn * 200.0)
-            q, cal60, cal_end, us, _, _ = run_ours(ch, FilterSettings(), li)
+            fs = FilterSettings(field_strength_uT=float(sim_settings.field_strength_uT)) if args.field_known else FilterSettings()
+            fs = replace(fs, **overrides)
+            q, cal60, cal_end, us, _, _ = run_ours(ch, fs, li)
             ci = li
             if scen == "attached_magnet":
                 # the magnet is clipped on at 60 s: judge the re-learned calibration at the end
