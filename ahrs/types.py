@@ -62,7 +62,7 @@ class FilterSettings:
     accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
     mag_noise_uT: float = 1.0  # per sample
     mag_delay_s: float = 0.0  # the magnetometer reading lags the gyro by this much (rotated forward)
-    mag_gate_nis: float = 40.0  # innovation test for magnetic disturbance (3 dof)
+    mag_gate_nis: float = 16.0  # innovation test for magnetic disturbance (3 dof; 16.3 = chi-square 99.9 %)
     mag_gate_timeout_s: float = 2.0  # rejected by the innovation test alone this long: re-acquire heading
     mag_disturbance_timeout_s: float = 30.0  # strength/dip off this long: use it again (weakly), learn nothing
     mag_tilt_coupling: bool = True  # False: the magnetometer corrects heading only, not tilt
