@@ -61,6 +61,24 @@ def _inv3(A: np.ndarray) -> np.ndarray:
     ) / det
 
 
+def _rotate_back(v: np.ndarray, wdt: np.ndarray) -> np.ndarray:
+    """A world-fixed vector seen in the body after the body turned by ``wdt`` (rad):
+    ``exp(-[wdt]x) v`` (Rodrigues)."""
+    x, y, z = float(wdt[0]), float(wdt[1]), float(wdt[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:
+        return v
+    th = math.sqrt(th2)
+    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
+    cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
+    d = x * v0 + y * v1 + z * v2
+    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
+    return np.array([v0 - s * cx + c * (x * d - v0 * th2),
+                     v1 - s * cy + c * (y * d - v1 * th2),
+                     v2 - s * cz + c * (z * d - v2 * th2)])
+
+
 def _nis3(S: np.ndarray, y: np.ndarray) -> float:
     """``y^T S^-1 y`` for a symmetric 3x3 ``S`` (cofactors; no LAPACK call on the hot path)."""
     a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
@@ -171,9 +189,11 @@ class AhrsFilter:
         self._gyro_interval: np.ndarray | None = None
         self._yaw_from_mag = False
         self._reinit_attitude = False
-        self._qg: np.ndarray | None = None  # gyro-only strapdown for the accel low-pass
-        self._acc_I_lp = np.zeros(3)
-        self._acc_I_lp1 = np.zeros(3)  # first stage of a second-order low-pass
+        # accel low-pass state, held in the body frame and turned with the gyro every sample
+        # (the same as filtering in a gyro-propagated inertial frame, without a second
+        # strapdown quaternion)
+        self._acc_lp = np.zeros(3)
+        self._acc_lp1 = np.zeros(3)  # first stage of a second-order low-pass
         self._acc_lp_t: float | None = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
@@ -539,8 +559,10 @@ class AhrsFilter:
         if self._gyro_interval is not None:
             wdt = (self._gyro_interval - self._bg) * dt
             self._q = quat_mul_exp(self._q, wdt)
-            if self._qg is not None:
-                self._qg = quat_mul_exp(self._qg, wdt)
+            if self._acc_lp_t is not None:
+                self._acc_lp = _rotate_back(self._acc_lp, wdt)
+                if self.settings.accel_lp_order == 2:
+                    self._acc_lp1 = _rotate_back(self._acc_lp1, wdt)
             self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             self._pend_w = self._pend_w + wdt
         self._pend_dt += dt
@@ -551,23 +573,23 @@ class AhrsFilter:
         accelerations (and the centripetal terms of rotations) average out and gravity does
         not; return it in the current body frame. Reference: D. Laidig, T. Seel, "VQF:
         Highly accurate IMU orientation estimation with bias estimation and magnetic
-        disturbance rejection", Information Fusion 91, 2023, sec. 3.1."""
-        if self._qg is None or self._acc_lp_t is None:
-            self._qg = np.array([1.0, 0.0, 0.0, 0.0])
-            self._acc_I_lp = accel.copy()
-            self._acc_I_lp1 = accel.copy()
+        disturbance rejection", Information Fusion 91, 2023, sec. 3.1. The filter state is
+        held in the body frame and turned back by each gyro increment (``_integrate``),
+        which is the same filter without a second strapdown quaternion."""
+        if self._acc_lp_t is None:
+            self._acc_lp = accel.copy()
+            self._acc_lp1 = accel.copy()
             self._acc_lp_t = t_s
             return accel
-        Rg = quat_to_rotmat(self._qg)
         k = min(1.0, max(0.0, t_s - self._acc_lp_t) / self.settings.accel_lp_tau_s)
         self._acc_lp_t = t_s
-        x = Rg @ accel
+        x = accel
         if self.settings.accel_lp_order == 2:
             # two first-order stages: -40 dB/decade for vibration
-            self._acc_I_lp1 += k * (x - self._acc_I_lp1)
-            x = self._acc_I_lp1
-        self._acc_I_lp += k * (x - self._acc_I_lp)
-        return Rg.T @ self._acc_I_lp
+            self._acc_lp1 += k * (x - self._acc_lp1)
+            x = self._acc_lp1
+        self._acc_lp += k * (x - self._acc_lp)
+        return self._acc_lp.copy()
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
         """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
@@ -620,7 +642,6 @@ class AhrsFilter:
         is re-initialised from the next accelerometer (and magnetometer) reading; gyro
         bias and calibration are kept."""
         self._reinit_attitude = True
-        self._qg = None
         self._acc_lp_t = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)

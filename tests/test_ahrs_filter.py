@@ -279,3 +279,14 @@ def test_accel_low_pass_sees_every_sample_not_only_the_decimated_updates():
 def test_accel_low_pass_order_is_validated():
     with pytest.raises(ValueError, match="accel_lp_order"):
         AhrsFilter(FilterSettings(accel_lp_order=3))
+
+
+def test_rotate_back_is_the_transposed_rotation_of_the_gyro_increment():
+    from ahrs.filter import _rotate_back
+    from ahrs.quat import quat_from_rotvec, quat_to_rotmat
+
+    rng = np.random.default_rng(11)
+    for scale in (1e-9, 1e-3, 0.3, 2.5):
+        w = rng.standard_normal(3) * scale
+        v = rng.standard_normal(3)
+        np.testing.assert_allclose(_rotate_back(v, w), quat_to_rotmat(quat_from_rotvec(w)).T @ v, atol=1e-12)

@@ -9,7 +9,7 @@ north), mapped to ENU by a fixed rotation.
 
 Skips cleanly (exit 0, a message) when the data folder is absent.
 
-Run:  python tests/bench/bench_broad.py [--data DIR] [--vqf] [--jobs 2] [--no-online-calibration]
+Run:  python tests/bench/bench_broad.py [--data DIR] [--vqf] [--jobs 2] [--no-online-calibration] [--set FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
-from metrics import errors_deg, header, qmul, rmse  # noqa: E402
+from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E402
 
 from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
@@ -88,12 +88,16 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true", help="only the summary")
     ap.add_argument("--uncalibrated-start", action="store_true",
                     help="start with no calibration at all instead of the identity (the data are pre-calibrated)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of BROAD_SETTINGS (repeatable), e.g. mag_noise_uT=8")
     args = ap.parse_args(argv)
     files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
     if not files:
         print(f"BROAD data not found in {args.data}: benchmark skipped")
         return 0
-    settings = BROAD_SETTINGS if not args.no_online_calibration else replace(BROAD_SETTINGS, online_calibration=False)
+    settings = replace(BROAD_SETTINGS, **parse_overrides(args.set, BROAD_SETTINGS))
+    if args.no_online_calibration:
+        settings = replace(settings, online_calibration=False)
     print(header("BROAD (25 trials): mean RMSE over trials, degrees"))
     start = "no calibration" if args.uncalibrated_start else "identity calibration (data pre-calibrated)"
     print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}")
@@ -107,8 +111,8 @@ def main(argv=None) -> int:
         for r in results:
             print(f"| {r['trial']} | {r['total']:.2f} | {r['heading']:.2f} | {r['inclination']:.2f} | {r['us']:.0f} |")
     m = {k: float(np.mean([r[k] for r in results])) for k in ("total", "heading", "inclination", "us")}
-    print(f"\nmean over {len(results)} trials: total {m['total']:.2f}, heading {m['heading']:.2f}, "
-          f"inclination {m['inclination']:.2f} deg; {m['us']:.0f} us/sample")
+    print(f"\nmean over {len(results)} trials: total {m['total']:.3f}, heading {m['heading']:.3f}, "
+          f"inclination {m['inclination']:.3f} deg; {m['us']:.0f} us/sample")
     print("reference (dataset README): VQF 2.1.2 9D defaults: total 2.18, heading 2.01, inclination 0.73")
     return 0
 

@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
-from metrics import errors_deg, header, qmul, rmse  # noqa: E402
+from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E402
 
 from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
@@ -66,24 +66,6 @@ def run_vqf(ch):
     return qmul(np.tile(_Q_ENU_TO_NED, (len(ch.t_s), 1)), out["quat9D"])
 
 
-def _parse_overrides(items: list[str]) -> dict:
-    """``FIELD=VALUE`` strings to FilterSettings overrides, typed like the field's default."""
-    defaults = FilterSettings()
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not hasattr(defaults, key):
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with a FilterSettings field")
-        current = getattr(defaults, key)
-        if isinstance(current, bool):
-            out[key] = value.lower() in ("1", "true", "yes")
-        elif isinstance(current, (int, float)):
-            out[key] = type(current)(value)
-        else:
-            raise SystemExit(f"--set {key}: only numeric and boolean fields can be set here")
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=300.0)
@@ -95,7 +77,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a FilterSettings field (repeatable), e.g. gyro_scale_noise_sqrt_s=0.0015")
     args = ap.parse_args(argv)
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set, FilterSettings())
     print(header("Simulation accuracy: online calibration vs truth, heading vs VQF on perfect calibration"))
     if overrides:
         print(f"FilterSettings overrides: {overrides}")

@@ -74,3 +74,21 @@ def header(title: str) -> str:
         f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}\n"
         f"machine: {machine_line()}\n"
     )
+
+
+def parse_overrides(items: list[str], defaults) -> dict:
+    """``FIELD=VALUE`` strings (``--set``) to overrides of a settings dataclass, each typed
+    like the field's default (numeric and boolean fields only)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not hasattr(defaults, key):
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with a field of {type(defaults).__name__}")
+        current = getattr(defaults, key)
+        if isinstance(current, bool):
+            out[key] = value.strip().lower() in ("1", "true", "yes")
+        elif isinstance(current, (int, float)):
+            out[key] = type(current)(value)
+        else:
+            raise SystemExit(f"--set {key}: only numeric and boolean fields can be set")
+    return out
