@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ahrs.filter import AhrsFilter
+from ahrs.quat import quat_mul
 from ahrs.sim import SimSettings, simulate
 from ahrs.types import CalStatus, FilterSettings, Location
 from calib.model import HardSoftIron
@@ -185,11 +186,7 @@ def test_freeze_reset_and_load():
 def _turn_heading(f: AhrsFilter, deg: float) -> None:
     """Put a heading error into the filter: turn its attitude about the world vertical."""
     half = math.radians(deg) / 2.0
-    dq = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
-    w1, x1, y1, z1 = dq
-    w2, x2, y2, z2 = f._q
-    f._q = np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    f._q = quat_mul(np.array([math.cos(half), 0.0, 0.0, math.sin(half)]), f._q)
 
 
 def test_a_given_calibration_corrects_the_heading_without_rotation():
