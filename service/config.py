@@ -25,6 +25,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
+from ahrs.profiles import DEFAULT_PROFILE, check_setting, get_profile, profile_settings, setting_fields
 from ahrs.quat import euler_deg_to_quat, quat_normalize
 from ahrs.types import FilterSettings, Location
 
@@ -55,7 +56,7 @@ ENCODINGS = ("json", "binary")
 ZENOH_MODES = ("peer", "client", "router")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 _KEY_CHUNK_RE = re.compile(r"^[^*$?#/]+$")
-_FILTER_FIELDS = {f.name: f for f in dataclasses.fields(FilterSettings) if f.name != "location"}
+_FILTER_FIELDS = {f.name: f for f in dataclasses.fields(FilterSettings) if f.name in setting_fields()}
 
 
 class ConfigError(ValueError):
@@ -129,7 +130,8 @@ class DeviceConfig:
     calibration_file: Path | None = None  # None: <state_dir>/<name>.calibration.json
     mounting: MountingConfig = field(default_factory=MountingConfig)
     location: LocationConfig | None = None
-    filter_overrides: tuple[tuple[str, Any], ...] = ()
+    filter_profile: str = DEFAULT_PROFILE  # a name in ahrs.profiles.PROFILES
+    filter_overrides: tuple[tuple[str, Any], ...] = ()  # explicit keys, over the profile's values
     save_interval_s: float = 60.0
     retry_delay_s: float = 1.0
     retry_max_delay_s: float = 30.0
@@ -138,10 +140,11 @@ class DeviceConfig:
     rerun: bool = True
 
     def filter_settings(self, today: _dt.date) -> FilterSettings:
+        """Defaults < the profile's values < the explicit filter keys; the location."""
         kwargs = dict(self.filter_overrides)
         if self.location is not None:
             kwargs["location"] = self.location.resolve(today)
-        return FilterSettings(**kwargs)
+        return profile_settings(self.filter_profile, **kwargs)
 
     def calibration_path(self, state_dir: Path) -> Path:
         return self.calibration_file if self.calibration_file is not None else state_dir / f"{self.name}.calibration.json"
@@ -465,32 +468,42 @@ def _parse_location(t: _Table | None) -> LocationConfig | None:
     return LocationConfig(lat, lon, alt, date)
 
 
-def _parse_filter(t: _Table | None) -> tuple[tuple[str, Any], ...]:
+def _parse_filter(t: _Table | None) -> tuple[str, tuple[tuple[str, Any], ...]]:
+    """``[devices.filter]``: ``profile`` (a name in :data:`ahrs.profiles.PROFILES`) and any
+    FilterSettings field, typed from the field and range-checked by
+    :func:`ahrs.profiles.check_setting`."""
     if t is None:
-        return ()
+        return DEFAULT_PROFILE, ()
+    profile = t.get("profile", "str", DEFAULT_PROFILE)
+    try:
+        get_profile(profile)
+    except ValueError as e:
+        raise t.err("profile", str(e)) from None
     out = []
     defaults = FilterSettings()
     for key in list(t.data):
+        if key == "profile":
+            continue
         if key not in _FILTER_FIELDS:
-            raise t.err(key, f"unknown filter setting (known: {', '.join(sorted(_FILTER_FIELDS))})")
+            raise t.err(key, f"unknown filter setting (known: profile, {', '.join(sorted(_FILTER_FIELDS))})")
         default = getattr(defaults, key)
         if isinstance(default, bool):
             v = t.get(key, "bool")
-        elif key == "field_strength_uT":
-            v = t.get(key, "float", lo=1.0, hi=200.0)
+        elif isinstance(default, int):
+            v = t.get(key, "int")
         else:
-            # noise densities, gates, tolerances, sigmas, gravity and max_dt must be > 0;
-            # walks and gains may be 0 (switched off)
-            strict = not any(w in key for w in ("walk", "gain"))
-            v = t.get(key, "float", lo=0.0, lo_open=strict)
+            v = t.get(key, "float")
+        try:
+            v = check_setting(key, v)
+        except ValueError as e:
+            raise t.err(key, str(e).removeprefix(f"{key}: ")) from None
         out.append((key, v))
     t.finish()
-    kwargs = dict(out)
     try:
-        FilterSettings(**kwargs)
+        profile_settings(profile, **dict(out))
     except (TypeError, ValueError) as e:  # the dataclass's own checks, if any
         raise t.ctx.error(t.path, str(e)) from None
-    return tuple(out)
+    return profile, tuple(out)
 
 
 def _parse_device(t: _Table, index: int) -> DeviceConfig:
@@ -519,7 +532,7 @@ def _parse_device(t: _Table, index: int) -> DeviceConfig:
     cal_file = t.get("calibration_file", "str", None)
     mounting = _parse_mounting(t.sub("mounting"))
     location = _parse_location(t.sub("location"))
-    overrides = _parse_filter(t.sub("filter"))
+    profile, overrides = _parse_filter(t.sub("filter"))
     save_interval = t.get("save_interval_s", "float", 60.0, lo=1.0, hi=86_400.0)
     retry_delay = t.get("retry_delay_s", "float", 1.0, lo=0.05, hi=3600.0)
     retry_max_delay = t.get("retry_max_delay_s", "float", 30.0, lo=0.05, hi=3600.0)
@@ -532,7 +545,7 @@ def _parse_device(t: _Table, index: int) -> DeviceConfig:
     return DeviceConfig(
         name=name, url=url, key_prefix=prefix, attitude_rate_hz=rate, publish_imu=publish_imu, encoding=encoding,
         calibration_file=Path(os.path.expanduser(cal_file)) if cal_file else None, mounting=mounting,
-        location=location, filter_overrides=overrides, save_interval_s=save_interval, retry_delay_s=retry_delay,
+        location=location, filter_profile=profile, filter_overrides=overrides, save_interval_s=save_interval, retry_delay_s=retry_delay,
         retry_max_delay_s=retry_max_delay, retry_max_attempts=retry_max, status_interval_s=status_interval, rerun=rerun,
     )
 
@@ -760,8 +773,7 @@ def device_to_dict(d: DeviceConfig, state_dir: Path) -> dict[str, Any]:
         loc = d.location
         dev["location"] = {"lat_deg": loc.lat_deg, "lon_deg": loc.lon_deg, "alt_m": loc.alt_m,
                            "date": loc.date.isoformat() if loc.date is not None else "today"}
-    if d.filter_overrides:
-        dev["filter"] = dict(d.filter_overrides)
+    dev["filter"] = {"profile": d.filter_profile, **dict(d.filter_overrides)}
     return dev
 
 

@@ -167,3 +167,17 @@ def test_echo_query_and_liveliness(small_daemon, capsys):
     assert echo_cli.main(["ahrs/*/alive", "--connect", ep, "--liveliness", "--count", "2", "--timeout", "5"]) == 0
     assert sorted(capsys.readouterr().out.splitlines()) == ["ahrs/bin/alive PUT", "ahrs/imu0/alive PUT"]
     assert echo_cli.main(["ahrs/nobody/status", "--connect", ep, "--query", "--timeout", "0.5"]) == 1
+
+
+def test_print_config_shows_the_filter_profile(tmp_path, capsys):
+    p = tmp_path / "ahrs.toml"
+    p.write_text('[[devices]]\nurl = "sim://"\n\n[devices.filter]\nprofile = "handheld"\nmag_noise_uT = 3.0\n')
+    assert daemon_cli.main(["--print-config", "--config", str(p)]) == 0
+    d = tomllib.loads(capsys.readouterr().out)
+    assert d["devices"][0]["filter"] == {"profile": "handheld", "mag_noise_uT": 3.0}
+    assert daemon_cli.main(["--print-config", "--device", "sim://"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["devices"][0]["filter"] == {"profile": "default"}
+    p.write_text('[[devices]]\nurl = "sim://"\n\n[devices.filter]\nprofile = "pocket"\n')
+    assert daemon_cli.main(["--print-config", "--config", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert f"{p}:5: key 'devices[0].filter.profile': unknown profile 'pocket' (accepted: default, handheld)" in err

@@ -205,6 +205,69 @@ def test_the_example_config_is_valid_and_close_to_the_default():
     d1, d2 = config_to_dict(cfg), config_to_dict(default)
     dev = d1["devices"][0]
     assert dev.pop("mounting") == {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}
-    assert dev.pop("filter") == {"online_calibration": True}
+    assert dev.pop("filter") == {"profile": "default", "online_calibration": True}
+    assert d2["devices"][0].pop("filter") == {"profile": "default"}
     assert cfg.devices[0].mounting.is_identity
     assert d1 == d2  # otherwise the example spells out the embedded default
+
+
+PROFILED = textwrap.dedent(
+    """\
+    [[devices]]
+    name = "wrist"
+    url = "sim://"
+
+    [devices.filter]
+    profile = "handheld"
+    mag_noise_uT = 3
+    accel_lp_order = 1
+    mag_delay_s = 0
+    """
+)
+
+
+def test_a_filter_profile_with_explicit_keys_over_it(tmp_path):
+    from ahrs.profiles import PROFILES
+    from ahrs.types import FilterSettings
+
+    cfg = load_config(_write(tmp_path, PROFILED))
+    (dev,) = cfg.devices
+    assert dev.filter_profile == "handheld"
+    s = dev.filter_settings(dt.date(2026, 1, 1))
+    # explicit keys win over the profile; the profile's other values over the defaults
+    assert s.mag_noise_uT == 3.0 and s.accel_lp_order == 1 and type(s.accel_lp_order) is int and s.mag_delay_s == 0.0
+    hand = PROFILES["handheld"].overrides
+    assert s.accel_lp_tau_s == hand["accel_lp_tau_s"] != FilterSettings().accel_lp_tau_s
+    assert s.mag_tilt_coupling is False and s.gyro_scale_noise_sqrt_s == hand["gyro_scale_noise_sqrt_s"]
+    assert s.gyro_noise_rad_s_sqrt_hz == FilterSettings().gyro_noise_rad_s_sqrt_hz
+    # printed and read back with the profile
+    text = config_to_toml(cfg)
+    assert 'profile = "handheld"' in text
+    again = parse_config(tomllib.loads(text), text=text)
+    assert again.devices[0].filter_settings(dt.date(2026, 1, 1)) == s
+    # no filter table: the default profile, the FilterSettings defaults
+    plain = parse_config({"devices": [{"url": "sim://"}]})
+    assert plain.devices[0].filter_profile == "default"
+    assert plain.devices[0].filter_settings(dt.date(2026, 1, 1)) == FilterSettings()
+
+
+@pytest.mark.parametrize(
+    "old, new, key, words",
+    [
+        ('profile = "handheld"', 'profile = "pocket"', "profile", "accepted: default, handheld"),
+        ('profile = "handheld"', 'profile = 2', "profile", "must be a string"),
+        ("accel_lp_order = 1", "accel_lp_order = 1.5", "accel_lp_order", "integer"),
+        ("accel_lp_order = 1", "accel_lp_order = 3", "accel_lp_order", "1 or 2"),
+        ("mag_noise_uT = 3", "mag_noise_uT = 0", "mag_noise_uT", "> 0"),
+        ("mag_delay_s = 0", "mag_delay_s = -0.01", "mag_delay_s", ">= 0"),
+        ("mag_delay_s = 0", "mag_delay = 0.01", "mag_delay", "unknown filter setting"),
+    ],
+)
+def test_filter_table_errors_name_the_key_and_the_line(tmp_path, old, new, key, words):
+    text = PROFILED.replace(old, new, 1)
+    line = text.splitlines().index(new) + 1
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert str(ei.value).startswith(f"{p}:{line}: key 'devices[0].filter.{key}'"), str(ei.value)
+    assert words in str(ei.value)

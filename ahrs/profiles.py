@@ -1,0 +1,231 @@
+"""Named filter profiles: tunings of :class:`ahrs.types.FilterSettings` for a kind of device
+and motion, chosen by name (``profile = "handheld"`` in the daemon's ``[devices.filter]``
+table, ``ahrs-replay --profile handheld``).
+
+A profile is a set of overrides of the :class:`FilterSettings` defaults; explicit settings
+given with it override the profile in turn::
+
+    settings = profile_settings("handheld", mag_noise_uT=3.0)
+
+:data:`PROFILES` is the one table of profiles and their values. The single-field checks
+used by every boundary that builds settings from text (config file, ``--set``) are here as
+well: :func:`check_setting` (type and range of one field) and :func:`parse_setting`
+(``FIELD=VALUE`` text, typed from the field's type).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from ahrs.types import FilterSettings, Location
+
+__all__ = [
+    "Profile",
+    "PROFILES",
+    "DEFAULT_PROFILE",
+    "profile_names",
+    "get_profile",
+    "profile_settings",
+    "setting_fields",
+    "check_setting",
+    "parse_setting",
+]
+
+DEFAULT_PROFILE = "default"
+
+# field name -> (type, optional); resolved once from the dataclass's annotations
+_HINTS = typing.get_type_hints(FilterSettings)
+_FIELDS: dict[str, tuple[type, bool]] = {}
+for _f in dataclasses.fields(FilterSettings):
+    _t = _HINTS[_f.name]
+    _args = typing.get_args(_t)
+    if _args and type(None) in _args:
+        (_inner,) = [a for a in _args if a is not type(None)]
+        _FIELDS[_f.name] = (_inner, True)
+    else:
+        _FIELDS[_f.name] = (_t, False)
+del _f, _t, _args
+
+# Ranges beyond the type: the strength of a field reference; zero allowed (switched off)
+# for walks, gains and the few fields whose comment says so; strictly positive otherwise.
+_RANGES: dict[str, tuple[float, float, bool]] = {"field_strength_uT": (1.0, 200.0, False)}
+_ZERO_ALLOWED = ("gyro_scale_noise_sqrt_s", "mag_delay_s", "accel_lp_tau_s")
+
+
+def setting_fields() -> tuple[str, ...]:
+    """The names of the :class:`FilterSettings` fields that can be set from text (all but
+    ``location``, which is given as a location)."""
+    return tuple(name for name in _FIELDS if name != "location")
+
+
+def _kind(t: type) -> str:
+    return {bool: "true or false", int: "an integer", float: "a number"}.get(t, t.__name__)
+
+
+def check_setting(name: str, value: Any) -> Any:
+    """Check one :class:`FilterSettings` field's value; returns it normalised (an int given
+    for a float field becomes a float). Raises ValueError naming the field."""
+    if name not in _FIELDS:
+        raise ValueError(f"unknown filter setting {name!r} (known: {', '.join(sorted(_FIELDS))})")
+    t, optional = _FIELDS[name]
+    if value is None:
+        if optional:
+            return None
+        raise ValueError(f"{name}: must be {_kind(t)}, not None")
+    if t is Location:
+        if not isinstance(value, Location):
+            raise ValueError(f"{name}: must be a Location or None, got {type(value).__name__}")
+        return value
+    if t is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: must be true or false, got {value!r}")
+        return value
+    if t not in (int, float):  # a field of another type: as the dataclass holds it
+        if isinstance(t, type) and not isinstance(value, t):
+            raise ValueError(f"{name}: must be {_kind(t)}, got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name}: must be {_kind(t)}, got {value!r}")
+    if t is int:
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ValueError(f"{name}: must be an integer, got {value!r}")
+            value = int(value)
+        if name == "accel_lp_order" and value not in (1, 2):
+            raise ValueError(f"{name}: must be 1 or 2, got {value!r}")
+        if value < 1:
+            raise ValueError(f"{name}: must be >= 1, got {value!r}")
+        return int(value)
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: must be finite, got {value!r}")
+    lo, hi, lo_open = _RANGES.get(name, (0.0, math.inf, not ("walk" in name or "gain" in name
+                                                             or name in _ZERO_ALLOWED)))
+    if v < lo or (lo_open and v <= lo):
+        raise ValueError(f"{name}: must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
+    if v > hi:
+        raise ValueError(f"{name}: must be <= {hi:g}, got {v:g}")
+    return v
+
+
+def parse_setting(text: str) -> tuple[str, Any]:
+    """``FIELD=VALUE`` (``--set``) to ``(field, value)``, typed from the field's type:
+    ``true``/``false`` for booleans, an integer or a number, ``None`` (or ``none``,
+    ``null``) for an optional field. Raises ValueError naming the field or the text."""
+    name, sep, raw = text.partition("=")
+    name, raw = name.strip(), raw.strip()
+    if not sep or not name:
+        raise ValueError(f"{text!r}: expected FIELD=VALUE")
+    if name == "location":
+        raise ValueError("location cannot be set as FIELD=VALUE (give --location LAT,LON,ALT_M and --date)")
+    if name not in _FIELDS:
+        raise ValueError(f"unknown filter setting {name!r} (known: {', '.join(setting_fields())})")
+    t, optional = _FIELDS[name]
+    low = raw.lower()
+    if low in ("none", "null"):
+        if not optional:
+            raise ValueError(f"{name}: cannot be None (must be {_kind(t)})")
+        return name, None
+    if t is bool:
+        if low not in ("true", "false"):
+            raise ValueError(f"{name}: must be true or false, got {raw!r}")
+        return name, low == "true"
+    if t is str:
+        return name, raw
+    if t not in (int, float):
+        raise ValueError(f"{name}: cannot be set as text")
+    try:
+        value: Any = int(raw) if t is int else float(raw)
+    except ValueError:
+        raise ValueError(f"{name}: must be {_kind(t)}, got {raw!r}") from None
+    return name, check_setting(name, value)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named tuning: overrides of the :class:`FilterSettings` defaults.
+
+    Attributes:
+        name: what the user writes (``profile = "handheld"``).
+        description: the kind of device and motion it is for.
+        overrides: FilterSettings field -> value (read-only; never ``location``).
+    """
+
+    name: str
+    description: str
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            raise ValueError(f"profile name must be an identifier, got {self.name!r}")
+        checked = {}
+        for key, value in dict(self.overrides).items():
+            if key == "location":
+                raise ValueError(f"profile {self.name!r}: a profile cannot set the location")
+            try:
+                checked[key] = check_setting(key, value)
+            except ValueError as e:
+                raise ValueError(f"profile {self.name!r}: {e}") from None
+        object.__setattr__(self, "overrides", MappingProxyType(checked))
+
+    def settings(self, **overrides: Any) -> FilterSettings:
+        """The profile's settings with ``overrides`` (any FilterSettings field) on top."""
+        checked = dict(self.overrides)
+        for key, value in overrides.items():
+            checked[key] = check_setting(key, value)
+        return FilterSettings(**checked)
+
+
+_PROFILE_LIST = (
+    Profile(
+        "default",
+        "the FilterSettings defaults as they are (tuned on the simulated VN-100 class IMU: magnetometer in "
+        "step with the gyro)",
+    ),
+    Profile(
+        "handheld",
+        "hand-held or body-worn MEMS IMU: fast rotation to ~1000 deg/s, magnetometer ~14 ms behind the gyro, "
+        "indoor field varying by about +-10 %",
+        {
+            # two 0.9 s accel low-pass stages, no extra accel sigma for |a| - g
+            "accel_lp_tau_s": 0.9,
+            "accel_lp_order": 2,
+            "accel_motion_gain": 0.0,
+            # the magnetometer lags and the field varies: less weight, heading only
+            "mag_delay_s": 0.014,
+            "mag_tilt_coupling": False,
+            "mag_noise_uT": 5.0,
+            # gyro scale/misalignment errors that show at hundreds of deg/s; faster bias walk
+            "gyro_scale_noise_sqrt_s": 0.0015,
+            "gyro_bias_walk_rad_s2_sqrt_hz": 1.0e-4,
+        },
+    ),
+)
+
+PROFILES: Mapping[str, Profile] = MappingProxyType({p.name: p for p in _PROFILE_LIST})
+
+
+def profile_names() -> tuple[str, ...]:
+    return tuple(PROFILES)
+
+
+def get_profile(name: str) -> Profile:
+    """The profile called ``name``; ValueError listing the accepted names otherwise."""
+    try:
+        return PROFILES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown profile {name!r} (accepted: {', '.join(PROFILES)})") from None
+
+
+def profile_settings(name: str, **overrides: Any) -> FilterSettings:
+    """The settings of profile ``name`` with ``overrides`` on top.
+
+    Raises ValueError for an unknown profile (listing the accepted names), an unknown
+    field or a value of the wrong type or out of range.
+    """
+    return get_profile(name).settings(**overrides)

@@ -1,0 +1,80 @@
+"""Named filter profiles (ahrs.profiles): the table, layering, and the single-field checks."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+
+import pytest
+
+from ahrs.filter import AhrsFilter
+from ahrs.profiles import PROFILES, Profile, check_setting, parse_setting, profile_settings, setting_fields
+from ahrs.types import FilterSettings, Location
+
+
+def test_default_is_the_filtersettings_defaults_and_every_profile_builds_a_filter():
+    assert set(PROFILES) >= {"default", "handheld"}
+    assert profile_settings("default") == FilterSettings()
+    for p in PROFILES.values():
+        assert p.description and "location" not in p.overrides
+        s = profile_settings(p.name)
+        assert s == dataclasses.replace(FilterSettings(), **p.overrides)
+        AhrsFilter(s)  # the filter's own checks accept it
+
+
+def test_explicit_overrides_win_over_the_profile():
+    hand = PROFILES["handheld"]
+    assert hand.overrides  # a profile that changes nothing would be "default"
+    field, value = next(iter(hand.overrides.items()))
+    loc = Location(48.1, 11.6, 520.0, dt.date(2026, 3, 1))
+    s = profile_settings("handheld", mag_gate_nis=20, location=loc)
+    assert s.mag_gate_nis == 20.0 and type(s.mag_gate_nis) is float and s.location == loc
+    assert getattr(s, field) == value
+    other = not value if isinstance(value, bool) else value * 2
+    assert getattr(profile_settings("handheld", **{field: other}), field) == other
+
+
+def test_unknown_names_and_fields_are_errors_listing_what_is_accepted():
+    with pytest.raises(ValueError, match=r"unknown profile 'pocket' \(accepted: default, handheld"):
+        profile_settings("pocket")
+    with pytest.raises(ValueError, match="unknown filter setting 'mag_noise'"):
+        profile_settings("default", mag_noise=1.0)
+    with pytest.raises(ValueError, match="mag_noise_uT: must be > 0"):
+        profile_settings("default", mag_noise_uT=0.0)
+    with pytest.raises(ValueError, match="online_calibration: must be true or false"):
+        profile_settings("default", online_calibration=1)
+
+
+def test_a_profile_is_frozen_and_checked_when_made():
+    p = Profile("test", "a test", {"mag_noise_uT": 2})
+    assert p.overrides["mag_noise_uT"] == 2.0
+    with pytest.raises(TypeError):
+        p.overrides["mag_noise_uT"] = 3.0  # type: ignore[index]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.name = "other"  # type: ignore[misc]
+    with pytest.raises(ValueError, match="cannot set the location"):
+        Profile("x", "x", {"location": Location(0.0, 0.0, 0.0, dt.date(2026, 1, 1))})
+    with pytest.raises(ValueError, match="profile 'x': accel_lp_order: must be 1 or 2"):
+        Profile("x", "x", {"accel_lp_order": 3})
+    with pytest.raises(ValueError, match="identifier"):
+        Profile("two words", "x")
+
+
+def test_single_field_checks_and_text_parsing():
+    assert "location" not in setting_fields() and "mag_noise_uT" in setting_fields()
+    assert check_setting("accel_lp_order", 2.0) == 2 and type(check_setting("accel_lp_order", 2.0)) is int
+    assert check_setting("mag_delay_s", 0) == 0.0 and check_setting("gyro_bias_walk_rad_s2_sqrt_hz", 0.0) == 0.0
+    assert check_setting("field_strength_uT", None) is None
+    for name, value, words in [("field_strength_uT", 500.0, "<= 200"), ("mag_gate_nis", float("nan"), "finite"),
+                               ("mag_noise_uT", None, "not None"), ("mag_noise_uT", True, "a number")]:
+        with pytest.raises(ValueError, match=words):
+            check_setting(name, value)
+    assert parse_setting("mag_tilt_coupling=False") == ("mag_tilt_coupling", False)
+    assert parse_setting(" accel_lp_order = 2 ") == ("accel_lp_order", 2)
+    assert parse_setting("field_strength_uT=null") == ("field_strength_uT", None)
+    assert parse_setting("mag_noise_uT=1e1") == ("mag_noise_uT", 10.0)
+    for text, words in [("mag_noise_uT", "FIELD=VALUE"), ("=3", "FIELD=VALUE"), ("nope=1", "unknown"),
+                        ("location=x", "location cannot"), ("online_calibration=1", "true or false"),
+                        ("update_rate_hz=fast", "a number")]:
+        with pytest.raises(ValueError, match=words):
+            parse_setting(text)
