@@ -1,13 +1,31 @@
 """``ahrs-replay``: run the filter offline over a recording (tune and calibrate from logs).
 
-    ahrs-replay INPUT.csv -o OUTPUT.csv [--calibration-in F] [--calibration-out F]
-                [--no-online-calibration] [--location LAT,LON,ALT_M --date YYYY-MM-DD]
+    ahrs-replay INPUT.csv -o OUTPUT.csv [--config FILE [--device-name NAME]]
+                [--profile NAME] [--set FIELD=VALUE ...] [--no-online-calibration]
+                [--calibration-in F] [--calibration-out F]
+                [--location LAT,LON,ALT_M] [--date YYYY-MM-DD]
+    ahrs-replay --list-profiles
 
 INPUT is the replay format (``drivers.recording``). OUTPUT has one row per input row:
-``t,qw,qx,qy,qz,yaw_deg,pitch_deg,roll_deg,heading_deg,cal_status,mag_disturbed``; the
-attitude cells are empty before the filter is initialised. ``heading_deg`` is the true
-heading when a location is given, else the magnetic heading. Exit codes: 0 done, 2 bad
-arguments or input (the message names the file and line), 3 calibration file error.
+``t,qw,qx,qy,qz,yaw_deg,pitch_deg,roll_deg,heading_deg,cal_status,mag_disturbed,
+sigma_n_deg,sigma_e_deg,sigma_d_deg``; the attitude cells are empty before the filter is
+initialised. ``heading_deg`` is the true heading when a location is known, else the
+magnetic heading; ``sigma_*_deg`` is the filter's 1-sigma attitude uncertainty about the
+world's north, east and down axes.
+
+Filter settings, each layer over the one before: the ``FilterSettings`` defaults < the
+profile (``--profile``, else the config device's ``profile``, else ``default``) < the
+config device's explicit ``[devices.filter]`` keys < ``--set`` < ``--no-online-calibration``.
+With ``--config`` the device (``--device-name``, default the first) also gives the location
+(``--location``/``--date`` win; ``--date`` alone re-dates the config's location) and the
+start calibration: its calibration file when it exists (``--calibration-in`` wins). The
+device's mounting is not applied: the output is the sensor's attitude.
+
+Exit codes: 0 done, 2 bad arguments, configuration or input (the message names the file and
+line), 3 calibration file error.
+
+:func:`main` is the whole command, callable in-process (the BROAD benchmark runs through
+it).
 """
 
 from __future__ import annotations
@@ -17,15 +35,21 @@ import csv
 import datetime as dt
 import os
 import sys
+from dataclasses import dataclass
+from typing import Any
 
 from ahrs.filter import AhrsFilter
+from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting, profile_settings
 from ahrs.types import FilterSettings, Location
 from calib.atomicfile import atomic_text_writer
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
 from drivers.recording import RecordingError, RecordingReader
+from service.config import ConfigError, DeviceConfig, load_config
+
+__all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
 
 OUTPUT_COLUMNS = ("t", "qw", "qx", "qy", "qz", "yaw_deg", "pitch_deg", "roll_deg", "heading_deg",
-                  "cal_status", "mag_disturbed")
+                  "cal_status", "mag_disturbed", "sigma_n_deg", "sigma_e_deg", "sigma_d_deg")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -37,11 +61,48 @@ class _UsageError(Exception):
     pass
 
 
-def _parse_location(text: str | None, date: str | None) -> Location | None:
-    if text is None:
-        if date is not None:
-            raise _UsageError("--date needs --location")
-        return None
+@dataclass(frozen=True)
+class ReplaySetup:
+    """What a replay runs with, resolved from the arguments (and the config file).
+
+    Attributes:
+        settings: the filter settings, every layer applied.
+        profile: the profile's name.
+        config_keys: the config device's explicit filter keys (field -> value).
+        set_keys: the ``--set`` values (field -> value, ``--no-online-calibration`` included).
+        device: the config device, or None without ``--config``.
+        calibration_in: the start calibration file, or None (learn from nothing).
+        calibration_from: where that path came from (``"--calibration-in"``, ``"config"``).
+    """
+
+    settings: FilterSettings
+    profile: str = DEFAULT_PROFILE
+    config_keys: tuple[tuple[str, Any], ...] = ()
+    set_keys: tuple[tuple[str, Any], ...] = ()
+    device: DeviceConfig | None = None
+    config_source: str | None = None
+    calibration_in: str | None = None
+    calibration_from: str | None = None
+
+    def describe(self) -> str:
+        def kv(pairs) -> str:
+            return ", ".join(f"{k}={v}" for k, v in pairs)
+
+        parts = [f"profile {self.profile}"]
+        if self.device is not None:
+            parts.append(f"config {self.config_source} device {self.device.name}"
+                         + (f": {kv(self.config_keys)}" if self.config_keys else ""))
+        if self.set_keys:
+            parts.append(f"set: {kv(self.set_keys)}")
+        loc = self.settings.location
+        parts.append(f"location {loc.lat_deg},{loc.lon_deg},{loc.alt_m} on {loc.date.isoformat()}"
+                     if loc is not None else "no location")
+        parts.append(f"calibration in: {self.calibration_in} ({self.calibration_from})"
+                     if self.calibration_in else "no start calibration")
+        return "; ".join(parts)
+
+
+def _parse_location(text: str, date: str | None) -> Location:
     parts = text.split(",")
     if len(parts) != 3:
         raise _UsageError(f"--location wants LAT,LON,ALT_M, got {text!r}")
@@ -52,33 +113,109 @@ def _parse_location(text: str | None, date: str | None) -> Location | None:
     if date is None:
         raise _UsageError("--location needs --date YYYY-MM-DD (the WMM depends on it)")
     try:
-        day = dt.date.fromisoformat(date)
+        return Location(lat, lon, alt, _parse_date(date))
+    except ValueError as e:
+        raise _UsageError(f"--location: {e}") from None
+
+
+def _parse_date(date: str) -> dt.date:
+    try:
+        return dt.date.fromisoformat(date)
     except ValueError:
         raise _UsageError(f"--date wants YYYY-MM-DD, got {date!r}") from None
+
+
+def _pick_device(devices, name: str | None, source: str) -> DeviceConfig:
+    if name is None:
+        return devices[0]
+    for d in devices:
+        if d.name == name:
+            return d
+    raise _UsageError(f"--device-name {name!r}: no such device in {source} "
+                      f"(devices: {', '.join(d.name for d in devices)})")
+
+
+def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> ReplaySetup:
+    """The settings, location and start calibration of a replay (see the module docstring).
+
+    Raises ConfigError for a bad config file and _UsageError for bad arguments.
+    """
+    device = None
+    source = None
+    state_dir = None
+    if args.config is not None:
+        cfg = load_config(args.config)
+        device = _pick_device(cfg.devices, args.device_name, cfg.source)
+        source, state_dir = cfg.source, cfg.state_dir
+    elif args.device_name is not None:
+        raise _UsageError("--device-name needs --config")
+
+    profile = args.profile if args.profile is not None else (device.filter_profile if device else DEFAULT_PROFILE)
     try:
-        return Location(lat, lon, alt, day)
+        get_profile(profile)
     except ValueError as e:
+        raise _UsageError(f"--profile: {e}") from None
+    config_keys = tuple(device.filter_overrides) if device is not None else ()
+    set_keys: dict[str, Any] = {}
+    for item in args.set:
+        try:
+            name, value = parse_setting(item)
+        except ValueError as e:
+            raise _UsageError(f"--set {item}: {e}") from None
+        set_keys[name] = value
+    if args.no_online_calibration:
+        set_keys["online_calibration"] = False
+
+    if args.location is not None:
+        location = _parse_location(args.location, args.date)
+    elif device is not None and device.location is not None:
+        loc = device.location
+        day = _parse_date(args.date) if args.date is not None else (loc.date or today or dt.date.today())
+        location = Location(loc.lat_deg, loc.lon_deg, loc.alt_m, day)
+    elif args.date is not None:
+        raise _UsageError("--date needs --location (or a location in the config's device)")
+    else:
+        location = None
+
+    try:
+        settings = profile_settings(profile, **{**dict(config_keys), **set_keys}, location=location)
+    except ValueError as e:  # not expected: every layer was checked on its own
         raise _UsageError(str(e)) from None
+
+    cal_in, cal_from = None, None
+    if args.calibration_in:
+        cal_in, cal_from = args.calibration_in, "--calibration-in"
+    elif device is not None:
+        path = device.calibration_path(state_dir)
+        if path.exists():
+            cal_in, cal_from = str(path), f"device {device.name}'s calibration file"
+    return ReplaySetup(settings=settings, profile=profile, config_keys=config_keys, set_keys=tuple(set_keys.items()),
+                       device=device, config_source=source, calibration_in=cal_in, calibration_from=cal_from)
 
 
 def _fmt(v: float) -> str:
     return f"{v:.9g}"
 
 
-def replay(args) -> int:
-    location = _parse_location(args.location, args.date)
-    settings = FilterSettings(online_calibration=not args.no_online_calibration, location=location)
+def replay(args: argparse.Namespace) -> int:
+    """Run one replay from parsed arguments (errors as exceptions; :func:`main` maps them)."""
+    setup = resolve_setup(args)
+    print(f"ahrs-replay: {setup.describe()}", file=sys.stderr)
+    if setup.device is not None and not setup.device.mounting.is_identity:
+        print(f"ahrs-replay: note: device {setup.device.name}'s mounting is not applied (the output is the "
+              "sensor's attitude)", file=sys.stderr)
     start = None
-    if args.calibration_in:
+    if setup.calibration_in:
         try:
-            start = load_calibration(args.calibration_in)
+            start = load_calibration(setup.calibration_in)
         except CalibrationFileError as e:
             print(f"ahrs-replay: {e}", file=sys.stderr)
             return 3
-    f = AhrsFilter(settings)
+    f = AhrsFilter(setup.settings)
     if start is not None:
         f.load_calibration(start.calibration, field_uT=start.field_uT)
     rows = 0
+    empty = [""] * (len(OUTPUT_COLUMNS) - 1)
     with open(args.input, newline="", encoding="utf-8") as fin, \
             atomic_text_writer(args.output, newline="") as fout:
         reader = RecordingReader(fin, name=args.input)
@@ -88,13 +225,14 @@ def replay(args) -> int:
             out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
             rows += 1
             if out is None:
-                w.writerow([_fmt(s.t_s)] + [""] * (len(OUTPUT_COLUMNS) - 1))
+                w.writerow([_fmt(s.t_s)] + empty)
                 continue
             heading = out.heading_true_deg if out.heading_true_deg is not None else out.heading_mag_deg
             q = out.quat
+            sg = out.attitude_sigma_deg
             w.writerow([_fmt(s.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(out.yaw_deg),
                         _fmt(out.pitch_deg), _fmt(out.roll_deg), _fmt(heading), int(out.calibration.status),
-                        int(out.mag_disturbed)])
+                        int(out.mag_disturbed), _fmt(sg[0]), _fmt(sg[1]), _fmt(sg[2])])
     st = reader.stats
     est = f.calibration_estimate()
     print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "
@@ -104,33 +242,59 @@ def replay(args) -> int:
     if args.calibration_out:
         record = CalibrationRecord(
             calibration=f.calibration, field_uT=est.field_uT, b_sigma_uT=est.b_sigma_uT,
-            device=os.path.basename(args.input), source="replay",
+            device=setup.device.name if setup.device is not None else os.path.basename(args.input), source="replay",
             created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         )
-        save_calibration(args.calibration_out, record)
+        try:
+            save_calibration(args.calibration_out, record)
+        except CalibrationFileError as e:
+            print(f"ahrs-replay: {e}", file=sys.stderr)
+            return 3
         print(f"ahrs-replay: calibration written to {args.calibration_out}", file=sys.stderr)
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = _Parser(prog="ahrs-replay", description="Run the AHRS filter offline over a recording.")
-    p.add_argument("input", help="recording CSV (t,gx,gy,gz,ax,ay,az,mx,my,mz[,temp])")
-    p.add_argument("-o", "--output", required=True, help="output CSV, one row per input row")
-    p.add_argument("--calibration-in", help="start from this calibration file")
+def _list_profiles() -> str:
+    lines = []
+    for p in PROFILES.values():
+        lines.append(f"{p.name}: {p.description}")
+        for k, v in p.overrides.items():
+            lines.append(f"    {k} = {v}")
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ahrs-replay", description="Run the AHRS filter offline over a recording.",
+                epilog="Settings: FilterSettings defaults < profile < the config device's filter keys < --set. "
+                       "Exit codes: 0 done, 2 bad arguments, config or input, 3 calibration file error.")
+    p.add_argument("input", nargs="?", help="recording CSV (t,gx,gy,gz,ax,ay,az,mx,my,mz[,temp])")
+    p.add_argument("-o", "--output", help="output CSV, one row per input row (required)")
+    p.add_argument("--config", help="the daemon's TOML: filter settings, location and calibration of one device")
+    p.add_argument("--device-name", help="the config's device to take (default: the first)")
+    p.add_argument("--profile", help=f"filter profile ({', '.join(PROFILES)}; see --list-profiles)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a FilterSettings field (repeatable): true/false, a number, None for optional fields")
+    p.add_argument("--calibration-in", help="start from this calibration file (wins over the config's)")
     p.add_argument("--calibration-out", help="write the final calibration here")
     p.add_argument("--no-online-calibration", action="store_true", help="use the calibration as it is")
     p.add_argument("--location", help="LAT,LON,ALT_M for the World Magnetic Model (true heading)")
     p.add_argument("--date", help="YYYY-MM-DD for the World Magnetic Model")
+    p.add_argument("--list-profiles", action="store_true", help="print the profiles and their values, then exit")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``ahrs-replay`` command: parse ``argv``, run, return the exit code (never raises
+    for bad input: the message goes to stderr)."""
     try:
-        args = p.parse_args(argv)
+        args = build_parser().parse_args(argv)
+        if args.list_profiles:
+            sys.stdout.write(_list_profiles())
+            return 0
+        if args.input is None or args.output is None:
+            raise _UsageError("INPUT and -o OUTPUT are required")
         return replay(args)
-    except _UsageError as e:
-        print(f"ahrs-replay: {e}", file=sys.stderr)
-        return 2
-    except RecordingError as e:
-        print(f"ahrs-replay: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
+    except (_UsageError, ConfigError, RecordingError, OSError) as e:
         print(f"ahrs-replay: {e}", file=sys.stderr)
         return 2
 

@@ -1,17 +1,24 @@
-"""ahrs-replay end to end on a recording written by the recording writer."""
+"""ahrs-replay end to end on recordings written by the recording writer: output rows, the
+calibration file, settings from a config device, profiles and ``--set``, the sigma columns."""
 
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import math
+import textwrap
 
 import numpy as np
+import pytest
 
+from ahrs.profiles import PROFILES
 from ahrs.sim import SimSettings, simulate
-from calib.persistence import load_calibration
+from ahrs.types import FilterSettings
+from calib.model import HardSoftIron
+from calib.persistence import CalibrationRecord, load_calibration, save_calibration
 from drivers.recording import RecordingWriter
 from drivers.sample import Sample
-from service.replay_cli import OUTPUT_COLUMNS, main
+from service.replay_cli import OUTPUT_COLUMNS, build_parser, main, resolve_setup
 
 
 def _write_recording(path, ch, nan_rows=()):
@@ -63,3 +70,187 @@ def test_replay_reports_the_bad_line_and_keeps_no_partial_output(tmp_path, capsy
     bad_cal.write_text("{not json")
     assert main([str(rec), "-o", str(out), "--calibration-in", str(bad_cal)]) == 3
     assert "cal.json" in capsys.readouterr().err
+
+
+# -- settings from a config file, profiles, --set, the sigma columns ------------------------
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    ch = simulate(SimSettings(scenario="tumble", seed=4, rate_hz=50.0), 20.0)
+    path = tmp_path_factory.mktemp("rec") / "rec.csv"
+    _write_recording(path, ch)
+    return path, ch
+
+
+def _run(recording_path, out, *extra) -> list[list[str]]:
+    assert main([str(recording_path), "-o", str(out), *map(str, extra)]) == 0
+    with open(out, newline="") as f:
+        return list(csv.reader(f))
+
+
+def _setup(*argv) -> "object":
+    return resolve_setup(build_parser().parse_args(["in.csv", "-o", "out.csv", *map(str, argv)]),
+                         today=dt.date(2026, 6, 1))
+
+
+CONFIG = textwrap.dedent(
+    """\
+    state_dir = "{state}"
+
+    [[devices]]
+    name = "wrist"
+    url = "sim://"
+
+    [devices.filter]
+    profile = "handheld"
+    mag_noise_uT = 3.0
+
+    [devices.location]
+    lat_deg = 48.1
+    lon_deg = 11.6
+    alt_m = 520
+    date = "2026-03-01"
+
+    [[devices]]
+    name = "mast"
+    url = "sim://?seed=2"
+    calibration_file = "{mast_cal}"
+
+    [devices.filter]
+    online_calibration = false
+    """
+)
+
+
+@pytest.fixture()
+def config(tmp_path):
+    p = tmp_path / "ahrs.toml"
+    p.write_text(CONFIG.format(state=tmp_path / "state", mast_cal=tmp_path / "mast.json"))
+    return p
+
+
+def test_config_device_gives_profile_filter_keys_and_location(recording, config, tmp_path, capsys):
+    rec, _ = recording
+    s = _setup("--config", config).settings
+    hand = PROFILES["handheld"].overrides
+    assert s.mag_noise_uT == 3.0  # the device's key over the profile's 5.0
+    assert s.mag_delay_s == hand["mag_delay_s"] and s.accel_lp_order == 2 and s.mag_tilt_coupling is False
+    assert s.location.lat_deg == 48.1 and s.location.date == dt.date(2026, 3, 1)
+    assert _setup("--config", config, "--date", "2026-07-04").settings.location.date == dt.date(2026, 7, 4)
+    # the replay through the config is the replay with the same settings spelled out
+    via_config = _run(rec, tmp_path / "a.csv", "--config", config)
+    err = capsys.readouterr().err
+    assert "profile handheld" in err and "device wrist: mag_noise_uT=3.0" in err and "no start calibration" in err
+    spelled = _run(rec, tmp_path / "b.csv", "--profile", "handheld", "--set", "mag_noise_uT=3",
+                   "--location", "48.1,11.6,520", "--date", "2026-03-01")
+    assert via_config == spelled
+    plain = _run(rec, tmp_path / "c.csv")
+    assert plain != via_config and len(plain) == len(via_config)
+
+
+def test_device_name_picks_the_second_device_and_its_calibration(recording, config, tmp_path, capsys):
+    rec, ch = recording
+    true_cal = ch.true_calibration(0)
+    save_calibration(tmp_path / "mast.json", CalibrationRecord(true_cal, field_uT=50.0, source="test"))
+    setup = _setup("--config", config, "--device-name", "mast")
+    assert setup.device.name == "mast" and setup.settings == FilterSettings(online_calibration=False)
+    assert setup.calibration_in == str(tmp_path / "mast.json")
+    via_config = _run(rec, tmp_path / "a.csv", "--config", config, "--device-name", "mast")
+    assert "mast.json (device mast's calibration file)" in capsys.readouterr().err
+    spelled = _run(rec, tmp_path / "b.csv", "--calibration-in", tmp_path / "mast.json", "--no-online-calibration")
+    assert via_config == spelled
+    # the first device's file sits in the state dir under its name; none there yet
+    assert _setup("--config", config).calibration_in is None
+    (tmp_path / "state").mkdir()
+    save_calibration(tmp_path / "state" / "wrist.calibration.json",
+                     CalibrationRecord(HardSoftIron.identity(), source="test"))
+    assert _setup("--config", config).calibration_in == str(tmp_path / "state" / "wrist.calibration.json")
+    # an explicit --calibration-in wins over the device's file
+    ident = tmp_path / "state" / "wrist.calibration.json"
+    explicit = _run(rec, tmp_path / "c.csv", "--config", config, "--device-name", "mast", "--calibration-in", ident)
+    assert explicit == _run(rec, tmp_path / "d.csv", "--calibration-in", ident, "--no-online-calibration")
+    assert explicit != via_config
+    assert main([str(rec), "-o", str(tmp_path / "e.csv"), "--config", str(config), "--device-name", "bow"]) == 2
+    err = capsys.readouterr().err
+    assert "--device-name 'bow': no such device" in err and "(devices: wrist, mast)" in err
+    assert main([str(rec), "-o", str(tmp_path / "e.csv"), "--device-name", "mast"]) == 2
+    assert "--device-name needs --config" in capsys.readouterr().err
+
+
+def test_precedence_defaults_profile_config_keys_set(config):
+    assert _setup().settings == FilterSettings()
+    assert _setup("--profile", "handheld").settings == PROFILES["handheld"].settings()
+    assert _setup("--config", config).settings.mag_noise_uT == 3.0
+    assert _setup("--config", config, "--set", "mag_noise_uT=2").settings.mag_noise_uT == 2.0
+    # --profile replaces the device's profile; the device's own keys still apply over it
+    s = _setup("--config", config, "--profile", "default").settings
+    assert s.mag_noise_uT == 3.0 and s.mag_delay_s == 0.0 and s.accel_lp_order == 1
+    # the last --set of a field wins; --no-online-calibration over --set
+    assert _setup("--set", "mag_noise_uT=2", "--set", "mag_noise_uT=4").settings.mag_noise_uT == 4.0
+    s = _setup("--set", "online_calibration=true", "--no-online-calibration").settings
+    assert s.online_calibration is False
+
+
+def test_set_is_typed_from_the_field(recording, tmp_path, capsys):
+    s = _setup("--set", "accel_lp_order=2", "--set", "mag_tilt_coupling=false", "--set", "mag_noise_uT=7",
+               "--set", "field_strength_uT=48.5").settings
+    assert s.accel_lp_order == 2 and type(s.accel_lp_order) is int
+    assert s.mag_tilt_coupling is False and s.mag_noise_uT == 7.0 and type(s.mag_noise_uT) is float
+    assert s.field_strength_uT == 48.5
+    assert _setup("--profile", "handheld", "--set", "field_strength_uT=None").settings.field_strength_uT is None
+    rec, _ = recording
+    for item, words in [("mag_noise=1", "unknown filter setting 'mag_noise'"),
+                        ("mag_noise_uT", "expected FIELD=VALUE"),
+                        ("mag_noise_uT=abc", "mag_noise_uT: must be a number, got 'abc'"),
+                        ("mag_noise_uT=-1", "mag_noise_uT: must be > 0"),
+                        ("mag_noise_uT=None", "mag_noise_uT: cannot be None"),
+                        ("accel_lp_order=1.5", "accel_lp_order: must be an integer"),
+                        ("accel_lp_order=3", "accel_lp_order: must be 1 or 2"),
+                        ("online_calibration=yes", "online_calibration: must be true or false"),
+                        ("location=1,2,3", "location cannot be set")]:
+        out = tmp_path / "out.csv"
+        assert main([str(rec), "-o", str(out), "--set", item]) == 2, item
+        err = capsys.readouterr().err
+        assert f"--set {item}: " in err and words in err and "Traceback" not in err, err
+        assert not out.exists()
+    assert main([str(rec), "-o", str(tmp_path / "out.csv"), "--profile", "pocket"]) == 2
+    assert "unknown profile 'pocket' (accepted: default, handheld)" in capsys.readouterr().err
+
+
+def test_sigma_columns_positive_finite_and_shrinking(recording, tmp_path):
+    _, ch = recording
+    rec = tmp_path / "rec.csv"
+    with open(rec, "w", newline="") as f:  # no accelerometer in the first 5 rows: no attitude yet
+        w = RecordingWriter(f)
+        for i in range(len(ch.t_s)):
+            w.write(Sample(t_s=float(ch.t_s[i]), gyro_rad_s=ch.gyro_rad_s[i], mag_uT=ch.mag_uT[i],
+                           accel_m_s2=None if i < 5 else ch.accel_m_s2[i]))
+    rows = _run(rec, tmp_path / "out.csv")
+    header, data = rows[0], rows[1:]
+    assert tuple(header[-3:]) == ("sigma_n_deg", "sigma_e_deg", "sigma_d_deg")
+    i0 = next(i for i, r in enumerate(data) if r[1])
+    assert i0 == 5 and all(r[1:] == [""] * (len(header) - 1) for r in data[:i0])
+    sig = np.array([[float(x) for x in r[-3:]] for r in data[i0:]])
+    assert np.all(np.isfinite(sig)) and np.all(sig > 0)
+    # from the initial uncertainty down to a fraction of it once the filter has converged
+    late = np.median(sig[len(sig) // 2:], axis=0)
+    assert np.all(late < 0.5 * sig[0]), (sig[0], late)
+    assert np.all(late < 2.0), late
+
+
+def test_bad_config_exits_2_naming_the_line(recording, config, tmp_path, capsys):
+    rec, _ = recording
+    text = config.read_text().replace('profile = "handheld"', 'profile = "pocket"')
+    config.write_text(text)
+    line = text.splitlines().index('profile = "pocket"') + 1
+    out = tmp_path / "out.csv"
+    assert main([str(rec), "-o", str(out), "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert f"{config}:{line}: key 'devices[0].filter.profile': unknown profile 'pocket'" in err, err
+    assert "Traceback" not in err and not out.exists()
+    config.write_text("[[devices]\nurl = 'sim://'\n")
+    assert main([str(rec), "-o", str(out), "--config", str(config)]) == 2
+    assert "invalid TOML" in capsys.readouterr().err
+    assert main([str(rec), "-o", str(out), "--config", str(tmp_path / "none.toml")]) == 2
+    assert "cannot read config file" in capsys.readouterr().err
