@@ -1,9 +1,9 @@
 """Calibration files: JSON, written atomically, validated on load.
 
-Format (``schema_version`` 1)::
+Format (``schema_version`` 2)::
 
     {
-      "schema_version": 1,
+      "schema_version": 2,
       "units": {"b": "uT", "C": "1", "temperature": "degC"},
       "C": [[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]],
       "b": [b0, b1, b2],
@@ -16,17 +16,25 @@ Format (``schema_version`` 1)::
       "b_sigma_uT": [s0, s1, s2] | null,
       "temperature_C": 31.5 | null,
       "temperature_model": {"reference_C": 25.0, "coeffs": [[c0, c1, c2, c3] x 12],
-                            "range_C": [low, high] | null} | null
+                            "range_C": [low, high] | null} | null,
+      "bank": [{"C": [[..] x 3], "b_uT": [b0, b1, b2], "field_uT": 49.8 | null,
+                "residual_pct": 0.9 | null, "accepted_s": 1234.5 | null,
+                "source": "fit" | "loaded" | "sensor_fixed" | "file" | ...}, ...]
     }
 
 The model is VectorNav's ``M = C (H - b)`` (:class:`calib.model.HardSoftIron`); the
 temperature model has one cubic per parameter in the order of
 :meth:`HardSoftIron.params` (C row-major, then b). Optional keys may be absent or null.
 
+``bank`` (:mod:`calib.bank`): up to 8 calibrations the filter accepted earlier, most
+recent first; absent or null means empty. Schema 1 (the same layout without ``bank``) is
+still read, with an empty bank; a ``bank`` key in a schema-1 file is ignored, as the
+schema-1 reader did. Files are always written as schema 2.
+
 Writing: temp file in the same directory, fsync, ``os.replace``, fsync of the directory,
 so that a crash or full disk leaves either the old or the new file, never a torn one.
 Loading: any defect (unreadable, not JSON, NaN/Infinity, wrong schema version or units,
-wrong shapes, singular C...) raises :class:`CalibrationFileError` naming the file.
+wrong shapes, singular C, a malformed bank entry...) raises :class:`CalibrationFileError` naming the file.
 
 This module reads no clock: ``created_utc`` is whatever the caller passes.
 """
@@ -42,12 +50,14 @@ from typing import Any
 import numpy as np
 
 from calib.atomicfile import atomic_text_writer
+from calib.bank import BANK_MAX_ENTRIES, StoredCalibration, validate_bank
 from calib.model import HardSoftIron
 from calib.quality import Quality
 from calib.temperature import TemperatureModel
 
 __all__ = [
     "SCHEMA_VERSION",
+    "READABLE_SCHEMA_VERSIONS",
     "UNITS",
     "CalibrationFileError",
     "CalibrationRecord",
@@ -57,7 +67,10 @@ __all__ = [
     "record_from_dict",
 ]
 
-SCHEMA_VERSION = 1
+#: The schema version written.
+SCHEMA_VERSION = 2
+#: The schema versions read (1: no bank).
+READABLE_SCHEMA_VERSIONS = (1, 2)
 UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
 
 
@@ -79,6 +92,8 @@ class CalibrationRecord:
         source: what produced it (``"fit:ellipsoid"``, ``"online"``, ``"vn100"``...).
         temperature_C: sensor temperature the calibration holds at, or None.
         temperature_model: cubic temperature model of the 12 parameters, or None.
+        bank: calibrations the filter accepted earlier, most recent first, at most
+            :data:`calib.bank.BANK_MAX_ENTRIES` (8); a list is stored as a tuple.
     """
 
     calibration: HardSoftIron
@@ -90,6 +105,7 @@ class CalibrationRecord:
     source: str = "unknown"
     temperature_C: float | None = None
     temperature_model: TemperatureModel | None = None
+    bank: tuple[StoredCalibration, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.calibration, HardSoftIron):
@@ -125,13 +141,14 @@ class CalibrationRecord:
                 raise ValueError(f"{name} must be a string or None")
         if not isinstance(self.source, str) or not self.source:
             raise ValueError("source must be a non-empty string")
+        object.__setattr__(self, "bank", validate_bank(self.bank))
 
 
 # -- dict <-> record -------------------------------------------------------------------------
 
 
 def record_to_dict(record: CalibrationRecord) -> dict:
-    """The JSON-ready dict of a record (schema version 1)."""
+    """The JSON-ready dict of a record (schema version 2)."""
     cal = record.calibration
     return {
         "schema_version": SCHEMA_VERSION,
@@ -146,6 +163,18 @@ def record_to_dict(record: CalibrationRecord) -> dict:
         "b_sigma_uT": None if record.b_sigma_uT is None else [float(v) for v in record.b_sigma_uT],
         "temperature_C": record.temperature_C,
         "temperature_model": None if record.temperature_model is None else record.temperature_model.to_dict(),
+        "bank": [_stored_to_dict(e) for e in record.bank],
+    }
+
+
+def _stored_to_dict(e: StoredCalibration) -> dict:
+    return {
+        "C": [[float(v) for v in row] for row in e.calibration.C],
+        "b_uT": [float(v) for v in e.calibration.b_uT],
+        "field_uT": e.field_uT,
+        "residual_pct": e.residual_pct,
+        "accepted_s": e.accepted_s,
+        "source": e.source,
     }
 
 
@@ -194,11 +223,12 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
     """
     if not isinstance(d, dict):
         raise CalibrationFileError(f"{name}: expected a JSON object, got {type(d).__name__}")
+    readable = " and ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
     if "schema_version" not in d:
-        raise CalibrationFileError(f"{name}: no 'schema_version' (expected {SCHEMA_VERSION})")
+        raise CalibrationFileError(f"{name}: no 'schema_version' (expected {readable})")
     ver = d["schema_version"]
-    if not (isinstance(ver, int) and not isinstance(ver, bool)) or ver != SCHEMA_VERSION:
-        raise CalibrationFileError(f"{name}: unsupported schema_version {ver!r} (this version reads {SCHEMA_VERSION})")
+    if not (isinstance(ver, int) and not isinstance(ver, bool)) or ver not in READABLE_SCHEMA_VERSIONS:
+        raise CalibrationFileError(f"{name}: unsupported schema_version {ver!r} (this version reads {readable})")
     units = d.get("units")
     if units is not None:
         if not isinstance(units, dict):
@@ -231,6 +261,7 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
     source = d.get("source", "unknown")
     if not isinstance(source, str) or not source:
         raise CalibrationFileError(f"{name}: 'source' must be a non-empty string, got {source!r}")
+    bank = _bank_from_list(d.get("bank"), name) if ver >= 2 else ()
     try:
         return CalibrationRecord(
             calibration=cal,
@@ -242,9 +273,43 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
             source=source,
             temperature_C=_opt_number(d, "temperature_C", name),
             temperature_model=tm,
+            bank=bank,
         )
     except ValueError as e:
         raise CalibrationFileError(f"{name}: {e}") from None
+
+
+def _bank_from_list(v: Any, name: str) -> tuple[StoredCalibration, ...]:
+    if v is None:
+        return ()
+    if not isinstance(v, list):
+        raise CalibrationFileError(f"{name}: 'bank' must be a list of calibrations, got {type(v).__name__}")
+    if len(v) > BANK_MAX_ENTRIES:
+        raise CalibrationFileError(f"{name}: 'bank' holds {len(v)} calibrations, at most {BANK_MAX_ENTRIES}")
+    return tuple(_stored_from_dict(e, f"{name}: bank entry {i}") for i, e in enumerate(v))
+
+
+def _stored_from_dict(d: Any, where: str) -> StoredCalibration:
+    if not isinstance(d, dict):
+        raise CalibrationFileError(f"{where}: expected an object, got {type(d).__name__}")
+    for key in ("C", "b_uT", "source"):
+        if key not in d:
+            raise CalibrationFileError(f"{where}: missing {key!r}")
+    C = _numbers(d["C"], (3, 3), "C", where)
+    b = _numbers(d["b_uT"], (3,), "b_uT", where)
+    source = d["source"]
+    if not isinstance(source, str) or not source:
+        raise CalibrationFileError(f"{where}: 'source' must be a non-empty string, got {source!r}")
+    try:
+        return StoredCalibration(
+            calibration=HardSoftIron(C, b),
+            field_uT=_opt_number(d, "field_uT", where),
+            residual_pct=_opt_number(d, "residual_pct", where),
+            accepted_s=_opt_number(d, "accepted_s", where),
+            source=source,
+        )
+    except ValueError as e:
+        raise CalibrationFileError(f"{where}: {e}") from None
 
 
 # -- files ---------------------------------------------------------------------------------

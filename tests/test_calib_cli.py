@@ -158,7 +158,7 @@ def test_show_prints_calibration(recording, tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "content",
-    [b"{not json", b'{"schema_version": 2, "C": [[1,0,0],[0,1,0],[0,0,1]], "b": [0,0,0]}', b'{"schema_version": 1, "C": [[1,0,0]], "b": [0,0,0]}'],
+    [b"{not json", b'{"schema_version": 3, "C": [[1,0,0],[0,1,0],[0,0,1]], "b": [0,0,0]}', b'{"schema_version": 1, "C": [[1,0,0]], "b": [0,0,0]}'],
     ids=["syntax", "version", "shape"],
 )
 def test_corrupt_cal_json_exit_2(tmp_path, recording, capsys, content):

@@ -1,4 +1,5 @@
-"""Calibration files: round trip, atomic writes, every corruption gives a named error."""
+"""Calibration files: round trip, atomic writes, every corruption gives a named error;
+schema 2 with the calibration bank, schema-1 files still read."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import os
 import numpy as np
 import pytest
 
+from calib.bank import BANK_MAX_ENTRIES, StoredCalibration
 from calib.model import HardSoftIron
 from calib.persistence import (
+    SCHEMA_VERSION,
     CalibrationFileError,
     CalibrationRecord,
     load_calibration,
@@ -19,6 +22,17 @@ from calib.persistence import (
 )
 from calib.quality import Quality
 from calib.temperature import TemperatureModel
+
+
+def _bank() -> tuple[StoredCalibration, ...]:
+    """Two stored calibrations, most recent first; the second with every optional value absent."""
+    C1 = np.array([[1.01, -0.03, 0.0], [-0.03, 0.97, 0.02], [0.0, 0.02, 1.04]])
+    return (
+        StoredCalibration(HardSoftIron(C1, np.array([30.25, 8.5, -11.0])), field_uT=50.1, residual_pct=1.25,
+                          accepted_s=1834.5, source="fit"),
+        StoredCalibration(HardSoftIron(np.eye(3) * 0.99, np.array([12.0, -3.0, 41.0])), field_uT=None,
+                          residual_pct=None, accepted_s=None, source="loaded"),
+    )
 
 
 def _record(**kw) -> CalibrationRecord:
@@ -36,6 +50,7 @@ def _record(**kw) -> CalibrationRecord:
         source="fit:ellipsoid",
         temperature_C=31.5,
         temperature_model=TemperatureModel(coeffs, range_C=(-10.0, 60.0)),
+        bank=_bank(),
     )
     base.update(kw)
     return CalibrationRecord(**base)
@@ -56,6 +71,12 @@ def _same(a: CalibrationRecord, b: CalibrationRecord) -> None:
     else:
         np.testing.assert_array_equal(a.temperature_model.coeffs, b.temperature_model.coeffs)
         assert a.temperature_model.range_C == b.temperature_model.range_C
+    assert isinstance(b.bank, tuple) and len(a.bank) == len(b.bank)
+    for ea, eb in zip(a.bank, b.bank):
+        np.testing.assert_array_equal(ea.calibration.C, eb.calibration.C)
+        np.testing.assert_array_equal(ea.calibration.b_uT, eb.calibration.b_uT)
+        assert (ea.field_uT, ea.residual_pct, ea.accepted_s, ea.source) == \
+            (eb.field_uT, eb.residual_pct, eb.accepted_s, eb.source)
 
 
 def test_round_trip_full_and_minimal(tmp_path):
@@ -64,17 +85,106 @@ def test_round_trip_full_and_minimal(tmp_path):
     save_calibration(p, rec)
     _same(rec, load_calibration(p))
     d = json.loads(p.read_text())
-    assert d["schema_version"] == 1
+    assert d["schema_version"] == SCHEMA_VERSION == 2
     assert d["units"] == {"b": "uT", "C": "1", "temperature": "degC"}
     assert len(d["C"]) == 3 and all(len(r) == 3 for r in d["C"]) and len(d["b"]) == 3
+    assert d["bank"] == [
+        {"C": [[1.01, -0.03, 0.0], [-0.03, 0.97, 0.02], [0.0, 0.02, 1.04]], "b_uT": [30.25, 8.5, -11.0],
+         "field_uT": 50.1, "residual_pct": 1.25, "accepted_s": 1834.5, "source": "fit"},
+        {"C": (np.eye(3) * 0.99).tolist(), "b_uT": [12.0, -3.0, 41.0],
+         "field_uT": None, "residual_pct": None, "accepted_s": None, "source": "loaded"},
+    ]
     minimal = CalibrationRecord(HardSoftIron.identity())
     save_calibration(p, minimal)
     _same(minimal, load_calibration(p))
-    # optional keys may be absent altogether
-    p.write_text(json.dumps({"schema_version": 1, "C": np.eye(3).tolist(), "b": [1, 2, 3]}))
+    assert json.loads(p.read_text())["bank"] == []
+    # optional keys may be absent altogether, in both schemas
+    for ver in (1, 2):
+        p.write_text(json.dumps({"schema_version": ver, "C": np.eye(3).tolist(), "b": [1, 2, 3]}))
+        got = load_calibration(p)
+        np.testing.assert_array_equal(got.calibration.b_uT, [1, 2, 3])
+        assert got.quality is None and got.source == "unknown" and got.bank == ()
+    p.write_text(json.dumps({"schema_version": 2, "C": np.eye(3).tolist(), "b": [1, 2, 3], "bank": None}))
+    assert load_calibration(p).bank == ()
+    # a full bank of the most entries allowed
+    full = _record(bank=_bank() * (BANK_MAX_ENTRIES // 2))
+    save_calibration(p, full)
+    _same(full, load_calibration(p))
+
+
+# A schema-1 file exactly as the schema-1 writer (commit d16cb34, calib/persistence.py)
+# wrote it: json.dumps(record_to_dict(record), indent=2) + newline.
+SCHEMA_1_FILE = """{
+  "schema_version": 1,
+  "units": {
+    "b": "uT",
+    "C": "1",
+    "temperature": "degC"
+  },
+  "C": [
+    [
+      0.98,
+      0.02,
+      -0.01
+    ],
+    [
+      0.02,
+      1.03,
+      0.015
+    ],
+    [
+      -0.01,
+      0.015,
+      0.99
+    ]
+  ],
+  "b": [
+    12.5,
+    -3.25,
+    40.0
+  ],
+  "quality": {
+    "residual_pct": 0.8,
+    "coverage": 0.92,
+    "condition_number": 1.06,
+    "status": 3,
+    "n_samples": 800,
+    "field_uT": 49.7
+  },
+  "device": "vn100-0123",
+  "created_utc": "2025-03-01T10:00:00+00:00",
+  "source": "online",
+  "field_uT": 49.7,
+  "b_sigma_uT": [
+    0.02,
+    0.03,
+    0.025
+  ],
+  "temperature_C": 31.5,
+  "temperature_model": null
+}
+"""
+
+
+def test_schema_1_file_still_loads_with_an_empty_bank(tmp_path):
+    p = tmp_path / "old.calibration.json"
+    p.write_text(SCHEMA_1_FILE)
     got = load_calibration(p)
-    np.testing.assert_array_equal(got.calibration.b_uT, [1, 2, 3])
-    assert got.quality is None and got.source == "unknown"
+    _same(_record(source="online", temperature_model=None, bank=()), got)
+    assert got.bank == ()
+    # saved again, it becomes a schema-2 file with the same content and an empty bank
+    save_calibration(p, got)
+    d = json.loads(p.read_text())
+    assert d["schema_version"] == 2 and d["bank"] == []
+    _same(got, load_calibration(p))
+
+
+def test_schema_1_ignores_a_bank_key_as_the_schema_1_reader_did(tmp_path):
+    p = tmp_path / "old.calibration.json"
+    d = json.loads(SCHEMA_1_FILE)
+    d["bank"] = "whatever a schema-1 file carried"
+    p.write_text(json.dumps(d))
+    assert load_calibration(p).bank == ()
 
 
 def test_dict_round_trip():
@@ -150,7 +260,8 @@ def _corruptions():
         return json.dumps(d).encode()
 
     yield "no version", mod(schema_version=KeyError), "schema_version"
-    yield "version 2", mod(schema_version=2), "schema_version"
+    yield "version 3", mod(schema_version=3), "schema_version 3 (this version reads 1 and 2)"
+    yield "version 0", mod(schema_version=0), "schema_version"
     yield "version str", mod(schema_version="1"), "schema_version"
     yield "gauss", mod(units={"b": "Gauss", "C": "1", "temperature": "degC"}), "units"
     yield "no C", mod(C=KeyError), "'C'"
@@ -168,6 +279,43 @@ def _corruptions():
     yield "temp str", mod(temperature_C="warm"), "temperature_C"
     yield "tmodel", mod(temperature_model={"coeffs": [[1, 2, 3, 4]]}), "12"
     yield "device", mod(device=7), "device"
+
+
+    # the bank: the error names the entry (the second one is broken: index 1)
+    def bank(entry_changes=None, entries=None):
+        d = _good_dict()
+        if entries is not None:
+            d["bank"] = entries
+        else:
+            for k, v in entry_changes.items():
+                if v is KeyError:
+                    del d["bank"][1][k]
+                else:
+                    d["bank"][1][k] = v
+        return json.dumps(d).encode()
+
+    good_entry = _good_dict()["bank"][0]
+    yield "bank object", bank(entries={"C": good_entry["C"]}), "'bank' must be a list"
+    yield "bank str", bank(entries="fit"), "'bank' must be a list"
+    yield "bank 9", bank(entries=[good_entry] * 9), "'bank' holds 9 calibrations, at most 8"
+    yield "bank entry list", bank(entries=[good_entry, [1, 2, 3]]), "bank entry 1: expected an object"
+    yield "bank entry null", bank(entries=[good_entry, None]), "bank entry 1: expected an object"
+    yield "bank no C", bank({"C": KeyError}), "bank entry 1: missing 'C'"
+    yield "bank no b", bank({"b_uT": KeyError}), "bank entry 1: missing 'b_uT'"
+    yield "bank no source", bank({"source": KeyError}), "bank entry 1: missing 'source'"
+    yield "bank C 2x3", bank({"C": [[1, 0, 0], [0, 1, 0]]}), "bank entry 1: 'C'"
+    yield "bank singular", bank({"C": [[1, 0, 0], [0, 0, 0], [0, 0, 1]]}), "bank entry 1: soft-iron matrix C is singular"
+    yield "bank b short", bank({"b_uT": [1, 2]}), "bank entry 1: 'b_uT'"
+    yield "bank b bool", bank({"b_uT": [1, False, 3]}), "bank entry 1: 'b_uT'"
+    yield "bank field low", bank({"field_uT": 0.5}), "bank entry 1: field_uT must be between 1 and 1000"
+    yield "bank field high", bank({"field_uT": 5000}), "bank entry 1: field_uT must be between 1 and 1000"
+    yield "bank field str", bank({"field_uT": "50"}), "bank entry 1: 'field_uT'"
+    yield "bank residual", bank({"residual_pct": -0.1}), "bank entry 1: residual_pct must be >= 0"
+    yield "bank accepted", bank({"accepted_s": [1]}), "bank entry 1: 'accepted_s'"
+    yield "bank accepted bool", bank({"accepted_s": True}), "bank entry 1: 'accepted_s'"
+    yield "bank source empty", bank({"source": ""}), "bank entry 1: 'source'"
+    yield "bank source int", bank({"source": 3}), "bank entry 1: 'source'"
+    yield "bank NaN", json.dumps(_good_dict()).replace("30.25", "NaN").encode(), "NaN"
 
 
 @pytest.mark.parametrize("label,content,why", list(_corruptions()), ids=[c[0] for c in _corruptions()])
@@ -201,3 +349,46 @@ def test_record_validation():
         _record(source="")
     with pytest.raises(ValueError):
         _record(temperature_model=TemperatureModel(np.zeros((3, 4))))
+
+
+def test_record_bank_validation():
+    listed = _record(bank=list(_bank())).bank  # a list is stored as a tuple of the same entries
+    assert isinstance(listed, tuple) and [e.source for e in listed] == ["fit", "loaded"]
+    assert CalibrationRecord(HardSoftIron.identity()).bank == ()
+    with pytest.raises(ValueError, match="at most 8"):
+        _record(bank=_bank() * 4 + _bank()[:1])
+    with pytest.raises(ValueError, match="bank entry 1 must be a StoredCalibration"):
+        _record(bank=(_bank()[0], HardSoftIron.identity()))
+    with pytest.raises(ValueError, match="bank must be a sequence"):
+        _record(bank=None)
+    with pytest.raises(ValueError, match="bank must be a sequence"):
+        _record(bank=_bank()[0])
+
+
+def _stored(**kw) -> StoredCalibration:
+    base = dict(calibration=HardSoftIron.identity(), field_uT=49.0, residual_pct=0.5, accepted_s=12.0, source="fit")
+    base.update(kw)
+    return StoredCalibration(**base)
+
+
+def test_stored_calibration_validation():
+    s = _stored(field_uT=np.float32(49.5), residual_pct=0, accepted_s=-3)
+    assert type(s.field_uT) is float and s.residual_pct == 0.0 and s.accepted_s == -3.0
+    for v in (1.0, 1000.0, None):
+        assert _stored(field_uT=v).field_uT == v
+    _stored(residual_pct=None, accepted_s=None)
+    bad = [
+        dict(calibration=np.eye(3)),
+        dict(field_uT=0.99), dict(field_uT=1000.5), dict(field_uT=0.0), dict(field_uT=float("nan")),
+        dict(field_uT=float("inf")), dict(field_uT="49"), dict(field_uT=True),
+        dict(residual_pct=-1e-9), dict(residual_pct=float("nan")), dict(residual_pct="1"),
+        dict(accepted_s=float("inf")), dict(accepted_s="now"), dict(accepted_s=False),
+        dict(source=""), dict(source=None), dict(source=7),
+    ]
+    for kw in bad:
+        with pytest.raises(ValueError):
+            _stored(**kw)
+    with pytest.raises(ValueError, match="singular"):  # C invertible, through HardSoftIron
+        _stored(calibration=HardSoftIron(np.diag([1.0, 0.0, 1.0]), np.zeros(3)))
+    with pytest.raises(Exception):  # frozen
+        s.source = "other"  # type: ignore[misc]
