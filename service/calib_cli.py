@@ -134,6 +134,26 @@ def _print_provenance(rec: CalibrationRecord, out) -> None:
         print(f"    {k:<16} {'-' if v is None else v}", file=out)
 
 
+def _c_summary(C: np.ndarray) -> str:
+    """C in a few numbers: its diagonal and its largest off-diagonal magnitude."""
+    off = float(np.max(np.abs(C - np.diag(np.diag(C)))))
+    return "diag(" + ", ".join(f"{float(v):.3f}" for v in np.diag(C)) + f") off {off:.3f}"
+
+
+def _print_bank(rec: CalibrationRecord, out) -> None:
+    if not rec.bank:
+        print("bank:         (empty)", file=out)
+        return
+    print(f"bank:         {len(rec.bank)} stored calibration{'s' if len(rec.bank) != 1 else ''}, most recent first",
+          file=out)
+    for i, e in enumerate(rec.bank):
+        field = "-" if e.field_uT is None else f"{e.field_uT:.2f} uT"
+        residual = "-" if e.residual_pct is None else f"{e.residual_pct:.2f} %"
+        accepted = "" if e.accepted_s is None else f"  accepted at {e.accepted_s:.1f} s"
+        print(f"    [{i}] b {_vec(e.calibration.b_uT, '{:.3f}')} uT  C {_c_summary(e.calibration.C)}"
+              f"  field {field}  residual {residual}  source {e.source}{accepted}", file=out)
+
+
 # -- commands --------------------------------------------------------------------------------
 
 
@@ -204,6 +224,7 @@ def _cmd_show(args) -> int:
     _print_calibration(rec, sys.stdout)
     _print_quality(rec.quality, sys.stdout)
     _print_provenance(rec, sys.stdout)
+    _print_bank(rec, sys.stdout)
     return EXIT_OK
 
 

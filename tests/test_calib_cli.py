@@ -8,7 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from calib.persistence import load_calibration
+from calib.bank import StoredCalibration
+from calib.model import HardSoftIron
+from calib.persistence import CalibrationRecord, load_calibration, save_calibration
 from drivers.recording import RecordingWriter
 from drivers.sample import Sample
 from service.calib_cli import main
@@ -154,6 +156,64 @@ def test_show_prints_calibration(recording, tmp_path, capsys):
     for word in ("soft iron C", "hard iron b", "quality", "provenance", "fit:ellipsoid", "unit-9", rec.created_utc):
         assert word in text
     assert f"{rec.calibration.b_uT[0]:.4f}" in text
+    # fit writes a schema-2 file with an empty bank
+    assert rec.bank == ()
+    d = json.loads(cal.read_text())
+    assert d["schema_version"] == 2 and d["bank"] == []
+    assert "bank:         (empty)" in text
+
+
+def _banked_file(path) -> CalibrationRecord:
+    C = np.array([[1.02, 0.01, 0.0], [0.01, 0.97, -0.04], [0.0, -0.04, 1.0]])
+    rec = CalibrationRecord(
+        HardSoftIron(np.eye(3), np.array([1.0, 2.0, 3.0])), field_uT=50.0, source="online",
+        bank=(
+            StoredCalibration(HardSoftIron(C, np.array([30.5, -8.25, 11.0])), field_uT=49.8, residual_pct=0.73,
+                              accepted_s=1234.56, source="fit"),
+            StoredCalibration(HardSoftIron.identity(), field_uT=None, residual_pct=None, accepted_s=None,
+                              source="file"),
+        ),
+    )
+    save_calibration(path, rec)
+    return rec
+
+
+def test_show_prints_the_bank(tmp_path, capsys):
+    cal = tmp_path / "banked.json"
+    _banked_file(cal)
+    assert main(["show", str(cal)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith("bank:"))
+    assert "2 stored calibrations, most recent first" in lines[i]
+    first, second = lines[i + 1], lines[i + 2]
+    for word in ("[0]", "30.500, -8.250, 11.000", "diag(1.020, 0.970, 1.000) off 0.040", "field 49.80 uT",
+                 "residual 0.73 %", "source fit", "accepted at 1234.6 s"):
+        assert word in first, (word, first)
+    for word in ("[1]", "0.000, 0.000, 0.000", "diag(1.000, 1.000, 1.000) off 0.000", "field -", "residual -",
+                 "source file"):
+        assert word in second, (word, second)
+    assert "accepted" not in second
+    assert len(lines) == i + 3
+
+
+def test_apply_reads_schema_1_and_banked_files(recording, tmp_path, capsys):
+    banked, old = tmp_path / "banked.json", tmp_path / "old.json"
+    rec = _banked_file(banked)
+    old.write_text(json.dumps({"schema_version": 1, "C": np.eye(3).tolist(), "b": [1.0, 2.0, 3.0]}, indent=2))
+    for cal in (banked, old):
+        out = tmp_path / f"out-{cal.stem}.csv"
+        assert main(["apply", str(cal), str(recording), "-o", str(out)]) == 0
+        assert "calibrated 300 magnetometer rows" in capsys.readouterr().out
+        with open(out, newline="") as f:
+            rows = list(csv.DictReader(f))
+        with open(recording, newline="") as f:
+            raw = next(r for r in csv.DictReader(f) if r["mx"])
+        got = next(r for r in rows if r["mx"])
+        np.testing.assert_allclose([float(got[c]) for c in ("mx", "my", "mz")],
+                                   rec.calibration.apply(np.array([float(raw[c]) for c in ("mx", "my", "mz")])),
+                                   rtol=1e-12)
+        assert main(["show", str(cal)]) == 0
+        capsys.readouterr()
 
 
 @pytest.mark.parametrize(
