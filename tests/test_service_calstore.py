@@ -3,6 +3,7 @@ atomic writes even when the process is killed mid-save."""
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.bank import StoredCalibration
 from calib.model import HardSoftIron
 from calib.persistence import CalibrationRecord, load_calibration
 from service.calstore import BackgroundSaver, CalibrationStore
@@ -32,6 +34,55 @@ def test_save_keeps_the_previous_good_file_as_bak(tmp_path):
     assert load_calibration(store.bak).calibration.b_uT[0] == 1.0
     assert store.saves == 2 and store.last_saved_unix_s is not None
     assert [p.name for p in store.path.parent.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def _bank(b0: float) -> tuple[StoredCalibration, ...]:
+    return (
+        StoredCalibration(HardSoftIron(np.eye(3) * 0.98, np.array([b0, -4.0, 9.5])), field_uT=49.5, residual_pct=0.6,
+                          accepted_s=812.25, source="fit"),
+        StoredCalibration(HardSoftIron.identity(), field_uT=None, residual_pct=None, accepted_s=None, source="loaded"),
+    )
+
+
+def _bank_summary(rec: CalibrationRecord) -> list:
+    return [(e.calibration.C.tolist(), e.calibration.b_uT.tolist(), e.field_uT, e.residual_pct, e.accepted_s, e.source)
+            for e in rec.bank]
+
+
+def test_save_and_load_carry_the_bank_through(tmp_path):
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    first = CalibrationRecord(HardSoftIron(np.eye(3), np.array([1.0, 2.0, 3.0])), source="online", bank=_bank(20.0))
+    second = CalibrationRecord(HardSoftIron(np.eye(3), np.array([4.0, 5.0, 6.0])), source="online", bank=_bank(30.0))
+    store.save(first)
+    store.save(second)
+    got = CalibrationStore(store.path).load()
+    assert _bank_summary(got) == _bank_summary(second)
+    assert _bank_summary(load_calibration(store.bak)) == _bank_summary(first)
+    assert json.loads(store.path.read_text())["schema_version"] == 2
+
+
+def test_a_schema_1_file_loads_and_survives_the_first_save_as_bak(tmp_path):
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    old = '{\n  "schema_version": 1,\n  "C": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],\n  "b": [7.0, 8.0, 9.0]\n}\n'
+    store.path.write_text(old)
+    rec = store.load()
+    assert rec is not None and rec.bank == () and rec.calibration.b_uT.tolist() == [7.0, 8.0, 9.0]
+    store.save(CalibrationRecord(rec.calibration, source="online", bank=_bank(1.0)))
+    assert store.bak.read_text() == old
+    assert len(load_calibration(store.path).bank) == 2
+
+
+def test_a_broken_bank_entry_is_moved_aside_and_the_backup_used(tmp_path):
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    store.save(CalibrationRecord(HardSoftIron.identity(), source="online", bank=_bank(11.0)))
+    store.save(CalibrationRecord(HardSoftIron.identity(), source="online", bank=_bank(12.0)))
+    d = json.loads(store.path.read_text())
+    d["bank"][1]["C"] = [[0, 0, 0], [0, 0, 0], [0, 0, 0]]
+    store.path.write_text(json.dumps(d))
+    rec = CalibrationStore(store.path).load()
+    assert rec is not None and rec.bank[0].calibration.b_uT[0] == 11.0  # the .bak, bank intact
+    aside = [p for p in tmp_path.iterdir() if ".corrupt-" in p.name]
+    assert len(aside) == 1 and json.loads(aside[0].read_text()) == d  # the evidence kept as it was
 
 
 def test_corrupt_file_is_moved_aside_and_the_backup_used(tmp_path, caplog):
