@@ -90,6 +90,8 @@ def _open_sim(url: str, p: dict[str, object]) -> Device:
         settings = SimSettings(**kw)  # type: ignore[arg-type]
     except ValueError as e:
         raise DeviceUrlError(f"{url!r}: {e}") from None
+    if p.get("realism"):
+        settings = settings.with_realism()
     if p.get("noise") is False:
         settings = settings.without_noise()
     return SimDevice(url, settings, realtime=p.get("realtime", True), duration_s=p.get("duration"))  # type: ignore[arg-type]

@@ -6,6 +6,11 @@ consumer that falls behind receives the backlog in the next reads, as from a dev
 buffer); with ``realtime=False`` every ``read()`` returns the next chunk at once.  Time
 stamps are the simulator's (device time, starting at 0 s).  Magnetometer rows the
 simulator did not sample (``mag_rate_hz`` below ``rate_hz``) have ``mag_uT = None``.
+
+URL examples (parsed by :mod:`drivers.url`, opened by :func:`drivers.open_device`):
+``sim://?scenario=fast_tumble&realism=1`` (real-sensor errors of
+:meth:`ahrs.sim.SimSettings.with_realism`: the magnetometer then comes at half the rate,
+10 ms late), ``sim://?scenario=clip_magnet``, ``sim://?scenario=carried_past_magnet``.
 """
 
 from __future__ import annotations

@@ -188,6 +188,9 @@ PARAMS: dict[str, dict[str, tuple[Callable[[str], object], str]]] = {
         "declination": (_float(-180.0, 180.0), "declination, deg (default 0)"),
         "temp": (_float(-100.0, 200.0), "start temperature, deg C (default 25)"),
         "noise": (_bool, "sensor noise on/off (default 1)"),
+        "realism": (_bool, "real-sensor errors on/off (default 0): SimSettings.with_realism(), i.e. scale/misalignment, "
+                    "bias instability, 10 ms magnetometer delay at half rate (unless mag_rate is given), quantisation, "
+                    "room field, light vibration"),
         "realtime": (_bool, "pace samples in real time (default 1)"),
         "duration": (_float(0.0, 1e9, lo_open=True), "end of data after this many simulated seconds (default: never)"),
     },

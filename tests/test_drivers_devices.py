@@ -315,6 +315,25 @@ def test_sim_magnetometer_at_a_lower_rate_gives_none():
     assert [s.mag_uT is not None for s in got[:8]] == [True, False, False, False] * 2
 
 
+@pytest.mark.parametrize("scenario", ["clip_magnet", "carried_past_magnet", "fast_tumble"])
+def test_sim_realism_and_new_scenarios(scenario):
+    dev = open_device(f"sim://?realtime=0&rate=200&seed=3&scenario={scenario}&realism=1&duration=1")
+    got: list[Sample] = []
+    with pytest.raises(DeviceClosed):
+        while True:
+            got += dev.read(1.0)
+    c = Simulator(SimSettings(rate_hz=200, seed=3, scenario=scenario).with_realism()).generate(200)
+    assert len(got) == 200
+    # the magnetometer at half the rate, quantised to 0.15 uT, like the simulator's
+    assert [s.mag_uT is not None for s in got] == [i % 2 == 0 for i in range(200)]
+    mag = np.array([s.mag_uT for s in got[::2]])
+    np.testing.assert_allclose(mag, c.mag_uT[::2], atol=1e-9)
+    np.testing.assert_allclose(mag / 0.15, np.round(mag / 0.15), atol=1e-6)
+    np.testing.assert_allclose(np.array([s.gyro_rad_s for s in got]), c.gyro_rad_s, atol=1e-9)
+    plain = open_device(f"sim://?realtime=0&rate=200&seed=3&scenario={scenario}&duration=1").read(1.0)
+    assert all(s.mag_uT is not None for s in plain)
+
+
 def test_sim_realtime_paces():
     dev = open_device("sim://?rate=200&seed=1")
     t0 = time.monotonic()
