@@ -6,7 +6,14 @@ and soft iron (relative Frobenius error of C) with the truth; then compare the h
 RMSE over the rest of the run with VQF 2.x (9D, defaults) fed *perfectly calibrated*
 magnetometer data (the truth applied), the target being within 1.2x of VQF.
 
+``--realism`` runs the same scenarios with :meth:`ahrs.sim.SimSettings.with_realism`
+applied (scale/misalignment errors, bias instability, a 10 ms late magnetometer at half
+the rate, quantisation, a room field varying with position, light vibration; ``--taps``
+adds taps).  ``--scenarios`` takes any of :data:`ahrs.sim.SCENARIOS`, e.g. the newer
+``fast_tumble,clip_magnet,carried_past_magnet``.
+
 Run:  python tests/bench/bench_sim_accuracy.py [--duration 300] [--learn 60] [--seeds 1,2,3]
+      [--scenarios mixed,tumble,...] [--realism [--taps]]
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E40
 
 from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
-from ahrs.sim import SimSettings, simulate  # noqa: E402
+from ahrs.sim import SCENARIOS, SimSettings, simulate  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 
 # VQF's 9D world frame is ENU (checked: a NWU guess gives a 90 deg heading error)
@@ -71,18 +78,34 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--learn", type=float, default=60.0)
     ap.add_argument("--seeds", default="1,2,3")
-    ap.add_argument("--scenarios", default="mixed,tumble,strong_iron,temp_ramp,magnet,attached_magnet")
+    ap.add_argument("--scenarios", default="mixed,tumble,strong_iron,temp_ramp,magnet,attached_magnet",
+                    help=f"comma-separated, from: {', '.join(SCENARIOS)}")
+    ap.add_argument("--realism", action="store_true",
+                    help="apply SimSettings.with_realism() (real-sensor errors at typical MEMS values)")
+    ap.add_argument("--taps", action="store_true", help="with --realism: taps too (30 m/s^2 about every 20 s)")
     ap.add_argument("--field-known", action="store_true",
                     help="give the filter the field strength (as a WMM location would) instead of learning it")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a FilterSettings field (repeatable), e.g. gyro_scale_noise_sqrt_s=0.0015")
     args = ap.parse_args(argv)
+    scenarios = args.scenarios.split(",")
+    unknown = [x for x in scenarios if x not in SCENARIOS]
+    if unknown:
+        ap.error(f"unknown scenario(s) {', '.join(unknown)}; accepted: {', '.join(SCENARIOS)}")
+    if args.taps and not args.realism:
+        ap.error("--taps needs --realism")
     overrides = parse_overrides(args.set, FilterSettings())
     print(header("Simulation accuracy: online calibration vs truth, heading vs VQF on perfect calibration"))
     if overrides:
         print(f"FilterSettings overrides: {overrides}")
     if args.field_known:
         print("field strength given to the filter (FilterSettings.field_strength_uT = the simulator's)")
+    if args.realism:
+        plain = SimSettings()
+        real = plain.with_realism(taps=args.taps)
+        changed = {f: getattr(real, f) for f in vars(plain) if getattr(real, f) != getattr(plain, f)}
+        print("simulator realism on (SimSettings.with_realism" + ("(taps=True)" if args.taps else "()") + "): "
+              + ", ".join(f"{k}={_fmt(v)}" for k, v in changed.items()))
     print(f"duration {args.duration:g} s, calibration checked at {args.learn:g} s, heading RMSE over "
           f"[{args.learn:g}, {args.duration:g}] s\n")
     print("| scenario | seed | hard iron err (uT) | soft iron err (%) | heading RMSE ours (deg) | heading RMSE VQF* (deg) "
@@ -90,17 +113,20 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
     worst_b = worst_c = 0.0
-    for scen in args.scenarios.split(","):
+    for scen in scenarios:
         for seed in (int(s) for s in args.seeds.split(",")):
             sim_settings = SimSettings(scenario=scen, seed=seed)
+            if args.realism:
+                sim_settings = sim_settings.with_realism(taps=args.taps)
             ch = simulate(sim_settings, args.duration)
             li = int(args.learn * 200.0)
             fs = FilterSettings(field_strength_uT=float(sim_settings.field_strength_uT)) if args.field_known else FilterSettings()
             fs = replace(fs, **overrides)
             q, cal60, cal_end, us, _, _ = run_ours(ch, fs, li)
             ci = li
-            if scen == "attached_magnet":
-                # the magnet is clipped on at 60 s: judge the re-learned calibration at the end
+            if scen in ("attached_magnet", "clip_magnet"):
+                # the magnet is clipped on at 60 s (clip_magnet: and off at 120 s): judge the
+                # re-learned calibration at the end
                 cal60, ci = cal_end, len(ch.t_s) - 1
             qv = run_vqf(ch)
             sl = slice(li, None)
@@ -119,7 +145,18 @@ def main(argv=None) -> int:
     print("VQF* = VQF 2.x 9D defaults fed the magnetometer corrected with the TRUE calibration.")
     print("attached_magnet: a sensor-fixed +(25,-15,10) uT hard iron appears at 60 s; its calibration "
           "errors are taken at the end of the run (re-learned), not at 60 s.")
+    if "clip_magnet" in scenarios:
+        print("clip_magnet: the same magnet is there from 60 s to 120 s only; errors taken at the end of the run.")
+    if args.realism:
+        print("realism: heading and inclination errors are against the true attitude; the room field's direction "
+              "varies by up to 5 deg along the path, so part of the heading error is the room's, for VQF* too.")
     return 0
+
+
+def _fmt(v) -> str:
+    if isinstance(v, tuple):
+        return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
 if __name__ == "__main__":
