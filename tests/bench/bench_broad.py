@@ -1,119 +1,241 @@
-"""BROAD benchmark: real IMU data with optical ground truth (25 trials).
+"""BROAD benchmark: ``ahrs-replay`` over real IMU data with optical ground truth (25 trials), VQF alongside.
 
 Laidig, Caruso, Cereatti, Seel, "BROAD - A Benchmark for Robust Inertial Orientation
-Estimation", Data 6(7):72, 2021 (CC BY 4.0). Metric as the dataset README: per trial the
-RMSE over ``movement`` samples of the total / heading / inclination error of
-``e = q_est * q_true^-1`` (world ENU), NaN truth skipped; the figure is the plain mean
-over trials. One parameter set for all trials. Our filter's world is NED (magnetic
-north), mapped to ENU by a fixed rotation.
+Estimation", Data 6(7):72, 2021 (CC BY 4.0).
+
+Each trial (npz: ``imu_gyr`` rad/s, ``imu_acc`` m/s^2, ``imu_mag`` uT, ``opt_quat`` truth
+[w, x, y, z] sensor -> ENU, ``movement`` mask, ``sampling_rate``) is written to the replay
+CSV format (:mod:`drivers.recording`, ``t = i / fs``) in a temporary directory and run
+through the ``ahrs-replay`` command itself (:func:`service.replay_cli.main`, in-process,
+in worker processes); its output CSV is read back and scored. So the headline, with no
+options, is what a user gets from ``ahrs-replay trial.csv -o out.csv``: the default
+profile, no start calibration, online calibration on. ``--replay-args`` passes options to
+``ahrs-replay`` (e.g. ``"--profile handheld"``, ``"--set mag_noise_uT=5"``);
+``--identity`` starts from an identity calibration file (BROAD's magnetometer data were
+calibrated by its authors; C = I, b = 0, no field strength, so the filter learns it).
+
+Metric as the dataset README: per trial the RMSE over ``movement`` samples of the total /
+heading / inclination error of ``e = q_est * q_true^-1`` (world ENU), NaN truth and rows
+without an attitude (before initialisation) skipped; the figure is the plain mean over
+trials. Our filter's world is NED (magnetic north), mapped to ENU by a fixed rotation.
+VQF 2.x (pip package ``vqf``, 9D, defaults, ``VQF(1/fs).updateBatch(gyr, acc, mag)["quat9D"]``,
+already ENU) runs on the same trials in the same run; a trial is ok when our total is at
+most ``max(1.5 * VQF_total, VQF_total + 1.5)``. ``--json FILE`` writes the per-trial results.
 
 Skips cleanly (exit 0, a message) when the data folder is absent.
 
-Run:  python tests/bench/bench_broad.py [--data DIR] [--vqf] [--jobs 2] [--no-online-calibration] [--set FIELD=VALUE ...]
+Run:  python tests/bench/bench_broad.py [--data DIR] [--jobs 2] [--replay-args "ARGS"] [--identity]
+                                        [--vqf-only] [--json FILE] [--quiet]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import csv
 import glob
+import io
+import json
 import os
+import shlex
 import sys
+import tempfile
 import time
-from dataclasses import replace
 from concurrent.futures import ProcessPoolExecutor
+from importlib import metadata
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
-from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E402
+from metrics import errors_deg, header, qmul, rmse  # noqa: E402
 
-from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
-from ahrs.types import FilterSettings  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
-
-# One parameter set for all 25 trials, from sweeps over all of them (mean figures in
-# RESULTS.md). The IMU of BROAD (not a VN-100) has a magnetometer that lags its gyro by
-# about 14 ms (4 samples, measured by cross-correlation on 7 trials) and a lab field that
-# varies by about +-10 %, so the magnetometer gets less weight (mag_noise_uT 2-12: 5 best)
-# and corrects heading only; its gyro has scale/misalignment errors that show at hundreds
-# of deg/s, so the attitude noise grows with the rate (gyro_scale_noise_sqrt_s
-# 0.0008-0.006: 0.0015 best). The accel low-pass is second order, two 0.9 s stages (one
-# 3 s stage: inclination 0.752 instead of 0.737), and the bias may wander faster
-# (gyro_bias_walk 2e-5 -> 1e-4: inclination 0.743 -> 0.737).
-BROAD_SETTINGS = FilterSettings(accel_lp_tau_s=0.9, accel_lp_order=2, accel_motion_gain=0.0, mag_delay_s=0.014,
-                                mag_tilt_coupling=False, mag_noise_uT=5.0, gyro_scale_noise_sqrt_s=0.0015,
-                                gyro_bias_walk_rad_s2_sqrt_hz=1.0e-4)
+from calib.persistence import CalibrationRecord, save_calibration  # noqa: E402
+from drivers.recording import RecordingWriter  # noqa: E402
+from drivers.sample import Sample  # noqa: E402
+from service import replay_cli  # noqa: E402
 
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+_QUAT_COLS = [replay_cli.OUTPUT_COLUMNS.index(c) for c in ("qw", "qx", "qy", "qz")]
 
 
-def run_trial(path: str, settings: FilterSettings | None, use_vqf: bool = False, start_identity: bool = True) -> dict:
-    d = np.load(path)
-    gyr, acc, mag, truth = d["imu_gyr"], d["imu_acc"], d["imu_mag"], d["opt_quat"]
-    fs = float(d["sampling_rate"])
-    n = len(gyr)
-    t0 = time.perf_counter()
-    if use_vqf:
-        from vqf import VQF
+def limit_deg(vqf_total: float) -> float:
+    """The per-trial bound on our total RMSE: 1.5 x VQF's, or VQF's + 1.5 deg if larger."""
+    return max(1.5 * vqf_total, vqf_total + 1.5)
 
-        v = VQF(1.0 / fs)
-        q_enu = v.updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc), np.ascontiguousarray(mag))["quat9D"]
-    else:
-        # BROAD's magnetometer data were calibrated by its authors: start from the identity
-        # calibration (as a loaded file would be) and keep learning online
-        f = AhrsFilter(settings, calibration=HardSoftIron.identity() if start_identity else None)
-        q = np.full((n, 4), np.nan)
-        for i in range(n):
-            out = f.step(i / fs, gyr[i], acc[i], mag[i])
-            if out is not None:
-                q[i] = out.quat
-        q_enu = qmul(np.tile(_Q_NED_TO_ENU, (n, 1)), q)
-    us = (time.perf_counter() - t0) / n * 1e6
-    sel = d["movement"].astype(bool) & np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(q_enu), axis=1)
+
+def write_recording(path: str, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray, fs: float) -> None:
+    """One trial in the replay format, ``t = i / fs`` (NaN cells are "not sampled")."""
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = RecordingWriter(f, flush_every=10_000)
+        for i in range(len(gyr)):
+            w.write(Sample(t_s=i / fs, gyro_rad_s=gyr[i], accel_m_s2=acc[i], mag_uT=mag[i]))
+
+
+def read_quats(path: str) -> np.ndarray:
+    """The (N, 4) output quaternions of ``ahrs-replay``; NaN rows where it gave none."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = csv.reader(f)
+        head = next(rows)
+        if tuple(head) != replay_cli.OUTPUT_COLUMNS:
+            raise RuntimeError(f"{path}: unexpected header {head!r}")
+        return np.array([[float(r[i]) if r[i] else np.nan for i in _QUAT_COLS] for r in rows])
+
+
+def _score(q_enu: np.ndarray, truth: np.ndarray, movement: np.ndarray) -> dict:
+    sel = movement & np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(q_enu), axis=1)
     tot, head, inc = errors_deg(q_enu[sel], truth[sel])
-    return {"trial": os.path.basename(path)[:-4], "total": rmse(tot), "heading": rmse(head),
-            "inclination": rmse(inc), "us": us}
+    return {"total": rmse(tot), "heading": rmse(head), "inclination": rmse(inc), "scored_samples": int(sel.sum())}
+
+
+def run_trial(path: str, replay_args: list[str], tmpdir: str, vqf_only: bool = False) -> dict:
+    d = np.load(path)
+    gyr, acc, mag, truth = (np.ascontiguousarray(d[k], dtype=float) for k in ("imu_gyr", "imu_acc", "imu_mag",
+                                                                                "opt_quat"))
+    fs = float(d["sampling_rate"])
+    movement = d["movement"].astype(bool)
+    n = len(gyr)
+    name = os.path.basename(path)[:-4]
+    result: dict = {"trial": name, "samples": n, "ours": None, "replay_stderr": None}
+    if not vqf_only:
+        rec = os.path.join(tmpdir, f"{name}.rec.csv")
+        out = os.path.join(tmpdir, f"{name}.out.csv")
+        write_recording(rec, gyr, acc, mag, fs)
+        err = io.StringIO()
+        t0 = time.perf_counter()
+        with contextlib.redirect_stderr(err):
+            rc = replay_cli.main([rec, "-o", out, *replay_args])
+        us = (time.perf_counter() - t0) / n * 1e6
+        result["replay_stderr"] = err.getvalue()
+        result["replay_rc"] = rc
+        os.remove(rec)
+        if rc != 0:
+            return result
+        q = read_quats(out)
+        os.remove(out)
+        if len(q) != n:
+            raise RuntimeError(f"{name}: ahrs-replay wrote {len(q)} rows for {n} samples")
+        q_enu = qmul(np.tile(_Q_NED_TO_ENU, (n, 1)), q)
+        result["ours"] = {**_score(q_enu, truth, movement), "us_per_sample": us}
+    from vqf import VQF
+
+    t0 = time.perf_counter()
+    q_vqf = VQF(1.0 / fs).updateBatch(gyr, acc, mag)["quat9D"]
+    us = (time.perf_counter() - t0) / n * 1e6
+    result["vqf"] = {**_score(q_vqf, truth, movement), "us_per_sample": us}
+    result["limit"] = limit_deg(result["vqf"]["total"])
+    result["ok"] = None if result["ours"] is None else bool(result["ours"]["total"] <= result["limit"])
+    return result
+
+
+def _mean(results: list[dict], who: str) -> dict:
+    return {k: float(np.mean([r[who][k] for r in results])) for k in ("total", "heading", "inclination")}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=DEFAULT_DATA)
-    ap.add_argument("--vqf", action="store_true", help="run VQF (pip package vqf) instead, for reference")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--no-online-calibration", action="store_true")
+    ap.add_argument("--replay-args", default="", metavar="ARGS",
+                    help='options for ahrs-replay, one string (shlex), e.g. "--profile handheld --set mag_noise_uT=5"')
+    ap.add_argument("--identity", action="store_true",
+                    help="start from an identity calibration file (--calibration-in; BROAD's data are pre-calibrated)")
+    ap.add_argument("--vqf-only", action="store_true", help="run VQF only (no ahrs-replay)")
+    ap.add_argument("--json", metavar="FILE", help="write the per-trial results here as JSON")
     ap.add_argument("--quiet", action="store_true", help="only the summary")
-    ap.add_argument("--uncalibrated-start", action="store_true",
-                    help="start with no calibration at all instead of the identity (the data are pre-calibrated)")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a field of BROAD_SETTINGS (repeatable), e.g. mag_noise_uT=8")
     args = ap.parse_args(argv)
     files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
     if not files:
         print(f"BROAD data not found in {args.data}: benchmark skipped")
         return 0
-    settings = replace(BROAD_SETTINGS, **parse_overrides(args.set, BROAD_SETTINGS))
-    if args.no_online_calibration:
-        settings = replace(settings, online_calibration=False)
-    print(header("BROAD (25 trials): mean RMSE over trials, degrees"))
-    start = "no calibration" if args.uncalibrated_start else "identity calibration (data pre-calibrated)"
-    print(f"filter: {'VQF (reference run)' if args.vqf else 'ahrs.filter.AhrsFilter ' + repr(settings)}")
-    print(f"start: {start}\n")
-    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        results = list(ex.map(run_trial, files, [settings] * len(files), [args.vqf] * len(files),
-                              [not args.uncalibrated_start] * len(files)))
-    if not args.quiet:
-        print("| trial | total | heading | inclination | us/sample |")
-        print("|---|---|---|---|---|")
-        for r in results:
-            print(f"| {r['trial']} | {r['total']:.2f} | {r['heading']:.2f} | {r['inclination']:.2f} | {r['us']:.0f} |")
-    m = {k: float(np.mean([r[k] for r in results])) for k in ("total", "heading", "inclination", "us")}
-    print(f"\nmean over {len(results)} trials: total {m['total']:.3f}, heading {m['heading']:.3f}, "
-          f"inclination {m['inclination']:.3f} deg; {m['us']:.0f} us/sample")
+    try:
+        replay_args = shlex.split(args.replay_args)
+    except ValueError as e:
+        print(f"--replay-args {args.replay_args!r}: {e}", file=sys.stderr)
+        return 2
+    if args.identity and "--calibration-in" in replay_args:
+        print("--identity and --calibration-in in --replay-args: give one of them", file=sys.stderr)
+        return 2
+    vqf_version = metadata.version("vqf")
+    print(header(f"BROAD ({len(files)} trials): ahrs-replay vs VQF, RMSE per trial, degrees"))
+    with tempfile.TemporaryDirectory(prefix="bench_broad_") as tmpdir:
+        shown_args = list(replay_args)
+        if args.identity:
+            ident = os.path.join(tmpdir, "identity.calibration.json")
+            save_calibration(ident, CalibrationRecord(HardSoftIron.identity(), field_uT=None, source="identity"))
+            replay_args += ["--calibration-in", ident]
+            shown_args += ["--calibration-in", "IDENTITY.json"]
+        if not args.vqf_only:
+            print(f"ahrs-replay arguments: {shlex.join(shown_args) if shown_args else '(none: the defaults)'}"
+                  + ("  [IDENTITY.json: C = I, b = 0, no field strength, written by --identity]" if args.identity
+                     else ""))
+        print(f"VQF: vqf {vqf_version}, 9D, default parameters\n")
+        t0 = time.perf_counter()
+        with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+            results = list(ex.map(run_trial, files, [replay_args] * len(files), [tmpdir] * len(files),
+                                  [args.vqf_only] * len(files)))
+        wall_s = time.perf_counter() - t0
+    failed = [r for r in results if not args.vqf_only and r["ours"] is None]
+    if failed:
+        print(f"ahrs-replay failed (exit {failed[0]['replay_rc']}) on {failed[0]['trial']}:", file=sys.stderr)
+        print(failed[0]["replay_stderr"], end="", file=sys.stderr)
+        return 2
+    vqf_mean = _mean(results, "vqf")
+    if args.vqf_only:
+        if not args.quiet:
+            print("| trial | VQF total | VQF heading | VQF inclination |")
+            print("|---|---|---|---|")
+            for r in results:
+                v = r["vqf"]
+                print(f"| {r['trial']} | {v['total']:.2f} | {v['heading']:.2f} | {v['inclination']:.2f} |")
+        print(f"\nVQF mean over {len(results)} trials: total {vqf_mean['total']:.3f}, heading {vqf_mean['heading']:.3f},"
+              f" inclination {vqf_mean['inclination']:.3f} deg ({wall_s:.0f} s)")
+        ours_mean, over = None, None
+    else:
+        first = results[0]["replay_stderr"].splitlines()
+        print(f"ahrs-replay ran with: {first[0].removeprefix('ahrs-replay: ') if first else '?'}\n")
+        if not args.quiet:
+            print("| trial | ours total | ours heading | ours inclination | VQF total | VQF heading | VQF inclination "
+                  "| limit | ok |")
+            print("|---|---|---|---|---|---|---|---|---|")
+            for r in results:
+                o, v = r["ours"], r["vqf"]
+                print(f"| {r['trial']} | {o['total']:.2f} | {o['heading']:.2f} | {o['inclination']:.2f} "
+                      f"| {v['total']:.2f} | {v['heading']:.2f} | {v['inclination']:.2f} | {r['limit']:.2f} "
+                      f"| {'ok' if r['ok'] else 'OVER'} |")
+        ours_mean = _mean(results, "ours")
+        over = [r["trial"] for r in results if not r["ok"]]
+        us = float(np.mean([r["ours"]["us_per_sample"] for r in results]))
+        print(f"\nmean over {len(results)} trials: ours total {ours_mean['total']:.3f}, heading "
+              f"{ours_mean['heading']:.3f}, inclination {ours_mean['inclination']:.3f} deg; VQF total "
+              f"{vqf_mean['total']:.3f}, heading {vqf_mean['heading']:.3f}, inclination "
+              f"{vqf_mean['inclination']:.3f} deg")
+        print(f"trials over the limit max(1.5*VQF_total, VQF_total+1.5): {len(over)} of {len(results)}"
+              + (f" ({', '.join(over)})" if over else ""))
+        print(f"ahrs-replay arguments: {shlex.join(shown_args) if shown_args else '(none)'}; "
+              f"{us:.0f} us/sample through the command (CSV in and out); {wall_s:.0f} s with {args.jobs} jobs")
     print("reference (dataset README): VQF 2.1.2 9D defaults: total 2.18, heading 2.01, inclination 0.73")
+    if args.json:
+        doc = {
+            "benchmark": "BROAD",
+            "command": shlex.join([os.path.basename(sys.executable)] + sys.argv),
+            "replay_args": None if args.vqf_only else shown_args,
+            "identity": args.identity,
+            "replay_setup": None if args.vqf_only else results[0]["replay_stderr"].splitlines()[0],
+            "vqf_version": vqf_version,
+            "limit": "max(1.5*VQF_total, VQF_total+1.5)",
+            "trials": [{k: r[k] for k in ("trial", "samples", "ours", "vqf", "limit", "ok")} for r in results],
+            "mean": {"ours": ours_mean, "vqf": vqf_mean},
+            "over_limit": over,
+        }
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(doc, f, indent=2)
+            f.write("\n")
+        print(f"per-trial results written to {args.json}")
     return 0
 
 

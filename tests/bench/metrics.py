@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime
 import os
 import platform
+import shlex
 import sys
 
 import numpy as np
@@ -70,7 +71,7 @@ def machine_line() -> str:
 def header(title: str) -> str:
     return (
         f"# {title}\n"
-        f"command: {' '.join([os.path.basename(sys.executable)] + sys.argv)}\n"
+        f"command: {shlex.join([os.path.basename(sys.executable)] + sys.argv)}\n"
         f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}\n"
         f"machine: {machine_line()}\n"
     )
