@@ -174,6 +174,17 @@ def main(argv=None) -> int:
                   + ("  [IDENTITY.json: C = I, b = 0, no field strength, written by --identity]" if args.identity
                      else ""))
         print(f"VQF: vqf {vqf_version}, 9D, default parameters\n")
+        if not args.vqf_only:  # the arguments checked by ahrs-replay itself on 10 samples, before the trials
+            d = np.load(files[0])
+            probe = os.path.join(tmpdir, "probe.rec.csv")
+            write_recording(probe, d["imu_gyr"][:10], d["imu_acc"][:10], d["imu_mag"][:10], float(d["sampling_rate"]))
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                rc = replay_cli.main([probe, "-o", os.path.join(tmpdir, "probe.out.csv"), *replay_args])
+            if rc != 0:
+                print(f"ahrs-replay {shlex.join(shown_args)}: exit {rc}", file=sys.stderr)
+                print(err.getvalue(), end="", file=sys.stderr)
+                return 2
         t0 = time.perf_counter()
         with ProcessPoolExecutor(max_workers=args.jobs) as ex:
             results = list(ex.map(run_trial, files, [replay_args] * len(files), [tmpdir] * len(files),
