@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ahrs.aiding.record import AID_SOURCES, AidSourceRecord
+
 __all__ = ["Location", "FilterSettings", "CalStatus", "CalibrationEstimate", "AhrsOutput"]
 
 
@@ -107,6 +109,13 @@ class AhrsOutput:
 
     ``quat`` rotates body (FRD) to world (NED). The world's north is true north when a
     declination is known (``location`` given), else magnetic north.
+
+    ``aiding`` holds one :class:`ahrs.aiding.AidSourceRecord` per aiding source, always
+    all three and in the fixed order of :data:`ahrs.aiding.AID_SOURCES`: accel, mag, rest
+    (:meth:`aid` looks one up by name). The flat ``mag_*``/``accel_*`` fields repeat the
+    accel and mag records (``*_used`` is ``fused``, ``*_nis`` is ``nis``,
+    ``*_innovation_*`` is ``innovation``); ``*_disturbed`` are latched flags, held
+    between readings of the sensor. Outputs built elsewhere (tests) may leave it empty.
     """
 
     t_s: float
@@ -129,3 +138,12 @@ class AhrsOutput:
     mag_innovation_uT: np.ndarray | None  # (3,)
     accel_innovation_m_s2: np.ndarray | None  # (3,)
     at_rest: bool
+    aiding: tuple[AidSourceRecord, ...] = ()  # accel, mag, rest (AID_SOURCES order)
+
+    def aid(self, name: str) -> AidSourceRecord | None:
+        """The record of the aiding source ``name`` ("accel", "mag", "rest"); None when the
+        output carries no records. An unknown name raises ValueError."""
+        if name not in AID_SOURCES:
+            raise ValueError(f"unknown aiding source {name!r}; known: {', '.join(AID_SOURCES)}")
+        i = AID_SOURCES.index(name)
+        return self.aiding[i] if i < len(self.aiding) else None
