@@ -8,6 +8,12 @@ error state of :mod:`ahrs.index`. Built on filterpy's ``ExtendedKalmanFilter`` (
 extended with a gain mask so that calibration states which the motion does not excite are
 *considered* but not moved (Schmidt-Kalman filter).
 
+The measurements come from aiding sources (:mod:`ahrs.aiding`, after PX4 EKF2's
+``aid_sources/``): accelerometer, magnetometer and rest (zero-rate). Each source's control
+part decides whether and how its reading is fused (and why not), its fuse part builds the
+rows; the filter stacks the rows of one update, runs one masked Joseph update and reports
+one :class:`ahrs.aiding.AidSourceRecord` per source in :attr:`AhrsOutput.aiding`.
+
 References:
   * J. Sola, "Quaternion kinematics for the error-state Kalman filter", arXiv:1711.02508.
   * F. L. Markley, "Attitude error representations for Kalman filtering", JGCD 26(2), 2003.
@@ -23,10 +29,17 @@ import math
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from ahrs.aiding import accel_fuse, mag_fuse
+from ahrs.aiding.accel_control import AccelControl
+from ahrs.aiding.accel_fuse import AccelLowPass
+from ahrs.aiding.accel_fuse import rotate_back as _rotate_back  # noqa: F401  (tests import it from here)
+from ahrs.aiding.mag_control import MagControl
+from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
+from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
 from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, wmm_reference
 from ahrs.index import IDX
-from ahrs.models import accel_rows, attitude_transition, mag_rows
+from ahrs.models import attitude_transition
 from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
 from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
@@ -34,13 +47,18 @@ from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
 __all__ = ["AhrsFilter"]
 
 _RAD2DEG = 180.0 / math.pi
-_I3 = np.eye(3)
 # the body counts as rotating (the motion excites the calibration) while its decaying
 # rotation integral (time constant 2 s) exceeds this
 _ROTATING_DEG = 20.0
 _REF_AVERAGE_S = 2.0  # a given calibration's reference field: averaged this long
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
+_INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
+# records of a step without a measurement update (not due): accel by "sampled", mag by
+# "sampled", "repeated", "not sampled"
+_ACCEL_NOT_DUE = (idle_record("accel", RejectReason.NOT_DUE), idle_record("accel", RejectReason.NOT_SAMPLED))
+_MAG_NOT_DUE = (idle_record("mag", RejectReason.NOT_DUE), idle_record("mag", RejectReason.REPEATED),
+                idle_record("mag", RejectReason.NOT_SAMPLED))
 
 
 def _inv3(A: np.ndarray) -> np.ndarray:
@@ -59,24 +77,6 @@ def _inv3(A: np.ndarray) -> np.ndarray:
             [co2, b * g - a * h, a * e - b * d],
         ]
     ) / det
-
-
-def _rotate_back(v: np.ndarray, wdt: np.ndarray) -> np.ndarray:
-    """A world-fixed vector seen in the body after the body turned by ``wdt`` (rad):
-    ``exp(-[wdt]x) v`` (Rodrigues)."""
-    x, y, z = float(wdt[0]), float(wdt[1]), float(wdt[2])
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-16:
-        return v
-    th = math.sqrt(th2)
-    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
-    cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
-    d = x * v0 + y * v1 + z * v2
-    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
-    return np.array([v0 - s * cx + c * (x * d - v0 * th2),
-                     v1 - s * cy + c * (y * d - v1 * th2),
-                     v2 - s * cz + c * (z * d - v2 * th2)])
 
 
 def _nis3(S: np.ndarray, y: np.ndarray) -> float:
@@ -118,7 +118,7 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
         if mask is not None:
             K *= mask[:, None]
         if tilt_only_rows:
-            Ka = K[0:3, 0:tilt_only_rows]
+            Ka = K[IDX.attitude, 0:tilt_only_rows]
             Ka -= np.outer(down_body, down_body @ Ka)
         self.x = K @ y
         I_KH = self._I - K @ H
@@ -189,29 +189,14 @@ class AhrsFilter:
         self._gyro_interval: np.ndarray | None = None
         self._yaw_from_mag = False
         self._reinit_attitude = False
-        # accel low-pass state, held in the body frame and turned with the gyro every sample
-        # (the same as filtering in a gyro-propagated inertial frame, without a second
-        # strapdown quaternion)
-        self._acc_lp = np.zeros(3)
-        self._acc_lp1 = np.zeros(3)  # first stage of a second-order low-pass
-        self._acc_lp_t: float | None = None
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
-        self._last_mag_update_t = -math.inf
-        self._accel_disturbed = False
-        self._mag_disturbed = False
-        self._rest_s = 0.0
-        self._rest_sum = np.zeros(3)
-        self._rest_n = 0
-        self._rest_t0: float | None = None
-        self._gyro_lp: np.ndarray | None = None
-        self._accel_lp: np.ndarray | None = None
+        # the aiding sources, each with its own timers and low-pass states
+        self._accel = AccelControl(self.settings)
+        self._accel_lp = AccelLowPass(self.settings)
+        self._mag = MagControl(self.settings)
+        self._rest = RestControl(self.settings)
         self._motion_deg = 0.0  # decaying integral of rotation: "is the body moving?"
-        self._mag_bad_s = 0.0
-        self._mag_nis_bad_s = 0.0
-        self._mag_learn_ok = False
-        self._last_mag: np.ndarray | None = None
-        self._resid_ewma: float | None = None
         self._ref_sum = np.zeros(3)  # strength, dip (deg), count: averaged reference for a given calibration
         self._ref_t0: float | None = None
         self._estimate_cache: CalibrationEstimate | None = None
@@ -254,7 +239,7 @@ class AhrsFilter:
             self._cal.freeze(True)
         self.calibration_revision += 1
         self._estimate_cache = None
-        self._resid_ewma = None
+        self._mag.reset_residual()
 
     @property
     def learning_enabled(self) -> bool:
@@ -394,6 +379,11 @@ class AhrsFilter:
         """Process one sample (any sensor may be None). Returns None until initialised.
 
         Non-finite sensor vectors count as "not sampled". ``t_s`` must be finite.
+
+        Integrate the gyro; run the rest source (its own zero-rate update); when an update
+        is due, predict the covariance, stack the rows of the accelerometer and
+        magnetometer as their controls allow, run one masked Joseph update and inject it;
+        feed the batch-fit seeding; output.
         """
         if not math.isfinite(t_s):
             raise ValueError(f"time must be finite, got {t_s!r}")
@@ -401,14 +391,10 @@ class AhrsFilter:
         accel = self._vec(accel_m_s2)
         mag = self._vec(mag_uT)
         self.stats["steps"] += 1
-        if mag is not None:
-            # a reading equal to the previous one to the last bit is a held value (sensor
-            # slower than the output rate), not a new measurement
-            last = self._last_mag
-            self._last_mag = mag
-            if last is not None and mag[0] == last[0] and mag[1] == last[1] and mag[2] == last[2]:
-                self.stats["mag_repeats"] += 1
-                mag = None
+        mag_repeated = False
+        if mag is not None and self._mag.is_repeat(mag):
+            self.stats["mag_repeats"] += 1
+            mag, mag_repeated = None, True
         if gyro is not None:
             # the rate over the interval ending now: this reading (IMUs deliver the mean
             # rate over the sample interval), or, for point-sampled rates, the mean of the
@@ -421,7 +407,7 @@ class AhrsFilter:
             if accel is None or not self._initialise(accel, mag):
                 return None
             self._t = t_s
-            return self._output(t_s, None, None, None, None, False, False)
+            return self._output(t_s, _INIT_RECORDS)
 
         dt = t_s - self._t
         if dt < 0.0:
@@ -441,116 +427,150 @@ class AhrsFilter:
             P[IDX.attitude, :] = 0.0
             P[:, IDX.attitude] = 0.0
             P[IDX.attitude, IDX.attitude] = np.eye(3) * math.radians(10.0) ** 2
-        if gyro is not None:
-            self._update_rest(gyro, accel, dt, t_s)
 
-        s = self.settings
-        ekf = self._ekf
+        # ---- rest source: every sample, with its own zero-rate update of the gyro bias
+        zaru = self._rest.control(gyro, accel, dt, t_s, self._bg)
+        if zaru is not None:
+            self._zero_rate_update(*zaru)
+
         # the accel low-pass runs at every sample (decimating first would alias vibration)
-        accel_lp = self._accel_lowpass(accel, t_s) if accel is not None and s.accel_lp_tau_s > 0.0 else accel
+        accel_lp = accel
+        if accel is not None and self.settings.accel_lp_tau_s > 0.0:
+            accel_lp = self._accel_lp.update(accel, t_s)
         # Covariance prediction and measurement updates run at most at update_rate_hz (as
         # PX4's EKF2 runs on a down-sampled IMU); the quaternion is integrated every sample.
-        # A magnetometer reading forces an update when none was fused for a period, so
-        # slow magnetometers lose nothing.
         period = self._update_period
-        due = self._pend_dt >= period * 0.999 or (
-            mag is not None and t_s - self._last_mag_update_t >= period * 0.999)
+        due = self._pend_dt >= period * 0.999 or (mag is not None and self._mag.forces_update(t_s, period))
         if not due and self._yaw_from_mag:
-            return self._output(t_s, None, None, None, None, self._accel_disturbed, self._mag_disturbed)
+            return self._output(t_s, (_ACCEL_NOT_DUE[accel is None],
+                                      _MAG_NOT_DUE[0 if mag is not None else 1 if mag_repeated else 2],
+                                      self._rest.record))
         if self._pend_dt > 0.0:
             self._predict(self._pend_dt, self._pend_w)
             self._pend_dt = 0.0
             self._pend_w = np.zeros(3)
         if mag is not None:
-            self._last_mag_update_t = t_s
-        if mag is not None and not self._yaw_from_mag:
-            self._snap_yaw_to_mag(mag)
-        Rt = quat_to_rotmat(self._q).T
+            self._mag.begin(t_s)
+            if not self._yaw_from_mag:
+                self._snap_yaw_to_mag(mag)
 
-        # ---- measurement stack: accel rows first, then mag rows
-        accel_nis = mag_nis = None
-        acc_y = mag_y = None
-        accel_disturbed = mag_disturbed = False
-        n_rows = (3 if accel is not None else 0) + (3 if mag is not None else 0)
-        mag_ok = False
-        if n_rows:
-            H = np.zeros((n_rows, IDX.dim))
-            y = np.empty(n_rows)
-            Rd = np.empty(n_rows)
-            r = 0
-            if accel is not None:
-                na = math.sqrt(float(accel @ accel))
-                accel = accel_lp
-                h = accel_rows(Rt, s.gravity_m_s2, H[0:3])
-                acc_y = y[0:3] = accel - h
-                sig = s.accel_noise_m_s2 + s.accel_motion_gain * abs(na - s.gravity_m_s2)
-                if self._rest_s > 0.5:
-                    sig *= 0.5
-                Rd[0:3] = sig * sig
-                r = 3
-            if mag is not None:
-                mag_disturbed, mag_ok, sig2 = self._mag_rows(mag, Rt, dt, H[r:r + 3], y[r:r + 3])
-                if self._status >= CalStatus.GOOD and not (self._mag_learn_ok and self._learning_active()):
-                    # calibration not estimated by this update: use it as known (its error
-                    # is in mag_noise_uT), so its prior uncertainty, through correlations,
-                    # does not cap how far the magnetometer can correct the heading
-                    H[r:r + 3, IDX.calibration] = 0.0
-                mag_y = y[r:r + 3].copy() if sig2 is not None else None
-                if sig2 is not None:
-                    Rd[r:r + 3] = sig2
-            PHT = ekf.P @ H.T
-            S = H @ PHT
-            S[np.diag_indices(n_rows)] += Rd
-            keep = []
-            if accel is not None:
-                accel_nis = _nis3(S[0:3, 0:3], acc_y)
-                if accel_nis > s.accel_gate_nis:
-                    accel_disturbed = True
-                    self.stats["accel_rejected"] += 1
-                else:
-                    keep.extend((0, 1, 2))
-            if mag is not None and mag_y is not None:
-                mag_nis = _nis3(S[r:r + 3, r:r + 3], mag_y)
-                if mag_ok and self._status >= CalStatus.COARSE and mag_nis > s.mag_gate_nis:
-                    self._mag_nis_bad_s += dt
-                    if self._mag_nis_bad_s < s.mag_gate_timeout_s:
-                        mag_ok = False
-                        mag_disturbed = True
-                        self.stats["mag_rejected"] += 1
-                    else:
-                        # rejected for long by the innovation test alone while strength and
-                        # dip look right: the heading has drifted; re-acquire it
-                        self._mag_nis_bad_s = 0.0
-                        self.stats["mag_reacquired"] += 1
-                        self._reacquire_heading(Rt)
-                        mag_ok = False
-                else:
-                    self._mag_nis_bad_s = 0.0
-                if mag_ok:
-                    keep.extend((r, r + 1, r + 2))
-            if keep:
-                if len(keep) != n_rows:
-                    H, y, Rd = H[keep], y[keep], Rd[keep]
-                    PHT = PHT[:, keep]
-                    S = S[np.ix_(keep, keep)]
-                mask = self._gain_mask(mag_ok and self._mag_learn_ok)
-                acc_rows = 3 if (accel is not None and not accel_disturbed) else 0
-                ekf.update_masked(y, H, Rd, PHT, S, mask, acc_rows, Rt[:, 2])
-                self._inject(ekf.x)
+        # ---- measurement update: accel and mag rows stacked, one masked update
+        accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated, dt)
 
         # ---- calibration seeding (background batch fits)
         if mag is not None:
-            decision = self._cal.add(t_s, mag, self._C, self._b, mag_disturbed, self._motion_deg > _ROTATING_DEG,
+            decision = self._cal.add(t_s, mag, self._C, self._b, self._mag.disturbed, self._motion_deg > _ROTATING_DEG,
                                      self._ref.strength_uT if self._ref_final else None)
             if decision is not None:
                 self._apply_seed(decision, mag)
+        return self._output(t_s, (accel_rec, mag_rec, self._rest.record))
 
+    def _update(self, accel: np.ndarray | None, accel_lp: np.ndarray | None, mag: np.ndarray | None,
+                mag_repeated: bool, dt: float) -> tuple[AidSourceRecord, AidSourceRecord]:
+        """Stack the rows of the sampled sources (accel first, then mag), gate each, fuse
+        the kept rows in one masked Joseph update and inject it; the two records."""
+        s = self.settings
+        ekf = self._ekf
+        acc_ctl, mag_ctl = self._accel, self._mag
+        Rt = quat_to_rotmat(self._q).T
+        mag_obs = self._mag_observation(mag, Rt) if mag is not None else None
+        n_rows = (3 if accel is not None else 0) + (3 if mag_obs is not None else 0)
+        accel_rec = mag_rec = None
+        if accel is None:
+            accel_rec = acc_ctl.idle(RejectReason.NOT_SAMPLED)
+        if mag_obs is None:
+            mag_rec = mag_ctl.idle(RejectReason.NO_REFERENCE if mag is not None else
+                                   RejectReason.REPEATED if mag_repeated else RejectReason.NOT_SAMPLED)
+        if not n_rows:
+            return accel_rec, mag_rec
+
+        # ---- rows from the sources' fuse parts
+        H = np.zeros((n_rows, IDX.dim))
+        y = np.empty(n_rows)
+        Rd = np.empty(n_rows)
+        r = 0
         if accel is not None:
-            self._accel_disturbed = accel_disturbed
-        if mag is not None:
-            self._mag_disturbed = mag_disturbed
-        return self._output(t_s, accel_nis, mag_nis, acc_y, mag_y, self._accel_disturbed, self._mag_disturbed,
-                            mag_used=mag_ok, accel_used=accel is not None and not accel_disturbed)
+            acc_y = accel_fuse.fill_rows(accel_lp, Rt, s.gravity_m_s2, H[0:3], y[0:3])
+            Rd[0:3] = acc_ctl.noise_var(accel, self._rest.rest_s)
+            r = 3
+        estimating = False
+        if mag_obs is not None:
+            mag_c, M, F = mag_obs
+            ref = self._ref
+            Hm = H[r:r + 3]
+            mag_fuse.fill_rows(mag_c, Rt, self._D, self._b, ref.strength_uT, self._dip_rad, s.mag_tilt_coupling, Hm,
+                               y[r:r + 3])
+            calibrated = self._status >= CalStatus.COARSE
+            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], ref.strength_uT, self._dip_rad, calibrated, dt)
+            # this reading estimates the calibration: it may learn, and the motion excites it
+            estimating = mag_ctl.learn_ok and self._learning_active()
+            if mag_ctl.calibration_known(self._status >= CalStatus.GOOD, estimating):
+                Hm[:, IDX.calibration] = 0.0
+            mag_y = y[r:r + 3].copy()
+            Rd[r:r + 3] = mag_fuse.noise_var(s, calibrated, ref.strength_uT, var_scale)
+        PHT = ekf.P @ H.T
+        S = H @ PHT
+        S[np.diag_indices(n_rows)] += Rd
+        S_diag = S.diagonal()  # read-only view: the records' innovation variances
+
+        # ---- the controls' gates
+        keep = []
+        accel_fused = mag_fused = False
+        if accel is not None:
+            accel_rec = acc_ctl.gate(acc_y, S_diag[0:3], _nis3(S[0:3, 0:3], acc_y))
+            accel_fused = accel_rec.fused
+            if accel_fused:
+                keep.extend((0, 1, 2))
+            else:
+                self.stats["accel_rejected"] += 1
+        if mag_obs is not None:
+            mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), calibrated, dt)
+            mag_fused = mag_rec.fused
+            if mag_fused:
+                keep.extend((r, r + 1, r + 2))
+            elif mag_rec.rejected_reason is RejectReason.TIMEOUT:
+                self.stats["mag_reacquired"] += 1
+                self._reacquire_heading(Rt)
+            else:  # strength, dip or gate
+                self.stats["mag_rejected"] += 1
+
+        # ---- one masked Joseph update of the kept rows
+        if keep:
+            if len(keep) != n_rows:
+                H, y, Rd = H[keep], y[keep], Rd[keep]
+                PHT = PHT[:, keep]
+                S = S[np.ix_(keep, keep)]
+            mask = mag_ctl.gain_mask(mag_fused and estimating, self._cal.state)
+            ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, Rt[:, 2])
+            self._inject(ekf.x)
+        return accel_rec, mag_rec
+
+    def _mag_observation(self, mag: np.ndarray, Rt: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The reading (delay-compensated), its calibrated field and magnitude; None while
+        no plausible reference field exists (e.g. a hard iron of hundreds of uT: then the
+        reading only feeds the batch fit). Learns or averages the reference on the way."""
+        s = self.settings
+        if s.mag_delay_s and self._gyro_interval is not None:
+            mag = mag_fuse.compensate_delay(mag, self._gyro_interval - self._bg, self._b, self._C, self._D,
+                                            s.mag_delay_s)
+        M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
+        if self._ref is None:
+            self._learn_reference_from(mag, Rt[:, 2])
+            if self._ref is None:
+                return None
+        if not self._ref_final and self._cal_given and F > 0.0:
+            self._average_reference(F, float(M @ Rt[:, 2]) / F)
+        return mag, M, F
+
+    def _zero_rate_update(self, mean_rate: np.ndarray, span_s: float) -> None:
+        """At rest the mean gyro reading observes the gyro bias (ZARU): an update of its
+        own that moves the gyro bias only."""
+        y, H, R = zaru_rows(mean_rate, self._bg, span_s, self.settings)
+        ekf = self._ekf
+        PHT, S = ekf.innovation_cov(H, R)
+        ekf.update_masked(y, H, R, PHT, S, REST_GAIN_MASK)
+        self._inject(ekf.x)
+        self._rest.fused(y, S, ekf.nis)
 
     # ------------------------------------------------------------------ pieces
     def _integrate(self, dt: float) -> None:
@@ -559,37 +579,14 @@ class AhrsFilter:
         if self._gyro_interval is not None:
             wdt = (self._gyro_interval - self._bg) * dt
             self._q = quat_mul_exp(self._q, wdt)
-            if self._acc_lp_t is not None:
-                self._acc_lp = _rotate_back(self._acc_lp, wdt)
-                if self.settings.accel_lp_order == 2:
-                    self._acc_lp1 = _rotate_back(self._acc_lp1, wdt)
+            self._accel_lp.rotate(wdt)
             self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             self._pend_w = self._pend_w + wdt
         self._pend_dt += dt
 
     def _accel_lowpass(self, accel: np.ndarray, t_s: float) -> np.ndarray:
-        """VQF's approach to linear acceleration: low-pass the specific force (time constant
-        ``accel_lp_tau_s``) in an inertial frame propagated by the gyro alone, where motion
-        accelerations (and the centripetal terms of rotations) average out and gravity does
-        not; return it in the current body frame. Reference: D. Laidig, T. Seel, "VQF:
-        Highly accurate IMU orientation estimation with bias estimation and magnetic
-        disturbance rejection", Information Fusion 91, 2023, sec. 3.1. The filter state is
-        held in the body frame and turned back by each gyro increment (``_integrate``),
-        which is the same filter without a second strapdown quaternion."""
-        if self._acc_lp_t is None:
-            self._acc_lp = accel.copy()
-            self._acc_lp1 = accel.copy()
-            self._acc_lp_t = t_s
-            return accel
-        k = min(1.0, max(0.0, t_s - self._acc_lp_t) / self.settings.accel_lp_tau_s)
-        self._acc_lp_t = t_s
-        x = accel
-        if self.settings.accel_lp_order == 2:
-            # two first-order stages: -40 dB/decade for vibration
-            self._acc_lp1 += k * (x - self._acc_lp1)
-            x = self._acc_lp1
-        self._acc_lp += k * (x - self._acc_lp)
-        return self._acc_lp.copy()
+        """The accelerometer source's low-pass (:class:`ahrs.aiding.accel_fuse.AccelLowPass`)."""
+        return self._accel_lp.update(accel, t_s)
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
         """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
@@ -620,17 +617,6 @@ class AhrsFilter:
             return False
         return self._motion_deg > _ROTATING_DEG
 
-    def _gain_mask(self, mag_ok: bool) -> np.ndarray | None:
-        """Which states this update may move (None: all).
-
-        Learning (the motion excites the calibration): everything. Still collecting for
-        the first batch fit: hard iron and dip only (a soft iron learned around a wrong
-        centre would be wrong too). Otherwise attitude and gyro bias only (Schmidt).
-        """
-        if not (mag_ok and self._learning_active()):
-            return self._attitude_bias_mask
-        return None if self._cal.state == "learning" else self._collecting_mask
-
     def _reacquire_heading(self, Rt: np.ndarray) -> None:
         """Open the heading uncertainty (about world down) so the magnetometer pulls it back."""
         down = Rt[:, 2]
@@ -642,127 +628,19 @@ class AhrsFilter:
         is re-initialised from the next accelerometer (and magnetometer) reading; gyro
         bias and calibration are kept."""
         self._reinit_attitude = True
-        self._acc_lp_t = None
+        self._accel_lp.reset()
         self._pend_dt = 0.0
         self._pend_w = np.zeros(3)
         self._gyro = None
         self._gyro_interval = None
-        self._rest_s = 0.0
-        self._rest_n = 0
-
-    def _update_rest(self, gyro: np.ndarray | None, accel: np.ndarray | None, dt: float, t_s: float) -> None:
-        """Rest detection; at rest the mean gyro reading observes the gyro bias (ZARU)."""
-        if gyro is None:
-            return
-        s = self.settings
-        # low-passed gyro and accel (0.2 s): rest means a small *and* steady rate, and a
-        # steady specific force (slow but real rotation must not become "bias")
-        a_lp = min(1.0, dt / 0.2) if dt > 0.0 else 0.0
-        if self._gyro_lp is None:
-            self._gyro_lp = gyro.copy()
-        else:
-            self._gyro_lp += a_lp * (gyro - self._gyro_lp)
-        w = self._gyro_lp - self._bg
-        still = float(w @ w) < s.rest_gyro_rad_s**2
-        if accel is not None:
-            if self._accel_lp is None:
-                self._accel_lp = accel.copy()
-            else:
-                self._accel_lp += a_lp * (accel - self._accel_lp)
-            da = accel - self._accel_lp
-            still = still and float(da @ da) < s.rest_accel_m_s2**2
-        if not still:
-            self._rest_s = 0.0
-            self._rest_n = 0
-            return
-        self._rest_s += dt
-        if self._rest_s < s.rest_min_s:
-            self._rest_n = 0
-            return
-        if self._rest_n == 0:
-            self._rest_t0 = t_s
-            self._rest_sum[:] = 0.0
-        self._rest_sum += gyro
-        self._rest_n += 1
-        span = t_s - self._rest_t0
-        if span >= 0.2 and self._rest_n >= 5:
-            mean = self._rest_sum / self._rest_n
-            H = np.zeros((3, IDX.dim))
-            H[:, IDX.gyro_bias] = np.eye(3)
-            var = s.gyro_noise_rad_s_sqrt_hz**2 / span + (2.0e-3) ** 2
-            R = np.eye(3) * var
-            y = mean - self._bg
-            ekf = self._ekf
-            PHT, S = ekf.innovation_cov(H, R)
-            ekf.update_masked(y, H, R, PHT, S, self._bias_only_mask)
-            self._inject(ekf.x)
-            self._rest_n = 0
-
-    _bias_only_mask = np.zeros(IDX.dim)
-    _bias_only_mask[IDX.gyro_bias] = 1.0
-    _attitude_bias_mask = np.zeros(IDX.dim)
-    _attitude_bias_mask[IDX.attitude] = 1.0
-    _attitude_bias_mask[IDX.gyro_bias] = 1.0
-    _collecting_mask = _attitude_bias_mask.copy()
-    _collecting_mask[IDX.hard_iron] = 1.0
-    _collecting_mask[IDX.field_dip] = 1.0
-
-    def _mag_rows(self, mag: np.ndarray, Rt: np.ndarray, dt: float, H: np.ndarray, y: np.ndarray):
-        """Fill the mag rows (``H``, ``y`` views) and run the field tests.
-
-        Returns ``(disturbed, usable, variance)``; variance None when no reference exists.
-        """
-        s = self.settings
-        self._mag_learn_ok = True
-        if s.mag_delay_s and self._gyro_interval is not None:
-            # the reading shows the body as it was mag_delay_s ago: a world-fixed field seen
-            # in the body turns by -w x m; bring the (hard-iron free) reading forward
-            wv = self._gyro_interval - self._bg
-            m0 = mag - self._b
-            mag = self._b + m0 - s.mag_delay_s * (self._D @ np.cross(wv, self._C @ m0))
-        M = self._C @ (mag - self._b)
-        F = math.sqrt(float(M @ M))
-        if self._ref is None:
-            self._learn_reference_from(mag, Rt[:, 2])
-            if self._ref is None:
-                # no plausible field yet (e.g. a hard iron of hundreds of uT): only collect
-                # samples for the batch fit, do not use the reading
-                return False, False, None
-        if not self._ref_final and self._cal_given and F > 0.0:
-            self._average_reference(F, float(M @ Rt[:, 2]) / F)
-        ref = self._ref
-        h = mag_rows(Rt, self._D, self._b, ref.strength_uT, self._dip_rad, H, s.mag_tilt_coupling)
-        y[:] = mag - h
-        calibrated = self._status >= CalStatus.COARSE
-        sig2 = s.mag_noise_uT**2 if calibrated else max(s.mag_noise_uT**2, (0.05 * ref.strength_uT) ** 2)
-        if not calibrated or F <= 0.0:
-            return False, True, sig2
-        r = F / ref.strength_uT - 1.0
-        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ Rt[:, 2]) / F))))
-        # the strength test tightens with the calibration's own residual: a good calibration
-        # in a clean field sees small disturbances that a coarse one must let through
-        tol = s.mag_strength_tolerance
-        if self._resid_ewma is not None:
-            tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self._resid_ewma)))
-        if abs(r) > tol or abs(dip - self._dip_deg()) > s.mag_dip_tolerance_deg:
-            self._mag_bad_s += dt
-            self._mag_learn_ok = False
-            if self._mag_bad_s < s.mag_disturbance_timeout_s:
-                self.stats["mag_rejected"] += 1
-                return True, False, sig2
-            # disturbed for long (a new place, not a passing magnet): lean on the
-            # magnetometer again for heading, with less weight, but learn nothing from it
-            return True, True, 9.0 * sig2
-        self._mag_bad_s = 0.0
-        self._resid_ewma = r * r if self._resid_ewma is None else 0.995 * self._resid_ewma + 0.005 * r * r
-        return False, True, sig2
+        self._rest.interrupt()
 
     def _inject(self, dx: np.ndarray) -> None:
         """Fold the error state into the nominal state and reset it."""
-        self._q = quat_mul_exp(self._q, dx)  # the first 3 entries: IDX.attitude
+        self._q = quat_mul_exp(self._q, dx[IDX.attitude])
         self._bg = self._bg + dx[IDX.gyro_bias]
-        if dx[6:].any():
-            ddip = float(dx[15])  # IDX.field_dip
+        if dx[IDX.calibration].any():
+            ddip = float(dx[IDX.field_dip.start])
             if ddip:
                 self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
             self._b = self._b + dx[IDX.hard_iron]
@@ -801,7 +679,8 @@ class AhrsFilter:
             Dsig[i, j] = Dsig[j, i] = math.sqrt(max(Dvar[k], 0.0))
         # first order: dC = -C dD C; entry-wise sigma bound from |C| |dD| |C|
         Csig = np.abs(self._C) @ Dsig @ np.abs(self._C)
-        resid = None if self._resid_ewma is None else 100.0 * math.sqrt(self._resid_ewma)
+        resid_ewma = self._mag.resid_ewma
+        resid = None if resid_ewma is None else 100.0 * math.sqrt(resid_ewma)
         status = self._status
         cov = self._cal.coverage()
         if status >= CalStatus.GOOD and resid is not None:
@@ -816,8 +695,8 @@ class AhrsFilter:
             dip_deg=self._dip_deg() if self._ref else None, coverage=cov, residual_pct=resid,
         )
 
-    def _output(self, t_s, accel_nis, mag_nis, acc_y, mag_y, accel_disturbed, mag_disturbed,
-                mag_used: bool = False, accel_used: bool = False) -> AhrsOutput:
+    def _output(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> AhrsOutput:
+        """The output of this step; the flat accel/mag fields are read off the records."""
         if self._estimate_cache is None or t_s - self._estimate_t >= 0.1 or t_s < self._estimate_t:
             self._estimate_cache = self.calibration_estimate()
             self._estimate_t = t_s
@@ -829,6 +708,7 @@ class AhrsFilter:
         else:
             q_out = q_mag
         yaw, pitch, roll = quat_to_euler_deg(q_out)
+        acc_rec, mag_rec, _ = aiding
         yaw_mag = yaw - dec if dec is not None else yaw  # ZYX yaw of Rz(dec) q is yaw(q) + dec
         R = quat_to_rotmat(q_mag)
         sig = np.sqrt(np.maximum(((R @ self._ekf.P[IDX.attitude, IDX.attitude]) * R).sum(axis=1), 0.0)) * _RAD2DEG
@@ -837,7 +717,8 @@ class AhrsFilter:
             heading_mag_deg=yaw_mag % 360.0,
             heading_true_deg=None if dec is None else (yaw_mag + dec) % 360.0,
             declination_deg=dec, attitude_sigma_deg=sig, gyro_bias_rad_s=self._bg.copy(),
-            calibration=self._estimate_cache, mag_disturbed=mag_disturbed, accel_disturbed=accel_disturbed,
-            mag_used=mag_used, accel_used=accel_used, mag_nis=mag_nis, accel_nis=accel_nis,
-            mag_innovation_uT=mag_y, accel_innovation_m_s2=acc_y, at_rest=self._rest_s >= self.settings.rest_min_s,
+            calibration=self._estimate_cache, mag_disturbed=self._mag.disturbed, accel_disturbed=self._accel.disturbed,
+            mag_used=mag_rec.fused, accel_used=acc_rec.fused, mag_nis=mag_rec.nis, accel_nis=acc_rec.nis,
+            mag_innovation_uT=mag_rec.innovation, accel_innovation_m_s2=acc_rec.innovation, at_rest=self._rest.at_rest,
+            aiding=aiding,
         )

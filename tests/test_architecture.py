@@ -27,16 +27,17 @@ def _imports_and_calls(path: pathlib.Path):
 
 def _problems(package: str, forbidden: set[str], calls: set[str]) -> list[str]:
     out = []
-    files = sorted((ROOT / package).glob("*.py"))
+    files = sorted((ROOT / package).rglob("*.py"))  # subpackages too (ahrs/aiding)
     assert files, f"no files in {package}/"
     for path in files:
+        rel = path.relative_to(ROOT)
         for line, kind, name in _imports_and_calls(path):
             if kind == "import" and name.split(".")[0] in forbidden:
-                out.append(f"{package}/{path.name}:{line} imports {name}")
+                out.append(f"{rel}:{line} imports {name}")
             if kind == "import" and name.split(".")[0] == "time":
-                out.append(f"{package}/{path.name}:{line} imports time (a clock)")
+                out.append(f"{rel}:{line} imports time (a clock)")
             if kind == "call" and name in calls:
-                out.append(f"{package}/{path.name}:{line} calls .{name}()")
+                out.append(f"{rel}:{line} calls .{name}()")
     return out
 
 
@@ -53,6 +54,16 @@ def test_drivers_know_no_filter_or_service():
                                      or name.split(".")[0] == "service"):
                 out.append(f"drivers/{path.name}:{line} imports {name}")
     assert out == []
+
+
+def test_the_wall_covers_the_aiding_sources():
+    files = {p.name for p in (ROOT / "ahrs" / "aiding").glob("*.py")}
+    assert {"record.py", "mag_control.py", "mag_fuse.py", "accel_control.py", "accel_fuse.py", "rest.py"} <= files
+    assert _problems("ahrs/aiding", IO_MODULES, CLOCK_CALLS) == []
+    # the sources know the settings, the state index and the models, not the filter
+    back = [f"{p.name}:{line}" for p in (ROOT / "ahrs" / "aiding").glob("*.py")
+            for line, kind, name in _imports_and_calls(p) if kind == "import" and name == "ahrs.filter"]
+    assert back == []
 
 
 def test_importing_the_core_loads_no_io_module():

@@ -1,0 +1,94 @@
+"""Accelerometer fusion: the low-passed specific force and its measurement rows.
+
+VQF's approach to linear acceleration: low-pass the specific force (time constant
+``accel_lp_tau_s``) in an inertial frame propagated by the gyro alone, where motion
+accelerations (and the centripetal terms of rotations) average out and gravity does not;
+the rows compare it, in the current body frame, with gravity. Reference: D. Laidig,
+T. Seel, "VQF: Highly accurate IMU orientation estimation with bias estimation and
+magnetic disturbance rejection", Information Fusion 91, 2023, sec. 3.1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ahrs.models import accel_rows
+from ahrs.types import FilterSettings
+
+__all__ = ["AccelLowPass", "fill_rows", "rotate_back"]
+
+
+def rotate_back(v: np.ndarray, wdt: np.ndarray) -> np.ndarray:
+    """A world-fixed vector seen in the body after the body turned by ``wdt`` (rad):
+    ``exp(-[wdt]x) v`` (Rodrigues)."""
+    x, y, z = float(wdt[0]), float(wdt[1]), float(wdt[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:
+        return v
+    th = math.sqrt(th2)
+    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
+    cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
+    d = x * v0 + y * v1 + z * v2
+    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
+    return np.array([v0 - s * cx + c * (x * d - v0 * th2),
+                     v1 - s * cy + c * (y * d - v1 * th2),
+                     v2 - s * cz + c * (z * d - v2 * th2)])
+
+
+class AccelLowPass:
+    """The specific-force low-pass (one or two first-order stages of ``accel_lp_tau_s``).
+
+    Its state is held in the body frame and turned back by each gyro increment
+    (:meth:`rotate`), which is the same as filtering in a gyro-propagated inertial frame,
+    without a second strapdown quaternion. It runs at every sample (decimating first
+    would alias vibration).
+    """
+
+    __slots__ = ("_s", "lp", "lp1", "t")
+
+    def __init__(self, settings: FilterSettings) -> None:
+        self._s = settings
+        self.lp = np.zeros(3)
+        self.lp1 = np.zeros(3)  # first stage of a second-order low-pass
+        self.t: float | None = None  # time of the last reading; None: restart from the next
+
+    def reset(self) -> None:
+        self.t = None
+
+    def rotate(self, wdt: np.ndarray) -> None:
+        """The body turned by ``wdt`` (rad): turn the state with it."""
+        if self.t is not None:
+            self.lp = rotate_back(self.lp, wdt)
+            if self._s.accel_lp_order == 2:
+                self.lp1 = rotate_back(self.lp1, wdt)
+
+    def update(self, accel: np.ndarray, t_s: float) -> np.ndarray:
+        """Feed one reading; the low-passed specific force in the current body frame."""
+        if self.t is None:
+            self.lp = accel.copy()
+            self.lp1 = accel.copy()
+            self.t = t_s
+            return accel
+        k = min(1.0, max(0.0, t_s - self.t) / self._s.accel_lp_tau_s)
+        self.t = t_s
+        x = accel
+        if self._s.accel_lp_order == 2:
+            # two first-order stages: -40 dB/decade for vibration
+            self.lp1 += k * (x - self.lp1)
+            x = self.lp1
+        self.lp += k * (x - self.lp)
+        return self.lp.copy()
+
+
+def fill_rows(accel: np.ndarray, Rt: np.ndarray, gravity_m_s2: float, H: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Fill the accelerometer rows (``H`` 3 x dim, zeroed by the caller; ``y`` (3,) view)
+    for the (low-passed) specific force ``accel``; returns the innovation.
+
+    ``Rt`` is ``R(q_nom)^T`` (world to body); the prediction is gravity seen in the body.
+    """
+    innovation = accel - accel_rows(Rt, gravity_m_s2, H)
+    y[:] = innovation
+    return innovation

@@ -1,0 +1,177 @@
+"""Magnetometer control: when and how the magnetometer is fused, and why not.
+
+After PX4 EKF2's ``aid_sources/magnetometer/mag_control.cpp``. In the order the filter
+asks:
+
+1. Held readings: a reading equal to the previous one to the last bit is a held value
+   (sensor slower than the output rate), not a new measurement (``REPEATED``).
+2. Scheduling: a reading forces a measurement update when none was fused for an update
+   period, so slow magnetometers lose nothing.
+3. Field tests (with a calibration): the calibrated strength within
+   ``mag_strength_tolerance`` of the reference (tightened towards
+   ``mag_strength_tolerance_min`` as the calibration's own residual shrinks: a good
+   calibration in a clean field sees small disturbances that a coarse one must let
+   through) and the dip within ``mag_dip_tolerance_deg``. Failing either is a disturbance
+   (``STRENGTH``/``DIP``): not fused, and nothing is learned from it. Disturbed for
+   ``mag_disturbance_timeout_s`` (a new place, not a passing magnet): fused again for
+   heading, with 9 times the variance, still learning nothing.
+4. Innovation gate (with a calibration): NIS above ``mag_gate_nis`` is rejected
+   (``GATE``); rejected by the gate alone for ``mag_gate_timeout_s`` while strength and
+   dip look right, the heading has drifted: the filter re-acquires it (opens the heading
+   covariance, ``TIMEOUT``) and fuses the next reading.
+5. Calibration estimated or used as known: a good calibration that this update does
+   not estimate (no rotation excites it, learning off, or the field disturbed) is used as
+   known (its Jacobian columns zeroed; its error is in ``mag_noise_uT``), so its prior
+   uncertainty, through correlations, does not cap how far the heading is corrected.
+6. Gain mask: which states the update may move (Schmidt consider states otherwise).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
+from ahrs.index import IDX
+from ahrs.types import FilterSettings
+
+__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "COLLECTING_MASK"]
+
+_NAME = "mag"
+_TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer than its timeout
+_RESID_EWMA_KEEP, _RESID_EWMA_NEW = 0.995, 0.005  # EWMA of the calibration residual, per accepted reading
+
+#: Only attitude and gyro bias move; the calibration is considered (Schmidt).
+ATTITUDE_BIAS_MASK = np.zeros(IDX.dim)
+ATTITUDE_BIAS_MASK[IDX.attitude] = 1.0
+ATTITUDE_BIAS_MASK[IDX.gyro_bias] = 1.0
+ATTITUDE_BIAS_MASK.setflags(write=False)
+#: Collecting for the first batch fit: hard iron and dip move too (a soft iron learned
+#: around a wrong centre would be wrong too).
+COLLECTING_MASK = ATTITUDE_BIAS_MASK.copy()
+COLLECTING_MASK[IDX.hard_iron] = 1.0
+COLLECTING_MASK[IDX.field_dip] = 1.0
+COLLECTING_MASK.setflags(write=False)
+
+
+class MagControl:
+    """Decisions and timers of the magnetometer source.
+
+    Per reading the filter calls :meth:`begin`, :meth:`field_test`,
+    :meth:`calibration_known`, :meth:`gate` (which gives the record) and
+    :meth:`gain_mask`; ``disturbed`` is latched between readings.
+    """
+
+    __slots__ = ("_s", "bad_s", "nis_bad_s", "learn_ok", "resid_ewma", "disturbed", "last_update_t", "_last",
+                 "_reason", "_usable", "_idle")
+
+    def __init__(self, settings: FilterSettings) -> None:
+        self._s = settings
+        self.bad_s = 0.0  # how long strength/dip have been off, s
+        self.nis_bad_s = 0.0  # how long the innovation gate alone has rejected, s
+        self.learn_ok = False  # this reading may teach the calibration
+        self.resid_ewma: float | None = None  # EWMA of (|M| / F - 1)^2 over accepted readings
+        self.disturbed = False  # the last reading was flagged disturbed
+        self.last_update_t = -math.inf  # time of the last update with a reading
+        self._last: np.ndarray | None = None
+        self._reason: RejectReason | None = None
+        self._usable = False
+        self._idle = {r: idle_record(_NAME, r) for r in RejectReason}
+
+    def idle(self, reason: RejectReason) -> AidSourceRecord:
+        return self._idle[reason]
+
+    # -- before the update ------------------------------------------------------------
+    def is_repeat(self, mag: np.ndarray) -> bool:
+        """The reading repeats the previous one bit for bit (a held value)."""
+        last = self._last
+        self._last = mag
+        return last is not None and mag[0] == last[0] and mag[1] == last[1] and mag[2] == last[2]
+
+    def forces_update(self, t_s: float, period_s: float) -> bool:
+        """A reading at ``t_s`` forces a measurement update (none for a period)."""
+        return t_s - self.last_update_t >= period_s * 0.999
+
+    def begin(self, t_s: float) -> None:
+        """A reading takes part in the update at ``t_s``."""
+        self.last_update_t = t_s
+        self.learn_ok = True
+        self.disturbed = False
+
+    def reset_residual(self) -> None:
+        """A new calibration: its residual is yet unknown."""
+        self.resid_ewma = None
+
+    # -- the update ---------------------------------------------------------------------
+    def field_test(self, M: np.ndarray, F: float, down_body: np.ndarray, strength_uT: float, dip_rad: float,
+                   calibrated: bool, dt: float) -> float:
+        """Strength and dip of the calibrated field ``M`` (magnitude ``F``) against the
+        reference field (``strength_uT``, ``dip_rad``; ``calibrated``: a calibration
+        exists, else no test). Sets ``disturbed``, keeps whether the reading is usable
+        (:meth:`gate` decides on fusing) and returns the factor on its variance."""
+        s = self._s
+        self._usable, self._reason = True, None
+        if not calibrated or F <= 0.0:
+            return 1.0
+        r = F / strength_uT - 1.0
+        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
+        tol = s.mag_strength_tolerance
+        if self.resid_ewma is not None:
+            tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self.resid_ewma)))
+        strength_off = abs(r) > tol
+        if strength_off or abs(dip - math.degrees(dip_rad)) > s.mag_dip_tolerance_deg:
+            self.bad_s += dt
+            self.learn_ok = False
+            self.disturbed = True
+            if self.bad_s < s.mag_disturbance_timeout_s:
+                self._usable = False
+                self._reason = RejectReason.STRENGTH if strength_off else RejectReason.DIP
+                return 1.0
+            # disturbed for long (a new place, not a passing magnet): lean on the
+            # magnetometer again for heading, with less weight, but learn nothing from it
+            return _TIMED_OUT_VAR_SCALE
+        self.bad_s = 0.0
+        e = self.resid_ewma
+        self.resid_ewma = r * r if e is None else _RESID_EWMA_KEEP * e + _RESID_EWMA_NEW * r * r
+        return 1.0
+
+    def calibration_known(self, good: bool, estimating: bool) -> bool:
+        """Use the calibration as known in this update (zero its Jacobian columns): it is
+        ``good`` (status GOOD or better) and this reading is not ``estimating`` it (it may
+        learn, :attr:`learn_ok`, and the motion excites the calibration)."""
+        return good and not estimating
+
+    def gate(self, innovation: np.ndarray, innovation_variance: np.ndarray, nis: float, calibrated: bool,
+             dt: float) -> AidSourceRecord:
+        """The innovation gate on a usable reading (``calibrated``: a calibration exists,
+        else no gate); the record of the reading (``TIMEOUT``: the filter re-acquires the
+        heading). Sets ``disturbed`` for the step."""
+        s = self._s
+        gate = s.mag_gate_nis
+        reason = self._reason
+        if self._usable and calibrated and nis > gate:
+            self.nis_bad_s += dt
+            if self.nis_bad_s < s.mag_gate_timeout_s:
+                reason = RejectReason.GATE
+                self.disturbed = True
+            else:
+                # rejected for long by the innovation test alone while strength and dip
+                # look right: the heading has drifted; re-acquire it
+                self.nis_bad_s = 0.0
+                reason = RejectReason.TIMEOUT
+        else:
+            self.nis_bad_s = 0.0
+        return AidSourceRecord(_NAME, innovation, innovation_variance, nis, nis / gate, reason is None, reason)
+
+    @staticmethod
+    def gain_mask(estimating: bool, calibrator_state: str) -> np.ndarray | None:
+        """Which states this update may move (None: all; read-only arrays).
+
+        A fused reading ``estimating`` the calibration: everything while learning; while
+        still collecting for the first batch fit, hard iron and dip only. Otherwise
+        attitude and gyro bias only.
+        """
+        if not estimating:
+            return ATTITUDE_BIAS_MASK
+        return None if calibrator_state == "learning" else COLLECTING_MASK

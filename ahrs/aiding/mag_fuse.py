@@ -1,0 +1,49 @@
+"""Magnetometer fusion: the observation (delay-compensated, calibrated) and its rows.
+
+Model (:func:`ahrs.models.mag_rows`): raw reading ``H = D R^T m_w(dip) + b`` with
+``D = C^-1``, so that the VectorNav calibration ``M = C (H - b)`` holds; the rows are in
+the raw reading's units (uT) and observe attitude, hard iron, soft iron and dip.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ahrs.models import mag_rows
+from ahrs.types import FilterSettings
+
+__all__ = ["compensate_delay", "calibrated_field", "fill_rows", "noise_var"]
+
+_UNCALIBRATED_REL_SIGMA = 0.05  # uncalibrated: 1-sigma at least this share of the field strength
+
+
+def compensate_delay(mag: np.ndarray, w_body: np.ndarray, b_uT: np.ndarray, C: np.ndarray, D: np.ndarray,
+                     delay_s: float) -> np.ndarray:
+    """The reading brought forward by ``delay_s``: it shows the body as it was that long
+    ago, and a world-fixed field seen in the body turns by ``-w x m``; applied to the
+    hard-iron free part (``w_body``: bias-corrected rate, rad/s)."""
+    m0 = mag - b_uT
+    return b_uT + m0 - delay_s * (D @ np.cross(w_body, C @ m0))
+
+
+def calibrated_field(mag: np.ndarray, C: np.ndarray, b_uT: np.ndarray) -> tuple[np.ndarray, float]:
+    """``M = C (H - b)`` and its magnitude."""
+    M = C @ (mag - b_uT)
+    return M, math.sqrt(float(M @ M))
+
+
+def fill_rows(mag: np.ndarray, Rt: np.ndarray, D: np.ndarray, b_uT: np.ndarray, strength_uT: float, dip_rad: float,
+              tilt_coupling: bool, H: np.ndarray, y: np.ndarray) -> None:
+    """Fill the magnetometer rows (``H`` 3 x dim zeroed by the caller, ``y`` (3,) view)."""
+    y[:] = mag - mag_rows(Rt, D, b_uT, strength_uT, dip_rad, H, tilt_coupling)
+
+
+def noise_var(settings: FilterSettings, calibrated: bool, strength_uT: float, scale: float = 1.0) -> float:
+    """Variance of each mag row: ``mag_noise_uT`` squared, at least 5 % of the field while
+    uncalibrated; times ``scale`` (the control's weakening of a long-disturbed field)."""
+    sig2 = settings.mag_noise_uT**2
+    if not calibrated:
+        sig2 = max(sig2, (_UNCALIBRATED_REL_SIGMA * strength_uT) ** 2)
+    return sig2 if scale == 1.0 else scale * sig2

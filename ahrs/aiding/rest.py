@@ -1,0 +1,127 @@
+"""Rest source: at rest the mean gyro reading observes the gyro bias (zero-rate update, ZARU).
+
+Control and fusion share one module (PX4 keeps its ``ZeroGyroUpdate`` in one class too):
+the fusion is a direct observation of three states (constant Jacobian, identity on the
+gyro bias), a dozen lines that a module of its own would only scatter; everything that
+decides (the low-passes, the rest timer, the averaging window) is :class:`RestControl`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
+from ahrs.index import IDX
+from ahrs.types import FilterSettings
+
+__all__ = ["RestControl", "zaru_rows", "REST_GAIN_MASK"]
+
+_NAME = "rest"
+_NOT_SAMPLED = idle_record(_NAME, RejectReason.NOT_SAMPLED)
+_MOVING = idle_record(_NAME, RejectReason.MOVING)
+_SETTLING = idle_record(_NAME, RejectReason.SETTLING)
+_COLLECTING = idle_record(_NAME, RejectReason.COLLECTING)
+
+_LP_TAU_S = 0.2  # low-passes of the rest test
+_MIN_SPAN_S = 0.2  # a zero-rate update averages at least this long ...
+_MIN_SAMPLES = 5  # ... and this many readings
+_RATE_FLOOR_RAD_S = 2.0e-3  # 1-sigma floor of the mean rate (unmodelled slow motion)
+
+#: The zero-rate update moves the gyro bias only.
+REST_GAIN_MASK = np.zeros(IDX.dim)
+REST_GAIN_MASK[IDX.gyro_bias] = 1.0
+REST_GAIN_MASK.setflags(write=False)
+
+_H = np.zeros((3, IDX.dim))
+_H[:, IDX.gyro_bias] = np.eye(3)
+_H.setflags(write=False)
+_I3 = np.eye(3)
+
+
+class RestControl:
+    """Rest detection and the averaging window of the zero-rate update.
+
+    Rest means a small *and* steady rate (the low-passed rate, bias removed, below
+    ``rest_gyro_rad_s``) and a steady specific force (within ``rest_accel_m_s2`` of its
+    low-pass), for ``rest_min_s``; slow but real rotation must not become "bias". Then
+    the readings are averaged over windows of at least 0.2 s and 5 samples, each window
+    one update.
+    """
+
+    __slots__ = ("_s", "rest_s", "at_rest", "_sum", "_n", "_t0", "_gyro_lp", "_accel_lp", "record")
+
+    def __init__(self, settings: FilterSettings) -> None:
+        self._s = settings
+        self.rest_s = 0.0  # how long the body has been still, s
+        self.at_rest = False  # still for rest_min_s
+        self._sum = np.zeros(3)
+        self._n = 0
+        self._t0: float | None = None
+        self._gyro_lp: np.ndarray | None = None
+        self._accel_lp: np.ndarray | None = None
+        self.record: AidSourceRecord = _NOT_SAMPLED  # this step's record
+
+    def interrupt(self) -> None:
+        """A gap in the data: rest starts anew."""
+        self.rest_s = 0.0
+        self.at_rest = False
+        self._n = 0
+
+    def control(self, gyro: np.ndarray | None, accel: np.ndarray | None, dt: float, t_s: float,
+                gyro_bias: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """Run the rest test on this sample; ``(mean rate, window span)`` when a zero-rate
+        update is due now, else None (with this step's record set)."""
+        if gyro is None:
+            self.record = _NOT_SAMPLED
+            return None
+        s = self._s
+        a_lp = min(1.0, dt / _LP_TAU_S) if dt > 0.0 else 0.0
+        if self._gyro_lp is None:
+            self._gyro_lp = gyro.copy()
+        else:
+            self._gyro_lp += a_lp * (gyro - self._gyro_lp)
+        w = self._gyro_lp - gyro_bias
+        still = float(w @ w) < s.rest_gyro_rad_s**2
+        if accel is not None:
+            if self._accel_lp is None:
+                self._accel_lp = accel.copy()
+            else:
+                self._accel_lp += a_lp * (accel - self._accel_lp)
+            da = accel - self._accel_lp
+            still = still and float(da @ da) < s.rest_accel_m_s2**2
+        if not still:
+            self.rest_s = 0.0
+            self.at_rest = False
+            self._n = 0
+            self.record = _MOVING
+            return None
+        self.rest_s += dt
+        self.at_rest = self.rest_s >= s.rest_min_s
+        if not self.at_rest:
+            self._n = 0
+            self.record = _SETTLING
+            return None
+        if self._n == 0:
+            self._t0 = t_s
+            self._sum[:] = 0.0
+        self._sum += gyro
+        self._n += 1
+        span = t_s - self._t0
+        if span >= _MIN_SPAN_S and self._n >= _MIN_SAMPLES:
+            mean = self._sum / self._n
+            self._n = 0
+            return mean, span
+        self.record = _COLLECTING
+        return None
+
+    def fused(self, y: np.ndarray, S: np.ndarray, nis: float) -> None:
+        """Record the zero-rate update just applied."""
+        self.record = AidSourceRecord(_NAME, y, S.diagonal().copy(), nis, None, True, None)
+
+
+def zaru_rows(mean_rate: np.ndarray, gyro_bias: np.ndarray, span_s: float,
+              settings: FilterSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Innovation, Jacobian (read-only) and noise of the zero-rate update: the mean rate
+    over ``span_s`` observes the gyro bias, with white-noise variance ``N^2 / span``."""
+    var = settings.gyro_noise_rad_s_sqrt_hz**2 / span_s + _RATE_FLOOR_RAD_S**2
+    return mean_rate - gyro_bias, _H, _I3 * var
