@@ -63,8 +63,8 @@ _IDENTITY = HardSoftIron(np.eye(3), np.zeros(3))
 # calibration ("truth": the simulator's at t0, "identity", None), output decimation, and
 # edits of the recording (drop a time span: a gap; hold the magnetometer between its
 # samples: repeated readings; add a gyro rate over a span: a heading jump the
-# magnetometer must re-acquire; a row whose time goes back by 0.5 s; turn the specific force about body x over a span: an
-# accelerometer the innovation gate rejects).
+# magnetometer must re-acquire; a row whose time goes back by 0.5 s; turn the specific
+# force about body x over a span: an accelerometer the innovation gate rejects).
 CASES = {
     # uncalibrated start, learning on: collecting, batch-fit seeding, online learning; time
     # going backwards once
@@ -77,7 +77,8 @@ CASES = {
     # given calibration, a sensor-fixed magnet appearing at 60 s (long disturbance,
     # shortened timeout so that it is reached before the re-seeding fit)
     "attached_s7": dict(sim=SimSettings(scenario="attached_magnet", seed=7, rate_hz=100.0), t0=55.0, t1=85.0,
-                        settings={"mag_disturbance_timeout_s": 3.0, "accel_lp_order": 2}, calibration="truth", decimate=5),
+                        settings={"mag_disturbance_timeout_s": 3.0, "accel_lp_order": 2}, calibration="truth",
+                        decimate=5),
     # a given identity calibration (right for this sensor), online calibration off; 200 Hz
     # with 100 Hz updates and a 50 Hz magnetometer held between its samples; drive, rest,
     # (with a gyro kick of 17 deg about z at 100 s), then tumbling with a magnet passing at
