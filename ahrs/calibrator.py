@@ -48,6 +48,10 @@ class CalibratorSettings:
     sensor_fixed_window_s: float = 6.0  # disturbed this long while rotating: test for a new hard iron
     sensor_fixed_min_coverage: float = 0.15
     min_radius_uT: float = 12.0  # readings nearer the bin centre are not binned
+    # a fit replaces the calibration in use only when the spread of the field strength under
+    # it is at most this share of the spread under the calibration in use (a marginal gain
+    # is within what a room's field variation does to a fit of partial coverage)
+    fit_improvement_ratio: float = 0.85
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,14 @@ class SeedDecision:
     fit: FitResult
     calibration: HardSoftIron  # normalised to the reference field
     reason: str
+
+
+def _strength_spread_pct(raw_uT: np.ndarray, C: np.ndarray, b_uT: np.ndarray) -> float:
+    """Standard deviation of ``|C (H - b)|`` over the readings, percent of its mean: how
+    well a calibration makes the readings a sphere (whatever its radius)."""
+    F = np.linalg.norm((raw_uT - b_uT) @ np.asarray(C).T, axis=1)
+    m = float(np.mean(F))
+    return 100.0 * float(np.std(F)) / m if m > 0.0 else float("inf")
 
 
 class MagCalibrator:
@@ -93,6 +105,16 @@ class MagCalibrator:
             self._set_state("frozen", "learning frozen")
         elif self.state == "frozen":
             self._set_state("learning" if self.fits_accepted or self._loaded else "collecting", "learning resumed")
+
+    def restored(self, reason: str) -> None:
+        """A stored calibration was made active again: learn on from it with fresh buffers
+        (the ones held readings it does not explain)."""
+        self.buffer.clear()
+        self.disturbed_buffer.clear()
+        self._disturbed_since = None
+        self._next_fit_t = None
+        if self.state != "frozen":
+            self._set_state("learning", reason)
 
     def reset(self) -> None:
         self.buffer.clear()
@@ -164,9 +186,9 @@ class MagCalibrator:
             return None
         interval = self.settings.fit_interval_s if self.state == "collecting" else self.settings.refit_interval_s
         self._next_fit_t = t_s + interval
-        return self._try_fit(b_uT, field_uT)
+        return self._try_fit(C, b_uT, field_uT)
 
-    def _try_fit(self, current_b_uT: np.ndarray, field_uT: float | None) -> SeedDecision | None:
+    def _try_fit(self, current_C: np.ndarray, current_b_uT: np.ndarray, field_uT: float | None) -> SeedDecision | None:
         s = self.settings
         cov = self.buffer.coverage()
         if self.buffer.count < s.min_samples or cov < s.sphere_min_coverage:
@@ -198,6 +220,16 @@ class MagCalibrator:
             self.last_reason = why
             return None
         raw = raw_used
+        # the first fit, or one that would re-seed, must explain the readings clearly better
+        # than the calibration in use (the first ellipsoid fit after a sphere seed, which
+        # fixes the scale while no field strength is known, replaces a sphere whatever)
+        fixes_scale = self.state != "collecting" and field_uT is None and fit.model == "ellipsoid"
+        spread_now = _strength_spread_pct(raw, current_C, current_b_uT)
+        spread_fit = _strength_spread_pct(raw, fit.calibration.C, fit.calibration.b_uT)
+        if not fixes_scale and spread_fit > s.fit_improvement_ratio * spread_now:
+            self.last_reason = (f"{fit.model} fit refused: field-strength spread {spread_fit:.2f} % against "
+                                f"{spread_now:.2f} % with the calibration in use (not clearly better)")
+            return None
         cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
         if self.state == "collecting" or (field_uT is None and fit.model == "ellipsoid"):
             # the first fit seeds the EKF; the first ellipsoid fit also fixes the scale

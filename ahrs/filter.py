@@ -34,6 +34,8 @@ from ahrs.aiding.accel_control import AccelControl
 from ahrs.aiding.accel_fuse import AccelLowPass
 from ahrs.aiding.accel_fuse import rotate_back as _rotate_back  # noqa: F401  (tests import it from here)
 from ahrs.aiding.mag_control import MagControl
+from ahrs.aiding.mag_delay import MagDelayEstimator
+from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
 from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
@@ -42,6 +44,7 @@ from ahrs.index import IDX
 from ahrs.models import attitude_transition
 from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
+from calib.bank import StoredCalibration
 from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
 
 __all__ = ["AhrsFilter"]
@@ -50,7 +53,10 @@ _RAD2DEG = 180.0 / math.pi
 # the body counts as rotating (the motion excites the calibration) while its decaying
 # rotation integral (time constant 2 s) exceeds this
 _ROTATING_DEG = 20.0
-_REF_AVERAGE_S = 2.0  # a given calibration's reference field: averaged this long
+_REF_AVERAGE_S = 2.0
+_UNKNOWN_HEADING_SIGMA_DEG = 360.0 / math.sqrt(12.0)  # std of a heading uniform over the circle
+_BANK_MISFIT_S = 0.5  # the active calibration misfits this long: test the stored ones
+_BANK_CHECK_S = 0.25  # ... at most this often  # a given calibration's reference field: averaged this long
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
 _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
@@ -176,8 +182,16 @@ class AhrsFilter:
         self._q_diag_learning = qd
         self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
                       "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
-                      "mag_repeats": 0, "seeds": 0}
+                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0}
         self.calibration_revision = 0
+        self._health = CalibrationHealth()
+        self._memory = CalibrationMemory()
+        self._active_source = "loaded" if calibration is not None else "none"
+        self._active_proven = calibration is not None  # given, or accepted with coverage before
+        self._as_is = False  # the last reading of an uncalibrated sensor was used as it came
+        self._accepted_t: float | None = None
+        self._misfit_since: float | None = None
+        self._next_bank_check_t = -math.inf
         self._reset_state(calibration)
 
     # ------------------------------------------------------------------ state handling
@@ -196,6 +210,7 @@ class AhrsFilter:
         self._accel_lp = AccelLowPass(self.settings)
         self._mag = MagControl(self.settings)
         self._rest = RestControl(self.settings)
+        self._mag_delay = MagDelayEstimator(self.settings.mag_delay_window_s)
         self._motion_deg = 0.0  # decaying integral of rotation: "is the body moving?"
         self._ref_sum = np.zeros(3)  # strength, dip (deg), count: averaged reference for a given calibration
         self._ref_t0: float | None = None
@@ -240,6 +255,8 @@ class AhrsFilter:
         self.calibration_revision += 1
         self._estimate_cache = None
         self._mag.reset_residual()
+        self._health.reset()
+        self._misfit_since = None
 
     @property
     def learning_enabled(self) -> bool:
@@ -261,13 +278,74 @@ class AhrsFilter:
         if self._ref is not None:
             self._dip_rad = math.radians(self._ref.dip_deg)
 
-    def load_calibration(self, cal: HardSoftIron, field_uT: float | None = None) -> None:
-        """Start from a saved calibration (e.g. loaded from a file)."""
+    def load_calibration(self, cal: HardSoftIron, field_uT: float | None = None,
+                         bank: tuple[StoredCalibration, ...] | None = None) -> None:
+        """Start from a saved calibration (e.g. loaded from a file), with the bank of
+        earlier calibrations saved beside it (None keeps the bank the filter has)."""
         if field_uT is not None and not self._ref_final:
             dip = self._dip_deg() if self._ref is not None else 60.0
             self._set_reference(float(field_uT), dip, None, "loaded", final=True)
         self._set_calibration(cal, loaded=True)
+        self._active_source, self._accepted_t = "loaded", None
+        self._active_proven = True
+        if bank is not None:
+            self._memory.set_entries(bank)
         self._yaw_from_mag = False
+
+    @property
+    def calibration_bank(self) -> tuple[StoredCalibration, ...]:
+        """The earlier accepted calibrations the filter keeps (most recent first), to switch
+        back to when the active one stops explaining the readings and a stored one does."""
+        return self._memory.entries
+
+    def _active_stored(self) -> StoredCalibration | None:
+        """The active calibration as a bank entry (None while uncalibrated)."""
+        if self._status < CalStatus.COARSE:
+            return None
+        resid = self._mag.resid_ewma
+        return StoredCalibration(HardSoftIron(self._C.copy(), self._b.copy()),
+                                 self._ref.strength_uT if self._ref is not None else None,
+                                 None if resid is None else 100.0 * math.sqrt(resid), self._accepted_t,
+                                 self._active_source)
+
+    def _switch_to(self, match: BankMatch) -> None:
+        """Make a stored calibration active again; the active one takes its place in the bank."""
+        old = self._active_stored()
+        self._memory.forget(match.index)
+        if old is not None:
+            self._memory.remember(old)
+        e = match.entry
+        self._set_calibration(e.calibration, loaded=False, b_sigma_uT=0.5, D_sigma=0.005)
+        self._status = CalStatus.GOOD
+        self._active_source, self._accepted_t = e.source, e.accepted_s
+        self._active_proven = True  # it was accepted with coverage before
+        self._cal.restored(f"switched back to a stored calibration (field-norm residual {match.resid_pct:.1f} %)")
+        self._mag.bad_s = self._mag.nis_bad_s = 0.0
+        self.stats["bank_switches"] += 1
+
+    def _watch_calibration(self, t_s: float, mag: np.ndarray, M: np.ndarray, F: float, down: np.ndarray,
+                           nis: float | None) -> None:
+        """Feed the calibration health and the bank's window; switch back to a stored
+        calibration when the active one has not fitted the readings for half a second and
+        a stored one explains them."""
+        self._memory.push(t_s, mag, down)
+        if self._status < CalStatus.COARSE or F <= 0.0 or self._ref is None:
+            return
+        ref = self._ref
+        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down) / F))))
+        self._health.update(t_s, F / ref.strength_uT - 1.0, dip - self._dip_deg(), nis)
+        if not self._health.misfit():
+            self._misfit_since = None
+            return
+        if self._misfit_since is None:
+            self._misfit_since = t_s
+        if (t_s - self._misfit_since < _BANK_MISFIT_S or t_s < self._next_bank_check_t
+                or not self._memory.entries or not self._learning_enabled):
+            return
+        self._next_bank_check_t = t_s + _BANK_CHECK_S
+        match = self._memory.best_match(ref.strength_uT, self._dip_deg())
+        if match is not None:
+            self._switch_to(match)
 
     def _set_reference(self, strength_uT: float, dip_deg: float, declination_deg: float | None, source: str,
                        final: bool | None = None) -> None:
@@ -275,6 +353,16 @@ class AhrsFilter:
         self._dip_rad = math.radians(dip_deg)
         if final is not None:
             self._ref_final = final
+
+    def _field_world(self) -> np.ndarray:
+        """The reference field in magnetic-north NED, uT."""
+        F, dip = self._ref.strength_uT, self._dip_rad
+        return np.array([F * math.cos(dip), 0.0, F * math.sin(dip)])
+
+    @property
+    def mag_delay_s(self) -> float:
+        """The magnetometer's lag behind the gyro in use: the setting, or the online estimate."""
+        return self.settings.mag_delay_s if self.settings.mag_delay_s is not None else self._mag_delay.delay_s
 
     def _dip_deg(self) -> float:
         return math.degrees(self._dip_rad)
@@ -476,6 +564,7 @@ class AhrsFilter:
         mag_obs = self._mag_observation(mag, Rt) if mag is not None else None
         n_rows = (3 if accel is not None else 0) + (3 if mag_obs is not None else 0)
         accel_rec = mag_rec = None
+        mag_watch = None
         if accel is None:
             accel_rec = acc_ctl.idle(RejectReason.NOT_SAMPLED)
         if mag_obs is None:
@@ -493,7 +582,7 @@ class AhrsFilter:
             acc_y = accel_fuse.fill_rows(accel_lp, Rt, s.gravity_m_s2, H[0:3], y[0:3])
             Rd[0:3] = acc_ctl.noise_var(accel, self._rest.rest_s)
             r = 3
-        estimating = False
+        estimating = as_is = False
         if mag_obs is not None:
             mag_c, M, F = mag_obs
             ref = self._ref
@@ -501,10 +590,22 @@ class AhrsFilter:
             mag_fuse.fill_rows(mag_c, Rt, self._D, self._b, ref.strength_uT, self._dip_rad, s.mag_tilt_coupling, Hm,
                                y[r:r + 3])
             calibrated = self._status >= CalStatus.COARSE
-            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], ref.strength_uT, self._dip_rad, calibrated, dt)
+            strength = ref.strength_uT
+            # no calibration yet: the readings as they are, while their strengths agree
+            as_is = False
+            if not calibrated and F > 0.0:
+                unc = mag_ctl.uncalibrated_strength(self._t, F)
+                if unc is not None:
+                    as_is, strength = True, unc
+            if self._as_is and not as_is and not calibrated:
+                # the readings stopped agreeing: the heading they gave is unproven
+                self._reacquire_heading(Rt)
+            self._as_is = as_is
+            tested = calibrated or as_is
+            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], strength, self._dip_rad, tested, dt)
             # this reading estimates the calibration: it may learn, and the motion excites it
             estimating = mag_ctl.learn_ok and self._learning_active()
-            if mag_ctl.calibration_known(self._status >= CalStatus.GOOD, estimating):
+            if mag_ctl.calibration_known(calibrated or as_is, estimating):
                 Hm[:, IDX.calibration] = 0.0
             mag_y = y[r:r + 3].copy()
             Rd[r:r + 3] = mag_fuse.noise_var(s, calibrated, ref.strength_uT, var_scale)
@@ -524,7 +625,13 @@ class AhrsFilter:
             else:
                 self.stats["accel_rejected"] += 1
         if mag_obs is not None:
-            mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), calibrated, dt)
+            mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), tested, dt)
+            mag_watch = (mag, M, F, Rt[:, 2].copy(), mag_rec.nis)
+            if s.mag_delay_s is None and calibrated and mag_ctl.learn_ok and self._gyro_interval is not None:
+                # the lag estimated online from an accepted calibration's undisturbed readings:
+                # the innovation of the reading as it came (not brought forward)
+                M0, _ = mag_fuse.calibrated_field(mag, self._C, self._b)
+                self._mag_delay.update(self._t, self._gyro_interval - self._bg, M0, M0 - Rt @ self._field_world())
             mag_fused = mag_rec.fused
             if mag_fused:
                 keep.extend((r, r + 1, r + 2))
@@ -540,9 +647,11 @@ class AhrsFilter:
                 H, y, Rd = H[keep], y[keep], Rd[keep]
                 PHT = PHT[:, keep]
                 S = S[np.ix_(keep, keep)]
-            mask = mag_ctl.gain_mask(mag_fused and estimating, self._cal.state)
+            mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is)
             ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, Rt[:, 2])
             self._inject(ekf.x)
+        if mag_watch is not None:
+            self._watch_calibration(self._t, *mag_watch)
         return accel_rec, mag_rec
 
     def _mag_observation(self, mag: np.ndarray, Rt: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -550,9 +659,9 @@ class AhrsFilter:
         no plausible reference field exists (e.g. a hard iron of hundreds of uT: then the
         reading only feeds the batch fit). Learns or averages the reference on the way."""
         s = self.settings
-        if s.mag_delay_s and self._gyro_interval is not None:
-            mag = mag_fuse.compensate_delay(mag, self._gyro_interval - self._bg, self._b, self._C, self._D,
-                                            s.mag_delay_s)
+        delay = self.mag_delay_s
+        if delay and self._gyro_interval is not None:
+            mag = mag_fuse.compensate_delay(mag, self._gyro_interval - self._bg, self._b, self._C, self._D, delay)
         M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
         if self._ref is None:
             self._learn_reference_from(mag, Rt[:, 2])
@@ -611,9 +720,10 @@ class AhrsFilter:
             P[_ATT_DIAG] += (k * k) * float(wdt @ wdt) / dt
 
     def _learning_active(self) -> bool:
-        """Calibration states move only while learning is on, and, for the gain, while the
-        body rotates (the motion excites them); otherwise they are considered states."""
-        if not (self._learning_enabled and self._cal.state in ("learning", "collecting")):
+        """Calibration states move only while learning an accepted calibration, and while
+        the body rotates (the motion excites them); otherwise they are considered states.
+        Before the first accepted fit nothing is learned by the EKF (the batch fit decides)."""
+        if not (self._learning_enabled and self._cal.state == "learning"):
             return False
         return self._motion_deg > _ROTATING_DEG
 
@@ -651,9 +761,18 @@ class AhrsFilter:
 
     def _apply_seed(self, decision: SeedDecision, mag: np.ndarray) -> None:
         cal = decision.calibration
+        old = self._active_stored()
+        if old is not None:
+            self._memory.remember(old)
+        sensor_fixed = decision.reason.startswith("sensor-fixed")
+        soft_iron_known = sensor_fixed and self._status >= CalStatus.GOOD
         b_sig = float(max(np.max(decision.fit.b_sigma_uT), 0.3)) * 2.0
         self._set_calibration(cal, loaded=False, b_sigma_uT=b_sig, D_sigma=0.01)
-        self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" else CalStatus.COARSE
+        # a sensor-fixed change re-learns the hard iron with the soft iron it had
+        self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" or soft_iron_known else CalStatus.COARSE
+        self._active_source = "sensor_fixed" if sensor_fixed else "fit"
+        self._active_proven = False
+        self._accepted_t = self._t
         self.stats["seeds"] += 1
         if not self._ref_final:
             # Soft-iron scale is only observable relative to the field: learn the strength
@@ -683,16 +802,23 @@ class AhrsFilter:
         resid = None if resid_ewma is None else 100.0 * math.sqrt(resid_ewma)
         status = self._status
         cov = self._cal.coverage()
-        if status >= CalStatus.GOOD and resid is not None:
-            if resid < 1.5 and cov > 0.6 and float(np.max(b_sig)) < 1.0:
-                status = CalStatus.EXCELLENT
-            elif resid > 5.0:
+        if status == CalStatus.UNCALIBRATED:
+            why = f"no calibration yet ({self._cal.last_reason})"
+        elif status == CalStatus.COARSE:
+            why = f"coarse: a sphere fit only ({self._cal.last_reason})"
+        else:
+            explains, why = self._health.verdict(cov, self._active_proven)
+            if not explains:
                 status = CalStatus.COARSE
+            elif resid is not None and resid > 5.0:
+                status, why = CalStatus.COARSE, f"residual {resid:.1f} % of the field"
+            elif resid is not None and resid < 1.5 and cov > 0.6 and float(np.max(b_sig)) < 1.0:
+                status = CalStatus.EXCELLENT
         learning = self._cal.state
         return CalibrationEstimate(
             C=self._C.copy(), b_uT=self._b.copy(), b_sigma_uT=b_sig, C_sigma=Csig, status=status,
             learning=learning, field_uT=self._ref.strength_uT if self._ref else None,
-            dip_deg=self._dip_deg() if self._ref else None, coverage=cov, residual_pct=resid,
+            dip_deg=self._dip_deg() if self._ref else None, coverage=cov, residual_pct=resid, status_reason=why,
         )
 
     def _output(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> AhrsOutput:
@@ -712,6 +838,10 @@ class AhrsFilter:
         yaw_mag = yaw - dec if dec is not None else yaw  # ZYX yaw of Rz(dec) q is yaw(q) + dec
         R = quat_to_rotmat(q_mag)
         sig = np.sqrt(np.maximum(((R @ self._ekf.P[IDX.attitude, IDX.attitude]) * R).sum(axis=1), 0.0)) * _RAD2DEG
+        if self._status == CalStatus.UNCALIBRATED and not self._as_is:
+            # no calibration, and the readings cannot be used as they are: the heading is
+            # the gyro's from an unproven start, i.e. unknown (uniform over 360 deg)
+            sig[2] = max(sig[2], _UNKNOWN_HEADING_SIGMA_DEG)
         return AhrsOutput(
             t_s=t_s, quat=q_out, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
             heading_mag_deg=yaw_mag % 360.0,

@@ -1,11 +1,11 @@
 """Named filter profiles: tunings of :class:`ahrs.types.FilterSettings` for a kind of device
-and motion, chosen by name (``profile = "handheld"`` in the daemon's ``[devices.filter]``
-table, ``ahrs-replay --profile handheld``).
+and motion, chosen by name (``profile = "vehicle"`` in the daemon's ``[devices.filter]``
+table, ``ahrs-replay --profile vehicle``).
 
 A profile is a set of overrides of the :class:`FilterSettings` defaults; explicit settings
 given with it override the profile in turn::
 
-    settings = profile_settings("handheld", mag_noise_uT=3.0)
+    settings = profile_settings("vehicle", mag_noise_uT=3.0)
 
 :data:`PROFILES` is the one table of profiles and their values. The single-field checks
 used by every boundary that builds settings from text (config file, ``--set``) are here as
@@ -53,7 +53,8 @@ del _f, _t, _args
 
 # Ranges beyond the type: the strength of a field reference; zero allowed (switched off)
 # for walks, gains and the few fields whose comment says so; strictly positive otherwise.
-_RANGES: dict[str, tuple[float, float, bool]] = {"field_strength_uT": (1.0, 200.0, False)}
+_RANGES: dict[str, tuple[float, float, bool]] = {"field_strength_uT": (1.0, 200.0, False),
+                                                "uncalibrated_inlier_share": (0.0, 1.0, True)}
 _ZERO_ALLOWED = ("gyro_scale_noise_sqrt_s", "mag_delay_s", "accel_lp_tau_s")
 
 
@@ -151,7 +152,7 @@ class Profile:
     """A named tuning: overrides of the :class:`FilterSettings` defaults.
 
     Attributes:
-        name: what the user writes (``profile = "handheld"``).
+        name: what the user writes (``profile = "vehicle"``).
         description: the kind of device and motion it is for.
         overrides: FilterSettings field -> value (read-only; never ``location``).
     """
@@ -184,25 +185,18 @@ class Profile:
 _PROFILE_LIST = (
     Profile(
         "default",
-        "the FilterSettings defaults as they are (tuned on the simulated VN-100 class IMU: magnetometer in "
-        "step with the gyro)",
+        "the FilterSettings defaults: hand-held, robot or body-worn MEMS IMUs, indoors or out; magnetometer lag "
+        "estimated online; sustained linear accelerations of seconds are not expected",
     ),
     Profile(
-        "handheld",
-        "hand-held or body-worn MEMS IMU: fast rotation to ~1000 deg/s, magnetometer ~14 ms behind the gyro, "
-        "indoor field varying by about +-10 %",
+        "vehicle",
+        "ground vehicles and boats: sustained forward and centripetal accelerations lasting seconds, mostly yaw",
         {
-            # two 0.9 s accel low-pass stages, no extra accel sigma for |a| - g
-            "accel_lp_tau_s": 0.9,
-            "accel_lp_order": 2,
-            "accel_motion_gain": 0.0,
-            # the magnetometer lags and the field varies: less weight, heading only
-            "mag_delay_s": 0.014,
-            "mag_tilt_coupling": False,
-            "mag_noise_uT": 5.0,
-            # gyro scale/misalignment errors that show at hundreds of deg/s; faster bias walk
-            "gyro_scale_noise_sqrt_s": 0.0015,
-            "gyro_bias_walk_rad_s2_sqrt_hz": 1.0e-4,
+            # the specific force is trusted less while its magnitude is off gravity (a
+            # turn or a braking lasts longer than the low-pass), one slower low-pass stage
+            "accel_motion_gain": 4.0,
+            "accel_lp_tau_s": 3.0,
+            "accel_lp_order": 1,
         },
     ),
 )

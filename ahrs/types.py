@@ -53,17 +53,19 @@ class FilterSettings:
     """
 
     gyro_noise_rad_s_sqrt_hz: float = 3.0e-4  # angular random walk (incl. unmodelled errors)
-    gyro_scale_noise_sqrt_s: float = 0.0  # extra angle noise density per rad/s of rate (scale/misalignment)
+    gyro_scale_noise_sqrt_s: float = 0.0015  # extra angle noise density per rad/s of rate (scale/misalignment, ~0.2-1 %)
     gyro_point_sampled: bool = False  # True: readings are instantaneous rates (trapezoid); False: mean over the interval
-    gyro_bias_walk_rad_s2_sqrt_hz: float = 2.0e-5  # gyro bias instability as a random walk
+    gyro_bias_walk_rad_s2_sqrt_hz: float = 1.0e-4  # gyro bias instability as a random walk
     gyro_bias_init_sigma_rad_s: float = 0.02
     accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion
-    accel_motion_gain: float = 4.0  # extra accel sigma per m/s^2 of |a| - g
-    accel_lp_tau_s: float = 3.0  # > 0: use the specific force low-passed in a gyro-propagated inertial frame (VQF)
-    accel_lp_order: int = 1  # 1: one first-order stage of accel_lp_tau_s; 2: two such stages in series
+    accel_motion_gain: float = 0.0  # extra accel sigma per m/s^2 of |a| - g (sustained accelerations: see the vehicle profile)
+    accel_lp_tau_s: float = 0.9  # > 0: use the specific force low-passed in a gyro-propagated inertial frame (VQF)
+    accel_lp_order: int = 2  # 1: one first-order stage of accel_lp_tau_s; 2: two such stages in series
     accel_gate_nis: float = 30.0  # reject accel updates whose NIS exceeds this (3 dof)
-    mag_noise_uT: float = 1.0  # per sample
-    mag_delay_s: float = 0.0  # the magnetometer reading lags the gyro by this much (rotated forward)
+    mag_noise_uT: float = 5.0  # per sample; includes the spatially correlated variation of an indoor field
+    mag_delay_s: float | None = None  # the reading lags the gyro by this much (rotated forward); None: estimated online
+    mag_delay_window_s: float = 60.0  # the online lag estimate forgets over this much rotation time
+    uncalibrated_inlier_share: float = 0.8  # uncalibrated: readings used as they are while this share of strengths agree
     mag_gate_nis: float = 16.0  # innovation test for magnetic disturbance (3 dof; 16.3 = chi-square 99.9 %)
     mag_gate_timeout_s: float = 2.0  # rejected by the innovation test alone this long: re-acquire heading
     mag_disturbance_timeout_s: float = 30.0  # strength/dip off this long: use it again (weakly), learn nothing
@@ -101,6 +103,7 @@ class CalibrationEstimate:
     dip_deg: float | None  # reference inclination (positive down, NED)
     coverage: float  # share of direction bins visited, 0-1
     residual_pct: float | None  # RMS of |M| - field, percent of field, recent samples
+    status_reason: str = ""  # why the status is what it is (e.g. "readings no longer fit: ...")
 
 
 @dataclass(frozen=True)

@@ -179,8 +179,16 @@ def test_freeze_reset_and_load():
     assert f.calibration_revision > rev
     assert f.calibration_estimate().status == CalStatus.UNCALIBRATED
     f.load_calibration(truth, field_uT=50.0)
-    assert f.calibration_estimate().status >= CalStatus.GOOD
+    # a loaded calibration is GOOD only once it has been seen to explain the readings
+    est = f.calibration_estimate()
+    assert est.status == CalStatus.COARSE and "no magnetometer readings" in est.status_reason
     assert np.allclose(f.calibration.C, truth.C)
+    later = simulate(SimSettings(scenario="tumble", seed=10, rate_hz=50.0), 50.0)
+    keep = later.t_s >= 40.0
+    for i in np.flatnonzero(keep):
+        f.step(float(later.t_s[i]), later.gyro_rad_s[i], later.accel_m_s2[i], later.mag_uT[i])
+    est = f.calibration_estimate()
+    assert est.status >= CalStatus.GOOD, est.status_reason
 
 
 def _turn_heading(f: AhrsFilter, deg: float) -> None:
@@ -239,7 +247,9 @@ def test_rate_proportional_gyro_noise_opens_the_attitude_uncertainty_while_turni
     acc = np.array([0.0, 0.0, -9.80665])
     sig = {}
     for k in (0.0, 0.01):
-        f = AhrsFilter(FilterSettings(gyro_scale_noise_sqrt_s=k))
+        # a given calibration: without one and without usable readings the published heading
+        # sigma is "unknown" (104 deg) whatever the covariance
+        f = AhrsFilter(FilterSettings(gyro_scale_noise_sqrt_s=k), calibration=HardSoftIron.identity())
         t = 0.0
         for _ in range(500):  # 5 s turning at 2 rad/s about z, no accel or mag update
             out = f.step(t, np.array([0.0, 0.0, 2.0]), acc if t == 0.0 else None, None)

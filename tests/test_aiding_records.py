@@ -144,7 +144,7 @@ def test_no_plausible_reference_field_reports_no_reference():
 
 
 def test_a_heading_rejected_by_the_gate_alone_times_out_and_is_reacquired():
-    settings = FilterSettings()
+    settings = FilterSettings(mag_noise_uT=1.0)  # a clean field: 30 deg of heading is far outside the gate
     f = AhrsFilter(settings)
     _level_still(f, 0.0, 1000)  # 10 s uncalibrated (no innovation gate), then a given calibration
     f.load_calibration(f.calibration, field_uT=float(np.linalg.norm(_FIELD)))

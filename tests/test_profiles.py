@@ -13,7 +13,7 @@ from ahrs.types import FilterSettings, Location
 
 
 def test_default_is_the_filtersettings_defaults_and_every_profile_builds_a_filter():
-    assert set(PROFILES) >= {"default", "handheld"}
+    assert set(PROFILES) >= {"default", "vehicle"}
     assert profile_settings("default") == FilterSettings()
     for p in PROFILES.values():
         assert p.description and "location" not in p.overrides
@@ -23,19 +23,19 @@ def test_default_is_the_filtersettings_defaults_and_every_profile_builds_a_filte
 
 
 def test_explicit_overrides_win_over_the_profile():
-    hand = PROFILES["handheld"]
+    hand = PROFILES["vehicle"]
     assert hand.overrides  # a profile that changes nothing would be "default"
     field, value = next(iter(hand.overrides.items()))
     loc = Location(48.1, 11.6, 520.0, dt.date(2026, 3, 1))
-    s = profile_settings("handheld", mag_gate_nis=20, location=loc)
+    s = profile_settings("vehicle", mag_gate_nis=20, location=loc)
     assert s.mag_gate_nis == 20.0 and type(s.mag_gate_nis) is float and s.location == loc
     assert getattr(s, field) == value
     other = not value if isinstance(value, bool) else value * 2
-    assert getattr(profile_settings("handheld", **{field: other}), field) == other
+    assert getattr(profile_settings("vehicle", **{field: other}), field) == other
 
 
 def test_unknown_names_and_fields_are_errors_listing_what_is_accepted():
-    with pytest.raises(ValueError, match=r"unknown profile 'pocket' \(accepted: default, handheld"):
+    with pytest.raises(ValueError, match=r"unknown profile 'pocket' \(accepted: default, vehicle"):
         profile_settings("pocket")
     with pytest.raises(ValueError, match="unknown filter setting 'mag_noise'"):
         profile_settings("default", mag_noise=1.0)

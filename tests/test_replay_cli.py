@@ -103,7 +103,7 @@ CONFIG = textwrap.dedent(
     url = "sim://"
 
     [devices.filter]
-    profile = "handheld"
+    profile = "vehicle"
     mag_noise_uT = 3.0
 
     [devices.location]
@@ -133,16 +133,16 @@ def config(tmp_path):
 def test_config_device_gives_profile_filter_keys_and_location(recording, config, tmp_path, capsys):
     rec, _ = recording
     s = _setup("--config", config).settings
-    hand = PROFILES["handheld"].overrides
-    assert s.mag_noise_uT == 3.0  # the device's key over the profile's 5.0
-    assert s.mag_delay_s == hand["mag_delay_s"] and s.accel_lp_order == 2 and s.mag_tilt_coupling is False
+    hand = PROFILES["vehicle"].overrides
+    assert s.mag_noise_uT == 3.0  # the device's key over the default 5.0
+    assert s.accel_motion_gain == hand["accel_motion_gain"] and s.accel_lp_order == 1
     assert s.location.lat_deg == 48.1 and s.location.date == dt.date(2026, 3, 1)
     assert _setup("--config", config, "--date", "2026-07-04").settings.location.date == dt.date(2026, 7, 4)
     # the replay through the config is the replay with the same settings spelled out
     via_config = _run(rec, tmp_path / "a.csv", "--config", config)
     err = capsys.readouterr().err
-    assert "profile handheld" in err and "device wrist: mag_noise_uT=3.0" in err and "no start calibration" in err
-    spelled = _run(rec, tmp_path / "b.csv", "--profile", "handheld", "--set", "mag_noise_uT=3",
+    assert "profile vehicle" in err and "device wrist: mag_noise_uT=3.0" in err and "no start calibration" in err
+    spelled = _run(rec, tmp_path / "b.csv", "--profile", "vehicle", "--set", "mag_noise_uT=3",
                    "--location", "48.1,11.6,520", "--date", "2026-03-01")
     assert via_config == spelled
     plain = _run(rec, tmp_path / "c.csv")
@@ -180,12 +180,12 @@ def test_device_name_picks_the_second_device_and_its_calibration(recording, conf
 
 def test_precedence_defaults_profile_config_keys_set(config):
     assert _setup().settings == FilterSettings()
-    assert _setup("--profile", "handheld").settings == PROFILES["handheld"].settings()
+    assert _setup("--profile", "vehicle").settings == PROFILES["vehicle"].settings()
     assert _setup("--config", config).settings.mag_noise_uT == 3.0
     assert _setup("--config", config, "--set", "mag_noise_uT=2").settings.mag_noise_uT == 2.0
     # --profile replaces the device's profile; the device's own keys still apply over it
     s = _setup("--config", config, "--profile", "default").settings
-    assert s.mag_noise_uT == 3.0 and s.mag_delay_s == 0.0 and s.accel_lp_order == 1
+    assert s.mag_noise_uT == 3.0 and s.mag_delay_s is None and s.accel_lp_order == FilterSettings().accel_lp_order == 2
     # the last --set of a field wins; --no-online-calibration over --set
     assert _setup("--set", "mag_noise_uT=2", "--set", "mag_noise_uT=4").settings.mag_noise_uT == 4.0
     s = _setup("--set", "online_calibration=true", "--no-online-calibration").settings
@@ -198,7 +198,7 @@ def test_set_is_typed_from_the_field(recording, tmp_path, capsys):
     assert s.accel_lp_order == 2 and type(s.accel_lp_order) is int
     assert s.mag_tilt_coupling is False and s.mag_noise_uT == 7.0 and type(s.mag_noise_uT) is float
     assert s.field_strength_uT == 48.5
-    assert _setup("--profile", "handheld", "--set", "field_strength_uT=None").settings.field_strength_uT is None
+    assert _setup("--profile", "vehicle", "--set", "field_strength_uT=None").settings.field_strength_uT is None
     rec, _ = recording
     for item, words in [("mag_noise=1", "unknown filter setting 'mag_noise'"),
                         ("mag_noise_uT", "expected FIELD=VALUE"),
@@ -215,7 +215,7 @@ def test_set_is_typed_from_the_field(recording, tmp_path, capsys):
         assert f"--set {item}: " in err and words in err and "Traceback" not in err, err
         assert not out.exists()
     assert main([str(rec), "-o", str(tmp_path / "out.csv"), "--profile", "pocket"]) == 2
-    assert "unknown profile 'pocket' (accepted: default, handheld)" in capsys.readouterr().err
+    assert "unknown profile 'pocket' (accepted: default, vehicle)" in capsys.readouterr().err
 
 
 def test_sigma_columns_positive_finite_and_shrinking(recording, tmp_path):
@@ -236,12 +236,12 @@ def test_sigma_columns_positive_finite_and_shrinking(recording, tmp_path):
     # from the initial uncertainty down to a fraction of it once the filter has converged
     late = np.median(sig[len(sig) // 2:], axis=0)
     assert np.all(late < 0.5 * sig[0]), (sig[0], late)
-    assert np.all(late < 2.0), late
+    assert np.all(late < 3.0), late  # the heading's carries mag_noise_uT 5 (an indoor field's variation)
 
 
 def test_bad_config_exits_2_naming_the_line(recording, config, tmp_path, capsys):
     rec, _ = recording
-    text = config.read_text().replace('profile = "handheld"', 'profile = "pocket"')
+    text = config.read_text().replace('profile = "vehicle"', 'profile = "pocket"')
     config.write_text(text)
     line = text.splitlines().index('profile = "pocket"') + 1
     out = tmp_path / "out.csv"

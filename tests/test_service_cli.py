@@ -171,13 +171,13 @@ def test_echo_query_and_liveliness(small_daemon, capsys):
 
 def test_print_config_shows_the_filter_profile(tmp_path, capsys):
     p = tmp_path / "ahrs.toml"
-    p.write_text('[[devices]]\nurl = "sim://"\n\n[devices.filter]\nprofile = "handheld"\nmag_noise_uT = 3.0\n')
+    p.write_text('[[devices]]\nurl = "sim://"\n\n[devices.filter]\nprofile = "vehicle"\nmag_noise_uT = 3.0\n')
     assert daemon_cli.main(["--print-config", "--config", str(p)]) == 0
     d = tomllib.loads(capsys.readouterr().out)
-    assert d["devices"][0]["filter"] == {"profile": "handheld", "mag_noise_uT": 3.0}
+    assert d["devices"][0]["filter"] == {"profile": "vehicle", "mag_noise_uT": 3.0}
     assert daemon_cli.main(["--print-config", "--device", "sim://"]) == 0
     assert tomllib.loads(capsys.readouterr().out)["devices"][0]["filter"] == {"profile": "default"}
     p.write_text('[[devices]]\nurl = "sim://"\n\n[devices.filter]\nprofile = "pocket"\n')
     assert daemon_cli.main(["--print-config", "--config", str(p)]) == 2
     err = capsys.readouterr().err
-    assert f"{p}:5: key 'devices[0].filter.profile': unknown profile 'pocket' (accepted: default, handheld)" in err
+    assert f"{p}:5: key 'devices[0].filter.profile': unknown profile 'pocket' (accepted: default, vehicle)" in err

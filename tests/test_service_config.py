@@ -218,7 +218,7 @@ PROFILED = textwrap.dedent(
     url = "sim://"
 
     [devices.filter]
-    profile = "handheld"
+    profile = "vehicle"
     mag_noise_uT = 3
     accel_lp_order = 1
     mag_delay_s = 0
@@ -232,17 +232,17 @@ def test_a_filter_profile_with_explicit_keys_over_it(tmp_path):
 
     cfg = load_config(_write(tmp_path, PROFILED))
     (dev,) = cfg.devices
-    assert dev.filter_profile == "handheld"
+    assert dev.filter_profile == "vehicle"
     s = dev.filter_settings(dt.date(2026, 1, 1))
     # explicit keys win over the profile; the profile's other values over the defaults
     assert s.mag_noise_uT == 3.0 and s.accel_lp_order == 1 and type(s.accel_lp_order) is int and s.mag_delay_s == 0.0
-    hand = PROFILES["handheld"].overrides
+    hand = PROFILES["vehicle"].overrides
     assert s.accel_lp_tau_s == hand["accel_lp_tau_s"] != FilterSettings().accel_lp_tau_s
-    assert s.mag_tilt_coupling is False and s.gyro_scale_noise_sqrt_s == hand["gyro_scale_noise_sqrt_s"]
+    assert s.accel_motion_gain == hand["accel_motion_gain"] != FilterSettings().accel_motion_gain
     assert s.gyro_noise_rad_s_sqrt_hz == FilterSettings().gyro_noise_rad_s_sqrt_hz
     # printed and read back with the profile
     text = config_to_toml(cfg)
-    assert 'profile = "handheld"' in text
+    assert 'profile = "vehicle"' in text
     again = parse_config(tomllib.loads(text), text=text)
     assert again.devices[0].filter_settings(dt.date(2026, 1, 1)) == s
     # no filter table: the default profile, the FilterSettings defaults
@@ -254,8 +254,8 @@ def test_a_filter_profile_with_explicit_keys_over_it(tmp_path):
 @pytest.mark.parametrize(
     "old, new, key, words",
     [
-        ('profile = "handheld"', 'profile = "pocket"', "profile", "accepted: default, handheld"),
-        ('profile = "handheld"', 'profile = 2', "profile", "must be a string"),
+        ('profile = "vehicle"', 'profile = "pocket"', "profile", "accepted: default, vehicle"),
+        ('profile = "vehicle"', 'profile = 2', "profile", "must be a string"),
         ("accel_lp_order = 1", "accel_lp_order = 1.5", "accel_lp_order", "integer"),
         ("accel_lp_order = 1", "accel_lp_order = 3", "accel_lp_order", "1 or 2"),
         ("mag_noise_uT = 3", "mag_noise_uT = 0", "mag_noise_uT", "> 0"),

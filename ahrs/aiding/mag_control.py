@@ -24,6 +24,11 @@ asks:
    known (its Jacobian columns zeroed; its error is in ``mag_noise_uT``), so its prior
    uncertainty, through correlations, does not cap how far the heading is corrected.
 6. Gain mask: which states the update may move (Schmidt consider states otherwise).
+7. No calibration yet: the readings are used as they are (the identity) while most of
+   their strengths agree with their running mean (:meth:`MagControl.uncalibrated_strength`),
+   tested against that strength, as known, moving the attitude only; otherwise the
+   calibration states are considered with their wide prior and nothing is learned until
+   the first batch fit.
 """
 
 from __future__ import annotations
@@ -36,10 +41,11 @@ from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.index import IDX
 from ahrs.types import FilterSettings
 
-__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "COLLECTING_MASK"]
+__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK"]
 
 _NAME = "mag"
 _TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer than its timeout
+_UNCALIBRATED_WINDOW_S = 10.0  # uncalibrated: the strengths' agreement is judged over about this long
 _RESID_EWMA_KEEP, _RESID_EWMA_NEW = 0.995, 0.005  # EWMA of the calibration residual, per accepted reading
 
 #: Only attitude and gyro bias move; the calibration is considered (Schmidt).
@@ -47,12 +53,10 @@ ATTITUDE_BIAS_MASK = np.zeros(IDX.dim)
 ATTITUDE_BIAS_MASK[IDX.attitude] = 1.0
 ATTITUDE_BIAS_MASK[IDX.gyro_bias] = 1.0
 ATTITUDE_BIAS_MASK.setflags(write=False)
-#: Collecting for the first batch fit: hard iron and dip move too (a soft iron learned
-#: around a wrong centre would be wrong too).
-COLLECTING_MASK = ATTITUDE_BIAS_MASK.copy()
-COLLECTING_MASK[IDX.hard_iron] = 1.0
-COLLECTING_MASK[IDX.field_dip] = 1.0
-COLLECTING_MASK.setflags(write=False)
+#: An uncalibrated sensor's readings used as they are: the attitude only.
+ATTITUDE_MASK = np.zeros(IDX.dim)
+ATTITUDE_MASK[IDX.attitude] = 1.0
+ATTITUDE_MASK.setflags(write=False)
 
 
 class MagControl:
@@ -64,7 +68,7 @@ class MagControl:
     """
 
     __slots__ = ("_s", "bad_s", "nis_bad_s", "learn_ok", "resid_ewma", "disturbed", "last_update_t", "_last",
-                 "_reason", "_usable", "_idle")
+                 "_reason", "_usable", "_idle", "_unc_mean", "_unc_share", "_unc_t")
 
     def __init__(self, settings: FilterSettings) -> None:
         self._s = settings
@@ -78,6 +82,9 @@ class MagControl:
         self._reason: RejectReason | None = None
         self._usable = False
         self._idle = {r: idle_record(_NAME, r) for r in RejectReason}
+        self._unc_mean: float | None = None  # uncalibrated: running strength of the agreeing readings
+        self._unc_share = settings.uncalibrated_inlier_share  # ... and the share of readings that agree with it
+        self._unc_t = 0.0
 
     def idle(self, reason: RejectReason) -> AidSourceRecord:
         return self._idle[reason]
@@ -102,6 +109,28 @@ class MagControl:
     def reset_residual(self) -> None:
         """A new calibration: its residual is yet unknown."""
         self.resid_ewma = None
+        self._unc_mean = None
+        self._unc_share = self._s.uncalibrated_inlier_share  # agreement is to be shown, not assumed
+
+    def uncalibrated_strength(self, t_s: float, F: float) -> float | None:
+        """No calibration yet: may the readings be used as they are (the identity, as a
+        pre-calibrated sensor's are)? Yes while at least ``uncalibrated_inlier_share`` of
+        the strengths of the last ~10 s agree (within ``mag_strength_tolerance``) with
+        their running mean: readings on a sphere about the current centre. A large hard
+        iron spreads the strengths as soon as the body turns, and then they wait for the
+        first fit. Returns that running strength (the reference of the field tests
+        meanwhile), or None."""
+        s = self._s
+        if self._unc_mean is None:
+            self._unc_mean, self._unc_t = F, t_s
+            return F
+        a = min(1.0, max(0.0, t_s - self._unc_t) / _UNCALIBRATED_WINDOW_S)
+        self._unc_t = t_s
+        agrees = abs(F / self._unc_mean - 1.0) < s.mag_strength_tolerance
+        if agrees:
+            self._unc_mean += a * (F - self._unc_mean)
+        self._unc_share += a * ((1.0 if agrees else 0.0) - self._unc_share)
+        return self._unc_mean if self._unc_share >= s.uncalibrated_inlier_share else None
 
     # -- the update ---------------------------------------------------------------------
     def field_test(self, M: np.ndarray, F: float, down_body: np.ndarray, strength_uT: float, dip_rad: float,
@@ -138,8 +167,9 @@ class MagControl:
 
     def calibration_known(self, good: bool, estimating: bool) -> bool:
         """Use the calibration as known in this update (zero its Jacobian columns): it is
-        ``good`` (status GOOD or better) and this reading is not ``estimating`` it (it may
-        learn, :attr:`learn_ok`, and the motion excites the calibration)."""
+        ``good`` (an accepted or given calibration, or an uncalibrated sensor's readings
+        used as they are) and this reading is not ``estimating`` it (it may learn,
+        :attr:`learn_ok`, and the motion excites the calibration)."""
         return good and not estimating
 
     def gate(self, innovation: np.ndarray, innovation_variance: np.ndarray, nis: float, calibrated: bool,
@@ -165,13 +195,15 @@ class MagControl:
         return AidSourceRecord(_NAME, innovation, innovation_variance, nis, nis / gate, reason is None, reason)
 
     @staticmethod
-    def gain_mask(estimating: bool, calibrator_state: str) -> np.ndarray | None:
+    def gain_mask(estimating: bool, as_is: bool) -> np.ndarray | None:
         """Which states this update may move (None: all; read-only arrays).
 
-        A fused reading ``estimating`` the calibration: everything while learning; while
-        still collecting for the first batch fit, hard iron and dip only. Otherwise
-        attitude and gyro bias only.
+        A fused reading ``estimating`` the calibration (an accepted one, while the motion
+        excites it): everything. An uncalibrated sensor's readings used ``as_is``: the
+        attitude only (an unproven calibration must not teach the gyro bias). Otherwise
+        attitude and gyro bias. Nothing is learned while collecting for the first batch
+        fit: a hard iron the EKF learns from partial motion trades against the heading.
         """
-        if not estimating:
-            return ATTITUDE_BIAS_MASK
-        return None if calibrator_state == "learning" else COLLECTING_MASK
+        if as_is:
+            return ATTITUDE_MASK
+        return None if estimating else ATTITUDE_BIAS_MASK

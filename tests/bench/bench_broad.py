@@ -10,7 +10,7 @@ through the ``ahrs-replay`` command itself (:func:`service.replay_cli.main`, in-
 in worker processes); its output CSV is read back and scored. So the headline, with no
 options, is what a user gets from ``ahrs-replay trial.csv -o out.csv``: the default
 profile, no start calibration, online calibration on. ``--replay-args`` passes options to
-``ahrs-replay`` (e.g. ``"--profile handheld"``, ``"--set mag_noise_uT=5"``);
+``ahrs-replay`` (e.g. ``"--profile vehicle"``, ``"--set mag_noise_uT=5"``);
 ``--identity`` starts from an identity calibration file (BROAD's magnetometer data were
 calibrated by its authors; C = I, b = 0, no field strength, so the filter learns it).
 
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=DEFAULT_DATA)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--replay-args", default="", metavar="ARGS",
-                    help='options for ahrs-replay, one string (shlex), e.g. "--profile handheld --set mag_noise_uT=5"')
+                    help='options for ahrs-replay, one string (shlex), e.g. "--profile vehicle --set mag_noise_uT=5"')
     ap.add_argument("--identity", action="store_true",
                     help="start from an identity calibration file (--calibration-in; BROAD's data are pre-calibrated)")
     ap.add_argument("--vqf-only", action="store_true", help="run VQF only (no ahrs-replay)")
