@@ -100,7 +100,7 @@ class DeviceWorker:
         self.filter = AhrsFilter(self.settings)
         rec = self.store.load()
         if rec is not None:
-            self.filter.load_calibration(rec.calibration, rec.field_uT)
+            self.filter.load_calibration(rec.calibration, rec.field_uT, bank=rec.bank)
         self._loaded_record = rec
         self._saved_revision = self.filter.calibration_revision
         # the first save comes no earlier than save_interval_s after the start, like every
@@ -256,7 +256,7 @@ class DeviceWorker:
             return None
         if name == "load":
             rec: CalibrationRecord = args["_record"]
-            f.load_calibration(rec.calibration, rec.field_uT)
+            f.load_calibration(rec.calibration, rec.field_uT, bank=rec.bank)
             self._after_cal_change()
             log.info("%s: calibration loaded by command from %s", self.name, args.get("path", args.get("value")))
             return {"ok": True, "message": "calibration loaded", "path": args.get("path", args.get("value")),
@@ -299,6 +299,7 @@ class DeviceWorker:
             created_utc=utc_now_iso(),
             source="online",
             temperature_C=temp if temp is None else float(temp),
+            bank=self.filter.calibration_bank,
         )
 
     def _maybe_save(self, now: float) -> None:
@@ -541,7 +542,7 @@ class DeviceWorker:
         f = self.filter
         return calibration_dict(self.name, f.calibration_estimate(), learning_enabled=f.learning_enabled,
                                 revision=f.calibration_revision, file=str(self.store.path),
-                                last_saved_unix_s=self.store.last_saved_unix_s)
+                                last_saved_unix_s=self.store.last_saved_unix_s, bank=f.calibration_bank)
 
     def _refresh_snapshots(self, now: float) -> None:
         t_prev, n_prev = self._rate_prev
@@ -562,7 +563,8 @@ class DeviceWorker:
         est = self.filter.calibration_estimate()
         self._cal_snapshot = calibration_dict(
             self.name, est, learning_enabled=self.filter.learning_enabled, revision=self.filter.calibration_revision,
-            file=str(self.store.path), last_saved_unix_s=self.store.last_saved_unix_s)
+            file=str(self.store.path), last_saved_unix_s=self.store.last_saved_unix_s,
+            bank=self.filter.calibration_bank)
         pub = self.channel.stats if self.channel is not None else {}
         drops = {k[len("drops_"):]: v for k, v in drv_stats.items() if k.startswith("drops_")}
         for kind, n in (pub.get("dropped_oldest") or {}).items():
@@ -603,8 +605,10 @@ class DeviceWorker:
             "publish": pub,
             "cal_status": int(est.status),
             "cal_status_name": CalStatus(int(est.status)).name,
+            "cal_status_reason": est.status_reason,
             "learning": str(est.learning),
             "learning_enabled": self.filter.learning_enabled,
+            "mag_delay_s": float(self.filter.mag_delay_s),
             "calibration_revision": self.filter.calibration_revision,
             "calibration_file": str(self.store.path),
             "calibration_saves": self.store.saves,

@@ -215,8 +215,9 @@ def encode_imu(d: dict[str, Any], binary: bool) -> bytes:
 
 
 def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled: bool, revision: int,
-                     file: str | None, last_saved_unix_s: float | None) -> dict[str, Any]:
-    """The ``calibration`` message (sensor frame, ``M = C (H - b)``)."""
+                     file: str | None, last_saved_unix_s: float | None, bank=()) -> dict[str, Any]:
+    """The ``calibration`` message (sensor frame, ``M = C (H - b)``), with the bank of
+    earlier accepted calibrations the filter may switch back to (most recent first)."""
     return {
         "device": device,
         "C": np.asarray(est.C, dtype=float).tolist(),
@@ -225,6 +226,7 @@ def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled:
         "C_sigma": np.asarray(est.C_sigma, dtype=float).tolist(),
         "status": int(est.status),
         "status_name": CalStatus(int(est.status)).name,
+        "status_reason": est.status_reason,
         "learning": str(est.learning),
         "learning_enabled": bool(learning_enabled),
         "field_uT": _f(est.field_uT),
@@ -234,6 +236,10 @@ def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled:
         "revision": int(revision),
         "file": file,
         "last_saved_unix_s": last_saved_unix_s,
+        "bank": [{"C": np.asarray(e.calibration.C, dtype=float).tolist(),
+                  "b_uT": np.asarray(e.calibration.b_uT, dtype=float).tolist(),
+                  "field_uT": _f(e.field_uT), "residual_pct": _f(e.residual_pct),
+                  "accepted_s": _f(e.accepted_s), "source": e.source} for e in bank],
     }
 
 

@@ -213,7 +213,7 @@ def replay(args: argparse.Namespace) -> int:
             return 3
     f = AhrsFilter(setup.settings)
     if start is not None:
-        f.load_calibration(start.calibration, field_uT=start.field_uT)
+        f.load_calibration(start.calibration, field_uT=start.field_uT, bank=start.bank)
     rows = 0
     empty = [""] * (len(OUTPUT_COLUMNS) - 1)
     with open(args.input, newline="", encoding="utf-8") as fin, \
@@ -237,13 +237,14 @@ def replay(args: argparse.Namespace) -> int:
     est = f.calibration_estimate()
     print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "
           f"{st.nonfinite_cells}; partial sensor triples: {st.partial_triples}; filter: {f.stats}", file=sys.stderr)
-    print(f"ahrs-replay: calibration status {est.status.name} ({est.learning}), b = "
-          f"{[round(float(x), 3) for x in est.b_uT]} uT, field {est.field_uT} uT", file=sys.stderr)
+    print(f"ahrs-replay: calibration status {est.status.name} ({est.learning}: {est.status_reason}), b = "
+          f"{[round(float(x), 3) for x in est.b_uT]} uT, field {est.field_uT} uT, magnetometer lag "
+          f"{1000.0 * f.mag_delay_s:.1f} ms, {len(f.calibration_bank)} stored calibration(s)", file=sys.stderr)
     if args.calibration_out:
         record = CalibrationRecord(
             calibration=f.calibration, field_uT=est.field_uT, b_sigma_uT=est.b_sigma_uT,
             device=setup.device.name if setup.device is not None else os.path.basename(args.input), source="replay",
-            created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), bank=f.calibration_bank,
         )
         try:
             save_calibration(args.calibration_out, record)

@@ -208,7 +208,9 @@ def test_commands_when_enabled_and_liveliness_goes_away(tmp_path):
             assert r["ok"] and r["b_uT"] == [12.0, -7.0, 4.0]
             (cal,) = query_json(sess, "ahrs/imu0/calibration")
             np.testing.assert_allclose(cal["b_uT"], [12.0, -7.0, 4.0])
-            assert cal["status"] >= 2 and cal["field_uT"] is not None
+            # GOOD once it has been seen to explain the readings; until then COARSE, saying so
+            assert cal["field_uT"] is not None
+            assert cal["status"] >= 2 or "readings" in cal["status_reason"], cal["status_reason"]
             (r,) = query_json(sess, "ahrs/imu0/cmd/load", payload=json.dumps({"path": str(tmp_path / "missing.json")}))
             assert r["ok"] is False and "missing.json" in r["refused"]
             (r,) = query_json(sess, "ahrs/imu0/cmd/save")
@@ -267,7 +269,8 @@ def test_restart_keeps_the_learned_calibration(tmp_path):
         finally:
             sess.close()
     np.testing.assert_allclose(cal["b_uT"], rec.calibration.b_uT, atol=1e-9)
-    assert cal["status"] >= 2  # loaded calibrations start as GOOD
+    # a loaded calibration is GOOD once it explains the readings (COARSE, saying why, until then)
+    assert cal["status"] >= 2 or "readings" in cal["status_reason"], cal["status_reason"]
 
 
 def test_a_corrupt_calibration_file_is_survived(tmp_path, caplog):
