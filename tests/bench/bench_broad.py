@@ -61,6 +61,8 @@ from service import replay_cli  # noqa: E402
 DEFAULT_DATA = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "datasets", "broad"))
 _Q_NED_TO_ENU = rotmat_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
 _QUAT_COLS = [replay_cli.OUTPUT_COLUMNS.index(c) for c in ("qw", "qx", "qy", "qz")]
+_STATUS_COL = replay_cli.OUTPUT_COLUMNS.index("cal_status")
+_SIGMA_D_COL = replay_cli.OUTPUT_COLUMNS.index("sigma_d_deg")
 
 
 def limit_deg(vqf_total: float) -> float:
@@ -76,14 +78,35 @@ def write_recording(path: str, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray
             w.write(Sample(t_s=i / fs, gyro_rad_s=gyr[i], accel_m_s2=acc[i], mag_uT=mag[i]))
 
 
-def read_quats(path: str) -> np.ndarray:
-    """The (N, 4) output quaternions of ``ahrs-replay``; NaN rows where it gave none."""
+def read_output(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The output quaternions (N, 4), ``cal_status`` (N,) and ``sigma_d_deg`` (N,) of
+    ``ahrs-replay``; NaN where it gave none."""
     with open(path, newline="", encoding="utf-8") as f:
         rows = csv.reader(f)
         head = next(rows)
         if tuple(head) != replay_cli.OUTPUT_COLUMNS:
             raise RuntimeError(f"{path}: unexpected header {head!r}")
-        return np.array([[float(r[i]) if r[i] else np.nan for i in _QUAT_COLS] for r in rows])
+        cols = _QUAT_COLS + [_STATUS_COL, _SIGMA_D_COL]
+        a = np.array([[float(r[i]) if r[i] else np.nan for i in cols] for r in rows])
+    return a[:, :4], a[:, 4], a[:, 5]
+
+
+def read_quats(path: str) -> np.ndarray:
+    """The (N, 4) output quaternions of ``ahrs-replay``; NaN rows where it gave none."""
+    return read_output(path)[0]
+
+
+def honesty(q_enu: np.ndarray, truth: np.ndarray, status: np.ndarray, sigma_d: np.ndarray) -> dict:
+    """What the status and the sigma claim against the heading error, over every sample
+    with truth and an output (rest phases too): counts of samples within 3 sigma_d, with a
+    heading error over 10 deg while cal_status >= 2, and the heading errors while
+    cal_status = 3 (every 10th, for a percentile over all trials)."""
+    ok = np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(q_enu), axis=1)
+    _, head, _ = errors_deg(q_enu[ok], truth[ok])
+    st, sd = status[ok], sigma_d[ok]
+    return {"n": int(ok.sum()), "within_3_sigma": int(np.sum(head < 3.0 * sd)),
+            "over_10_while_good": int(np.sum((head > 10.0) & (st >= 2))), "good": int(np.sum(st >= 2)),
+            "excellent_errors_deg": head[st == 3][::10].round(3).tolist()}
 
 
 def _score(q_enu: np.ndarray, truth: np.ndarray, movement: np.ndarray) -> dict:
@@ -115,12 +138,13 @@ def run_trial(path: str, replay_args: list[str], tmpdir: str, vqf_only: bool = F
         os.remove(rec)
         if rc != 0:
             return result
-        q = read_quats(out)
+        q, status, sigma_d = read_output(out)
         os.remove(out)
         if len(q) != n:
             raise RuntimeError(f"{name}: ahrs-replay wrote {len(q)} rows for {n} samples")
         q_enu = qmul(np.tile(_Q_NED_TO_ENU, (n, 1)), q)
         result["ours"] = {**_score(q_enu, truth, movement), "us_per_sample": us}
+        result["honesty"] = honesty(q_enu, truth, status, sigma_d)
     from vqf import VQF
 
     t0 = time.perf_counter()
@@ -227,6 +251,14 @@ def main(argv=None) -> int:
               f"{vqf_mean['inclination']:.3f} deg")
         print(f"trials over the limit max(1.5*VQF_total, VQF_total+1.5): {len(over)} of {len(results)}"
               + (f" ({', '.join(over)})" if over else ""))
+        hs = [r["honesty"] for r in results]
+        n = sum(h["n"] for h in hs)
+        exc = np.array([e for h in hs for e in h["excellent_errors_deg"]])
+        print(f"honesty over all {n} samples with truth: |heading error| < 3 sigma_d for "
+              f"{100.0 * sum(h['within_3_sigma'] for h in hs) / n:.1f} %; heading error > 10 deg while cal_status >= 2: "
+              f"{100.0 * sum(h['over_10_while_good'] for h in hs) / n:.2f} % (cal_status >= 2 on "
+              f"{100.0 * sum(h['good'] for h in hs) / n:.0f} % of samples); heading error p95 while cal_status = 3: "
+              + (f"{np.percentile(exc, 95):.2f} deg ({len(exc) * 10} samples)" if exc.size else "no such samples"))
         print(f"ahrs-replay arguments: {shlex.join(shown_args) if shown_args else '(none)'}; "
               f"{us:.0f} us/sample through the command (CSV in and out); {wall_s:.0f} s with {args.jobs} jobs")
     print("reference (dataset README): VQF 2.1.2 9D defaults: total 2.18, heading 2.01, inclination 0.73")
@@ -239,7 +271,8 @@ def main(argv=None) -> int:
             "replay_setup": None if args.vqf_only else results[0]["replay_stderr"].splitlines()[0],
             "vqf_version": vqf_version,
             "limit": "max(1.5*VQF_total, VQF_total+1.5)",
-            "trials": [{k: r[k] for k in ("trial", "samples", "ours", "vqf", "limit", "ok")} for r in results],
+            "trials": [{k: r.get(k) for k in ("trial", "samples", "ours", "vqf", "limit", "ok", "honesty")}
+                       for r in results],
             "mean": {"ours": ours_mean, "vqf": vqf_mean},
             "over_limit": over,
         }
