@@ -55,6 +55,7 @@ _RAD2DEG = 180.0 / math.pi
 _ROTATING_DEG = 20.0
 _REF_AVERAGE_S = 2.0
 _UNKNOWN_HEADING_SIGMA_DEG = 360.0 / math.sqrt(12.0)  # std of a heading uniform over the circle
+_MIN_COS_DIP = 0.2  # the heading-sigma allowance for field variation is capped near the magnetic poles
 _BANK_MISFIT_S = 0.5  # the active calibration misfits this long: test the stored ones
 _BANK_CHECK_S = 0.25  # ... at most this often  # a given calibration's reference field: averaged this long
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
@@ -842,6 +843,13 @@ class AhrsFilter:
             # no calibration, and the readings cannot be used as they are: the heading is
             # the gyro's from an unproven start, i.e. unknown (uniform over 360 deg)
             sig[2] = max(sig[2], _UNKNOWN_HEADING_SIGMA_DEG)
+        elif self._mag.resid_ewma is not None and self._ref is not None:
+            # the published heading sigma also holds what the filter does not model: a field
+            # whose strength varies by r (RMS, relative; an indoor field, a residual
+            # calibration error) varies in direction by about as much, which turns the
+            # heading by r / cos(dip)
+            floor = math.sqrt(self._mag.resid_ewma) / max(math.cos(self._dip_rad), _MIN_COS_DIP) * _RAD2DEG
+            sig[2] = math.sqrt(sig[2] * sig[2] + floor * floor)
         return AhrsOutput(
             t_s=t_s, quat=q_out, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
             heading_mag_deg=yaw_mag % 360.0,

@@ -236,7 +236,9 @@ def test_sigma_columns_positive_finite_and_shrinking(recording, tmp_path):
     # from the initial uncertainty down to a fraction of it once the filter has converged
     late = np.median(sig[len(sig) // 2:], axis=0)
     assert np.all(late < 0.5 * sig[0]), (sig[0], late)
-    assert np.all(late < 3.0), late  # the heading's carries mag_noise_uT 5 (an indoor field's variation)
+    # tilt within 2 deg; the heading's also carries the allowance for the field's variation
+    # (r / cos(dip), r the recent field-norm residual, still a few percent 20 s in)
+    assert np.all(late[:2] < 2.0) and late[2] < 5.0, late
 
 
 def test_bad_config_exits_2_naming_the_line(recording, config, tmp_path, capsys):
