@@ -35,9 +35,9 @@ from ahrs.aiding.accel_fuse import AccelLowPass
 from ahrs.aiding.accel_fuse import rotate_back as _rotate_back  # noqa: F401  (tests import it from here)
 from ahrs.aiding.mag_control import MagControl
 from ahrs.aiding.mag_delay import MagDelayEstimator
-from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
+from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, wmm_reference
 from ahrs.index import IDX
@@ -53,11 +53,11 @@ _RAD2DEG = 180.0 / math.pi
 # the body counts as rotating (the motion excites the calibration) while its decaying
 # rotation integral (time constant 2 s) exceeds this
 _ROTATING_DEG = 20.0
-_REF_AVERAGE_S = 2.0
+_REF_AVERAGE_S = 2.0  # a given calibration's reference field: averaged this long
 _UNKNOWN_HEADING_SIGMA_DEG = 360.0 / math.sqrt(12.0)  # std of a heading uniform over the circle
 _MIN_COS_DIP = 0.2  # the heading-sigma allowance for field variation is capped near the magnetic poles
 _BANK_MISFIT_S = 0.5  # the active calibration misfits this long: test the stored ones
-_BANK_CHECK_S = 0.25  # ... at most this often  # a given calibration's reference field: averaged this long
+_BANK_CHECK_S = 0.25  # ... at most this often
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
 _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
@@ -593,7 +593,6 @@ class AhrsFilter:
             calibrated = self._status >= CalStatus.COARSE
             strength = ref.strength_uT
             # no calibration yet: the readings as they are, while their strengths agree
-            as_is = False
             if not calibrated and F > 0.0:
                 unc = mag_ctl.uncalibrated_strength(self._t, F)
                 if unc is not None:
