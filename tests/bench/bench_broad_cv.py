@@ -79,12 +79,19 @@ def main(argv=None) -> int:
     base_args = shlex.split(args.replay_args)
     print(header("BROAD cross-validation of the defaults: tune on one half of the trials, score on the other"))
     summary = []
+    default_run: dict[str, float] | None = None  # the defaults' run, shared by every parameter's default value
     with tempfile.TemporaryDirectory(prefix="bench_broad_cv_") as tmp:
         for name, values in grid:
             scores: dict[str, dict[str, float]] = {}
             for v in values:
+                is_default = float(v) == float(getattr(defaults, name))
+                if is_default and default_run is not None:
+                    scores[v] = default_run
+                    continue
                 print(f"--- {name} = {v}", flush=True)
                 scores[v] = _run(args.data, args.jobs, base_args + ["--set", f"{name}={v}"], tmp, f"{name}-{v}")
+                if is_default:
+                    default_run = scores[v]
             trials = sorted(next(iter(scores.values())))
             odd, even = _halves(trials)
 
