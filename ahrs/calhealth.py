@@ -53,26 +53,6 @@ class HealthSettings:
             raise ValueError(f"min_coverage must be within [0, 1], got {self.min_coverage!r}")
 
 
-class _Ewma:
-    """Exponentially weighted mean of a value over a time constant, on irregular samples."""
-
-    __slots__ = ("tau", "value", "t")
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau = tau_s
-        self.value: float | None = None
-        self.t: float | None = None
-
-    def add(self, t_s: float, x: float) -> float:
-        if self.value is None:
-            self.value, self.t = x, t_s
-            return x
-        a = 1.0 - math.exp(-max(0.0, t_s - self.t) / self.tau)
-        self.t = t_s
-        self.value += a * (x - self.value)
-        return self.value
-
-
 class CalibrationHealth:
     """Windowed statistics of the readings under the active calibration."""
 
@@ -82,12 +62,13 @@ class CalibrationHealth:
 
     def reset(self) -> None:
         """Forget everything (a new calibration is active)."""
-        s = self.settings
-        self._slow_r2 = _Ewma(s.slow_tau_s)
-        self._slow_dip2 = _Ewma(s.slow_tau_s)
-        self._slow_nis = _Ewma(s.slow_tau_s)
-        self._fast_r2 = _Ewma(s.fast_tau_s)
-        self._fast_dip2 = _Ewma(s.fast_tau_s)
+        # exponentially weighted means over the slow and the fast window, on irregular
+        # samples: residual^2, dip error^2 (both windows), NIS (slow)
+        self._slow_r2: float | None = None
+        self._slow_dip2 = 0.0
+        self._slow_nis: float | None = None
+        self._fast_r2: float | None = None
+        self._fast_dip2 = 0.0
         self._since: float | None = None
         self._t: float | None = None
 
@@ -95,32 +76,42 @@ class CalibrationHealth:
         """One reading: ``resid = |M| / F - 1``, the dip error (deg), the update's NIS (None
         when no update was formed). Every reading counts, disturbed or not: the question is
         whether the calibration explains what the sensor reads."""
-        if self._since is None:
-            self._since = t_s
-        self._t = t_s
         r2 = resid * resid
         d2 = dip_err_deg * dip_err_deg
-        self._slow_r2.add(t_s, r2)
-        self._fast_r2.add(t_s, r2)
-        self._slow_dip2.add(t_s, d2)
-        self._fast_dip2.add(t_s, d2)
-        if nis is not None and math.isfinite(nis):
-            self._slow_nis.add(t_s, nis)
+        nis_ok = nis is not None and math.isfinite(nis)
+        if self._t is None:
+            self._since = t_s
+            self._slow_r2 = self._fast_r2 = r2
+            self._slow_dip2 = self._fast_dip2 = d2
+            self._slow_nis = nis if nis_ok else None
+            self._t = t_s
+            return
+        dt = max(0.0, t_s - self._t)
+        self._t = t_s
+        s = self.settings
+        a_slow = 1.0 - math.exp(-dt / s.slow_tau_s)
+        a_fast = 1.0 - math.exp(-dt / s.fast_tau_s)
+        self._slow_r2 += a_slow * (r2 - self._slow_r2)
+        self._slow_dip2 += a_slow * (d2 - self._slow_dip2)
+        self._fast_r2 += a_fast * (r2 - self._fast_r2)
+        self._fast_dip2 += a_fast * (d2 - self._fast_dip2)
+        if nis_ok:
+            self._slow_nis = nis if self._slow_nis is None else self._slow_nis + a_slow * (nis - self._slow_nis)
 
     @property
     def slow_resid_pct(self) -> float | None:
-        v = self._slow_r2.value
+        v = self._slow_r2
         return None if v is None else 100.0 * math.sqrt(v)
 
     @property
     def fast_resid_pct(self) -> float | None:
-        v = self._fast_r2.value
+        v = self._fast_r2
         return None if v is None else 100.0 * math.sqrt(v)
 
     def misfit(self) -> bool:
         """The readings of the last second or so do not fit the active calibration."""
         s = self.settings
-        r, d = self._fast_r2.value, self._fast_dip2.value
+        r, d = self._fast_r2, self._fast_dip2
         if r is None:
             return False
         return 100.0 * math.sqrt(r) > s.misfit_resid_pct or math.sqrt(d) > s.misfit_dip_deg
@@ -133,16 +124,16 @@ class CalibrationHealth:
             return False, "no magnetometer readings yet"
         if self.misfit():
             return False, (f"readings no longer fit: field-norm residual {self.fast_resid_pct:.1f} %, "
-                           f"dip error {math.sqrt(self._fast_dip2.value):.1f} deg over the last second")
+                           f"dip error {math.sqrt(self._fast_dip2):.1f} deg over the last second")
         if self._t - self._since < min(5.0, s.slow_tau_s):
             return False, "checking the calibration against the readings"
         slow_r = self.slow_resid_pct
         if slow_r > s.explain_resid_pct:
             return False, f"field-norm residual {slow_r:.1f} % over the last {s.slow_tau_s:.0f} s"
-        slow_d = math.sqrt(self._slow_dip2.value)
+        slow_d = math.sqrt(self._slow_dip2)
         if slow_d > s.explain_dip_deg:
             return False, f"dip spread {slow_d:.1f} deg over the last {s.slow_tau_s:.0f} s"
-        nis = self._slow_nis.value
+        nis = self._slow_nis
         if nis is not None and nis > s.explain_nis:
             return False, f"mean innovation test {nis:.1f} (3 dof) over the last {s.slow_tau_s:.0f} s"
         if not given and coverage < s.min_coverage:
