@@ -210,10 +210,6 @@ class CalibrationMemory:
     def forget(self, index: int) -> StoredCalibration:
         return self._entries.pop(index)
 
-    def clear_readings(self) -> None:
-        self._raw.clear()
-        self._last_t = None
-
     def push(self, t_s: float, raw_uT: np.ndarray, down_body: np.ndarray) -> None:
         """One raw reading with the world vertical seen in the body (for the dip)."""
         s = self.settings

@@ -333,8 +333,7 @@ class AhrsFilter:
         if self._status < CalStatus.COARSE or F <= 0.0 or self._ref is None:
             return
         ref = self._ref
-        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down) / F))))
-        self._health.update(t_s, F / ref.strength_uT - 1.0, dip - self._dip_deg(), nis)
+        self._health.update(t_s, F / ref.strength_uT - 1.0, mag_fuse.dip_deg(M, F, down) - self._dip_deg(), nis)
         if not self._health.misfit():
             self._misfit_since = None
             return
@@ -423,8 +422,7 @@ class AhrsFilter:
         F = float(np.linalg.norm(M))
         if not 5.0 <= F <= 200.0:
             return
-        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
-        self._set_reference(F, dip, None, "provisional", final=False)
+        self._set_reference(F, mag_fuse.dip_deg(M, F, down_body), None, "provisional", final=False)
 
     def _average_reference(self, F: float, sin_dip: float) -> None:
         """A given calibration and no known field: the reference strength and dip are the
@@ -784,9 +782,9 @@ class AhrsFilter:
             # a first dip from the seed's calibrated buffer and the current tilt; the EKF
             # refines it as a state
             down = quat_to_rotmat(self._q)[2, :]
-            M = self._C @ (mag - self._b)
-            dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down) / math.sqrt(float(M @ M))))))
-            self._set_reference(self._ref.strength_uT, dip, self._ref.declination_deg, self._ref.source)
+            M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
+            self._set_reference(self._ref.strength_uT, mag_fuse.dip_deg(M, F, down), self._ref.declination_deg,
+                                self._ref.source)
 
     # ------------------------------------------------------------------ outputs
     def calibration_estimate(self) -> CalibrationEstimate:

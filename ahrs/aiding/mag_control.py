@@ -37,6 +37,7 @@ import math
 
 import numpy as np
 
+from ahrs.aiding.mag_fuse import dip_deg
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.index import IDX
 from ahrs.types import FilterSettings
@@ -144,7 +145,7 @@ class MagControl:
         if not calibrated or F <= 0.0:
             return 1.0
         r = F / strength_uT - 1.0
-        dip = math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
+        dip = dip_deg(M, F, down_body)
         tol = s.mag_strength_tolerance
         if self.resid_ewma is not None:
             tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self.resid_ewma)))

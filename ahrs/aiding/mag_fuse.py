@@ -14,7 +14,7 @@ import numpy as np
 from ahrs.models import mag_rows
 from ahrs.types import FilterSettings
 
-__all__ = ["compensate_delay", "calibrated_field", "fill_rows", "noise_var"]
+__all__ = ["compensate_delay", "calibrated_field", "dip_deg", "fill_rows", "noise_var"]
 
 _UNCALIBRATED_REL_SIGMA = 0.05  # uncalibrated: 1-sigma at least this share of the field strength
 
@@ -32,6 +32,12 @@ def calibrated_field(mag: np.ndarray, C: np.ndarray, b_uT: np.ndarray) -> tuple[
     """``M = C (H - b)`` and its magnitude."""
     M = C @ (mag - b_uT)
     return M, math.sqrt(float(M @ M))
+
+
+def dip_deg(M: np.ndarray, F: float, down_body: np.ndarray) -> float:
+    """The dip (inclination, positive down) of the calibrated field ``M`` of magnitude
+    ``F > 0``, with ``down_body`` the world vertical seen in the body."""
+    return math.degrees(math.asin(max(-1.0, min(1.0, float(M @ down_body) / F))))
 
 
 def fill_rows(mag: np.ndarray, Rt: np.ndarray, D: np.ndarray, b_uT: np.ndarray, strength_uT: float, dip_rad: float,
