@@ -63,10 +63,10 @@ class SeedDecision:
     reason: str
 
 
-def _strength_spread_pct(raw_uT: np.ndarray, C: np.ndarray, b_uT: np.ndarray) -> float:
+def _strength_spread_pct(raw_uT: np.ndarray, cal: HardSoftIron) -> float:
     """Standard deviation of ``|C (H - b)|`` over the readings, percent of its mean: how
     well a calibration makes the readings a sphere (whatever its radius)."""
-    F = np.linalg.norm((raw_uT - b_uT) @ np.asarray(C).T, axis=1)
+    F = np.linalg.norm(cal.apply(raw_uT), axis=1)
     m = float(np.mean(F))
     return 100.0 * float(np.std(F)) / m if m > 0.0 else float("inf")
 
@@ -224,8 +224,8 @@ class MagCalibrator:
         # than the calibration in use (the first ellipsoid fit after a sphere seed, which
         # fixes the scale while no field strength is known, replaces a sphere whatever)
         fixes_scale = self.state != "collecting" and field_uT is None and fit.model == "ellipsoid"
-        spread_now = _strength_spread_pct(raw, current_C, current_b_uT)
-        spread_fit = _strength_spread_pct(raw, fit.calibration.C, fit.calibration.b_uT)
+        spread_now = _strength_spread_pct(raw, HardSoftIron(current_C, current_b_uT))
+        spread_fit = _strength_spread_pct(raw, fit.calibration)
         if not fixes_scale and spread_fit > s.fit_improvement_ratio * spread_now:
             self.last_reason = (f"{fit.model} fit refused: field-strength spread {spread_fit:.2f} % against "
                                 f"{spread_now:.2f} % with the calibration in use (not clearly better)")
