@@ -37,6 +37,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
 import bench_broad  # noqa: E402
 from metrics import header  # noqa: E402
 
+from ahrs.profiles import parse_setting  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 
 
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
         for name, values in grid:
             scores: dict[str, dict[str, float]] = {}
             for v in values:
-                is_default = float(v) == float(getattr(defaults, name))
+                is_default = parse_setting(f"{name}={v}")[1] == getattr(defaults, name)
                 if is_default and default_run is not None:
                     scores[v] = default_run
                     continue
