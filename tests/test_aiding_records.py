@@ -180,3 +180,52 @@ def test_records_are_frozen_and_outputs_without_records_give_none():
     assert dataclasses.replace(out, aiding=()).aid("mag") is None
     with pytest.raises(ValueError, match="unknown aiding source"):
         out.aid("gps")
+
+
+@pytest.mark.parametrize("reading_hz", [100.0, 25.0, 10.0])
+def test_the_disturbance_and_gate_timers_run_on_time_not_on_readings(reading_hz):
+    """A magnetometer slower than the IMU (or updates at update_rate_hz) must not stretch
+    mag_disturbance_timeout_s or mag_gate_timeout_s: the timers step by the time between
+    readings, whatever the rate."""
+    from ahrs.aiding.mag_control import MagControl
+
+    s = FilterSettings()
+    down = np.array([0.0, 0.0, 1.0])
+    strength, dip = float(np.linalg.norm(_FIELD)), math.atan2(_FIELD[2], _FIELD[0])
+    far = _FIELD * 1.5  # 50 % too strong: disturbed
+    ctl = MagControl(s)
+    t, timed_out_at = 0.0, None
+    while t < s.mag_disturbance_timeout_s + 5.0:
+        ctl.begin(t)
+        scale = ctl.field_test(far, float(np.linalg.norm(far)), down, strength, dip, True)
+        if scale > 1.0 and timed_out_at is None:
+            timed_out_at = t
+        t += 1.0 / reading_hz
+    assert timed_out_at is not None
+    assert abs(timed_out_at - s.mag_disturbance_timeout_s) <= 2.0 / reading_hz
+
+    ctl = MagControl(s)
+    t, reacquired_at = 100.0, None
+    while t < 100.0 + s.mag_gate_timeout_s + 2.0 and reacquired_at is None:
+        ctl.begin(t)
+        ctl.field_test(_FIELD, strength, down, strength, dip, True)
+        rec = ctl.gate(np.ones(3), np.ones(3), s.mag_gate_nis * 4.0, True)
+        if rec.rejected_reason is RejectReason.TIMEOUT:
+            reacquired_at = t - 100.0
+        t += 1.0 / reading_hz
+    assert reacquired_at is not None
+    assert abs(reacquired_at - s.mag_gate_timeout_s) <= 2.0 / reading_hz
+
+
+def test_a_gap_in_the_readings_counts_at_most_half_a_second_towards_a_timeout():
+    from ahrs.aiding.mag_control import MagControl
+
+    s = FilterSettings()
+    down = np.array([0.0, 0.0, 1.0])
+    strength, dip = float(np.linalg.norm(_FIELD)), math.atan2(_FIELD[2], _FIELD[0])
+    far = _FIELD * 1.5
+    ctl = MagControl(s)
+    for t in (0.0, 0.01, 60.0):  # a minute of silence between the second and third reading
+        ctl.begin(t)
+        ctl.field_test(far, float(np.linalg.norm(far)), down, strength, dip, True)
+    assert ctl.bad_s == pytest.approx(0.51)

@@ -47,6 +47,7 @@ __all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK"]
 _NAME = "mag"
 _TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer than its timeout
 _UNCALIBRATED_WINDOW_S = 10.0  # uncalibrated: the strengths' agreement is judged over about this long
+_MAX_TIMER_STEP_S = 0.5  # a longer silence of the magnetometer counts as this much towards the timeouts
 _RESID_EWMA_KEEP, _RESID_EWMA_NEW = 0.995, 0.005  # EWMA of the calibration residual, per accepted reading
 
 #: Only attitude and gyro bias move; the calibration is considered (Schmidt).
@@ -69,7 +70,7 @@ class MagControl:
     """
 
     __slots__ = ("_s", "bad_s", "nis_bad_s", "learn_ok", "resid_ewma", "disturbed", "last_update_t", "_last",
-                 "_reason", "_usable", "_idle", "_unc_mean", "_unc_share", "_unc_t")
+                 "_reason", "_usable", "_idle", "_unc_mean", "_unc_share", "_unc_t", "_dt")
 
     def __init__(self, settings: FilterSettings) -> None:
         self._s = settings
@@ -86,6 +87,7 @@ class MagControl:
         self._unc_mean: float | None = None  # uncalibrated: running strength of the agreeing readings
         self._unc_share = settings.uncalibrated_inlier_share  # ... and the share of readings that agree with it
         self._unc_t = 0.0
+        self._dt = 0.0  # time since the previous reading that took part in an update, s (the timers' step)
 
     def idle(self, reason: RejectReason) -> AidSourceRecord:
         return self._idle[reason]
@@ -102,7 +104,12 @@ class MagControl:
         return t_s - self.last_update_t >= period_s * 0.999
 
     def begin(self, t_s: float) -> None:
-        """A reading takes part in the update at ``t_s``."""
+        """A reading takes part in the update at ``t_s``. The timers step by the time since
+        the previous such reading (a magnetometer slower than the IMU, or updates at
+        ``update_rate_hz``, must not stretch the timeouts), at most ``_MAX_TIMER_STEP_S``
+        (a gap in the data is not time spent disturbed)."""
+        prev = self.last_update_t
+        self._dt = min(max(t_s - prev, 0.0), _MAX_TIMER_STEP_S) if prev > -math.inf else 0.0
         self.last_update_t = t_s
         self.learn_ok = True
         self.disturbed = False
@@ -135,7 +142,7 @@ class MagControl:
 
     # -- the update ---------------------------------------------------------------------
     def field_test(self, M: np.ndarray, F: float, down_body: np.ndarray, strength_uT: float, dip_rad: float,
-                   calibrated: bool, dt: float) -> float:
+                   calibrated: bool) -> float:
         """Strength and dip of the calibrated field ``M`` (magnitude ``F``) against the
         reference field (``strength_uT``, ``dip_rad``; ``calibrated``: a calibration
         exists, else no test). Sets ``disturbed``, keeps whether the reading is usable
@@ -151,7 +158,7 @@ class MagControl:
             tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self.resid_ewma)))
         strength_off = abs(r) > tol
         if strength_off or abs(dip - math.degrees(dip_rad)) > s.mag_dip_tolerance_deg:
-            self.bad_s += dt
+            self.bad_s += self._dt
             self.learn_ok = False
             self.disturbed = True
             if self.bad_s < s.mag_disturbance_timeout_s:
@@ -173,8 +180,8 @@ class MagControl:
         :attr:`learn_ok`, and the motion excites the calibration)."""
         return good and not estimating
 
-    def gate(self, innovation: np.ndarray, innovation_variance: np.ndarray, nis: float, calibrated: bool,
-             dt: float) -> AidSourceRecord:
+    def gate(self, innovation: np.ndarray, innovation_variance: np.ndarray, nis: float,
+             calibrated: bool) -> AidSourceRecord:
         """The innovation gate on a usable reading (``calibrated``: a calibration exists,
         else no gate); the record of the reading (``TIMEOUT``: the filter re-acquires the
         heading). Sets ``disturbed`` for the step."""
@@ -182,7 +189,7 @@ class MagControl:
         gate = s.mag_gate_nis
         reason = self._reason
         if self._usable and calibrated and nis > gate:
-            self.nis_bad_s += dt
+            self.nis_bad_s += self._dt
             if self.nis_bad_s < s.mag_gate_timeout_s:
                 reason = RejectReason.GATE
                 self.disturbed = True
