@@ -128,12 +128,11 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
             Ka = K[IDX.attitude, 0:tilt_only_rows]
             Ka -= np.outer(down_body, down_body @ Ka)
         self.x = K @ y
-        I_KH = self._I - K @ H
-        if R.ndim == 1:  # diagonal R given as its diagonal
-            KRKt = (K * R) @ K.T
-        else:
-            KRKt = K @ R @ K.T
-        P = I_KH @ self.P @ I_KH.T + KRKt
+        # (I-KH) P (I-KH)^T + K R K^T expanded with PHT = P H^T and S = H P H^T + R:
+        # P - K PHT^T - PHT K^T + K S K^T, the same for any K at (m x dim) cost instead of
+        # two (dim x dim) products
+        KPHt = K @ PHT.T
+        P = self.P - KPHt - KPHt.T + (K @ S) @ K.T
         self.P = 0.5 * (P + P.T)
         self.y, self.S, self.SI, self.K = y, S, SI, K
         self.nis = float(y @ SI @ y)
@@ -388,7 +387,10 @@ class AhrsFilter:
         """Boundary check of one sensor vector: 3 values; NaN/inf count as not sampled."""
         if v is None:
             return None
-        a = np.asarray(v, dtype=float).reshape(-1)
+        if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,):
+            a = v  # the common case, without asarray's and reshape's cost
+        else:
+            a = np.asarray(v, dtype=float).reshape(-1)
         if a.shape != (3,):
             raise ValueError(f"sensor vectors must have 3 values, got shape {np.shape(v)}")
         if not math.isfinite(a[0] + a[1] + a[2]):
@@ -542,7 +544,7 @@ class AhrsFilter:
                 self._snap_yaw_to_mag(mag)
 
         # ---- measurement update: accel and mag rows stacked, one masked update
-        accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated, dt)
+        accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated)
 
         # ---- calibration seeding (background batch fits)
         if mag is not None:
@@ -553,7 +555,7 @@ class AhrsFilter:
         return self._output(t_s, (accel_rec, mag_rec, self._rest.record))
 
     def _update(self, accel: np.ndarray | None, accel_lp: np.ndarray | None, mag: np.ndarray | None,
-                mag_repeated: bool, dt: float) -> tuple[AidSourceRecord, AidSourceRecord]:
+                mag_repeated: bool) -> tuple[AidSourceRecord, AidSourceRecord]:
         """Stack the rows of the sampled sources (accel first, then mag), gate each, fuse
         the kept rows in one masked Joseph update and inject it; the two records."""
         s = self.settings
@@ -600,7 +602,7 @@ class AhrsFilter:
                 self._reacquire_heading(Rt)
             self._as_is = as_is
             tested = calibrated or as_is
-            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], strength, self._dip_rad, tested, dt)
+            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], strength, self._dip_rad, tested)
             # this reading estimates the calibration: it may learn, and the motion excites it
             estimating = mag_ctl.learn_ok and self._learning_active()
             if mag_ctl.calibration_known(calibrated or as_is, estimating):
@@ -623,7 +625,7 @@ class AhrsFilter:
             else:
                 self.stats["accel_rejected"] += 1
         if mag_obs is not None:
-            mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), tested, dt)
+            mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), tested)
             mag_watch = (mag, M, F, Rt[:, 2].copy(), mag_rec.nis)
             if s.mag_delay_s is None and calibrated and mag_ctl.learn_ok and self._gyro_interval is not None:
                 # the lag estimated online from an accepted calibration's undisturbed readings:

@@ -26,6 +26,7 @@ __all__ = [
     "quat_to_euler_deg",
     "euler_deg_to_quat",
     "skew",
+    "cross3",
     "rotate",
 ]
 
@@ -34,6 +35,14 @@ def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix: ``skew(a) @ b == np.cross(a, b)``."""
     x, y, z = float(v[0]), float(v[1]), float(v[2])
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` of two 3-vectors in float arithmetic (the hot path: numpy's
+    general cross costs ten times as much on one pair)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -65,7 +74,7 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix R with ``v_world = R @ v_body`` for body-to-world ``q``."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -123,7 +132,7 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def quat_to_euler_deg(q: np.ndarray) -> tuple[float, float, float]:
     """(yaw, pitch, roll) in degrees, ZYX aerospace sequence; yaw in (-180, 180]."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     sp = max(-1.0, min(1.0, 2 * (w * y - z * x)))
     pitch = math.asin(sp)

@@ -297,3 +297,34 @@ def test_rotate_back_is_the_transposed_rotation_of_the_gyro_increment():
         w = rng.standard_normal(3) * scale
         v = rng.standard_normal(3)
         np.testing.assert_allclose(_rotate_back(v, w), quat_to_rotmat(quat_from_rotvec(w)).T @ v, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_masked_update_is_the_joseph_form_for_any_gain(seed):
+    """update_masked computes (I-KH) P (I-KH)^T + K R K^T in an expanded form; check it
+    against the textbook product with a masked gain and tilt-only accelerometer rows."""
+    from ahrs.filter import _ErrorStateEKF
+    from ahrs.index import IDX
+
+    rng = np.random.default_rng(seed)
+    n, m = IDX.dim, 6
+    A = rng.normal(size=(n, n))
+    P0 = A @ A.T + n * np.eye(n)
+    H = rng.normal(size=(m, n))
+    R = rng.uniform(0.5, 2.0, m)
+    y = rng.normal(size=m)
+    mask = (rng.uniform(size=n) > 0.3).astype(float)
+    down = rng.normal(size=3)
+    down /= np.linalg.norm(down)
+    ekf = _ErrorStateEKF()
+    ekf.P = P0.copy()
+    PHT, S = ekf.innovation_cov(H, np.diag(R))
+    ekf.update_masked(y, H, R, PHT, S, mask, 3, down)
+
+    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + np.diag(R)) * mask[:, None]
+    K[IDX.attitude, 0:3] -= np.outer(down, down @ K[IDX.attitude, 0:3])
+    I_KH = np.eye(n) - K @ H
+    P_ref = I_KH @ P0 @ I_KH.T + K @ np.diag(R) @ K.T
+    np.testing.assert_allclose(ekf.x, K @ y, atol=1e-12)
+    np.testing.assert_allclose(ekf.P, P_ref, rtol=1e-10, atol=1e-10)
+    assert np.all(np.linalg.eigvalsh(ekf.P) > 0.0)

@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from ahrs.quat import cross3
+
 __all__ = ["MagDelayEstimator"]
 
 
@@ -57,7 +59,7 @@ class MagDelayEstimator:
         dt_s = 0.0 if last is None else min(t_s - last, 1.0)
         if not dt_s > 0.0 or float(w_body @ w_body) < self.min_rate2:
             return self.delay_s
-        g = np.cross(w_body, M_uT)
+        g = cross3(w_body, M_uT)
         keep = math.exp(-dt_s / self.window_s)
         self._yg = keep * self._yg + float(innovation_uT @ g) * dt_s
         self._gg = keep * self._gg + float(g @ g) * dt_s

@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ahrs.models import mag_rows
+from ahrs.quat import cross3
 from ahrs.types import FilterSettings
 
 __all__ = ["compensate_delay", "calibrated_field", "dip_deg", "fill_rows", "noise_var"]
@@ -25,7 +26,7 @@ def compensate_delay(mag: np.ndarray, w_body: np.ndarray, b_uT: np.ndarray, C: n
     ago, and a world-fixed field seen in the body turns by ``-w x m``; applied to the
     hard-iron free part (``w_body``: bias-corrected rate, rad/s)."""
     m0 = mag - b_uT
-    return b_uT + m0 - delay_s * (D @ np.cross(w_body, C @ m0))
+    return b_uT + m0 - delay_s * (D @ cross3(w_body, C @ m0))
 
 
 def calibrated_field(mag: np.ndarray, C: np.ndarray, b_uT: np.ndarray) -> tuple[np.ndarray, float]:
