@@ -1,0 +1,93 @@
+"""Instructions per filter step, counted by valgrind's cachegrind (repeatable whatever the
+machine's load, unlike the wall-clock figure of ``bench_speed.py``).
+
+Steps the default ``AhrsFilter`` over the first N samples of the simulator's ``mixed``
+scenario at 200 Hz (seed 1), once with N = 0 (the imports and the data) and once with N,
+and prints (I(N) - I(0)) / N for each source tree given (default: this one). Give an older
+checkout (``git worktree add /tmp/base COMMIT``) as a second tree to compare.
+
+Run:  python tests/bench/bench_instructions.py [--samples 8000] [TREE ...]
+Needs valgrind on PATH; skips (exit 0, says so) without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from metrics import header  # noqa: E402
+
+_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+
+# Run inside valgrind with the tree first on sys.path. The samples come from this tree's
+# simulator (the data file), so every tree steps the same samples.
+_STEPPER = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+d = np.load(sys.argv[2])
+from ahrs.filter import AhrsFilter
+f = AhrsFilter()
+t, g, a, m = d["t"], d["g"], d["a"], d["m"]
+for i in range(int(sys.argv[3])):
+    f.step(float(t[i]), g[i], a[i], None if m[i][0] != m[i][0] else m[i])
+"""
+
+
+def _instructions(tree: str, data: str, stepper: str, n: int) -> int:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run(
+            ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
+             sys.executable, stepper, tree, data, str(n)],
+            capture_output=True, text=True, check=True)
+    m = re.search(r"I\s+refs:\s+([\d,]+)", out.stderr)
+    if m is None:
+        raise SystemExit(f"no instruction count in valgrind's output:\n{out.stderr[-2000:]}")
+    return int(m.group(1).replace(",", ""))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=8000)
+    ap.add_argument("trees", nargs="*", default=[_ROOT])
+    args = ap.parse_args(argv)
+    if shutil.which("valgrind") is None:
+        print("valgrind not found: skipped")
+        return 0
+    sys.path.insert(0, _ROOT)
+    import numpy as np
+
+    from ahrs.sim import SimSettings, simulate
+
+    ch = simulate(SimSettings(scenario="mixed", seed=1), args.samples / 200.0 + 1.0)
+    print(header(f"Instructions per filter step (cachegrind, mixed scenario, 200 Hz, {args.samples} samples)"))
+    print("| tree | commit | instructions/sample |")
+    print("|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        data = os.path.join(tmp, "samples.npz")
+        np.savez(data, t=ch.t_s, g=ch.gyro_rad_s, a=ch.accel_m_s2, m=ch.mag_uT)
+        stepper = os.path.join(tmp, "step.py")
+        with open(stepper, "w") as fh:
+            fh.write(_STEPPER)
+        for tree in args.trees:
+            tree = os.path.abspath(tree)
+            commit = subprocess.run(["git", "-C", tree, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True).stdout.strip() or "?"
+            dirty = subprocess.run(["git", "-C", tree, "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True).stdout.strip()
+            base = _instructions(tree, data, stepper, 0)
+            full = _instructions(tree, data, stepper, args.samples)
+            label = commit + (" + changes" if dirty else "")
+            print(f"| {tree} | {label} | {(full - base) / args.samples:,.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
