@@ -47,6 +47,8 @@ def run_ours(ch, settings: FilterSettings, learn_idx: int):
     q = np.full((n, 4), np.nan)
     cal_at_learn = None
     mag_dist = np.zeros(n, bool)
+    sig_d = np.full(n, np.nan)  # published 1-sigma heading uncertainty, deg
+    status = np.zeros(n, int)  # published cal_status
     t0 = time.perf_counter()
     g, a, m, t = ch.gyro_rad_s, ch.accel_m_s2, ch.mag_uT, ch.t_s
     for i in range(n):
@@ -55,10 +57,12 @@ def run_ours(ch, settings: FilterSettings, learn_idx: int):
         if out is not None:
             q[i] = out.quat
             mag_dist[i] = out.mag_disturbed
+            sig_d[i] = out.attitude_sigma_deg[2]
+            status[i] = int(out.calibration.status)
         if i == learn_idx:
             cal_at_learn = f.calibration_estimate()
     el = time.perf_counter() - t0
-    return q, cal_at_learn, f.calibration_estimate(), el / n * 1e6, mag_dist, f
+    return q, cal_at_learn, f.calibration_estimate(), el / n * 1e6, mag_dist, f, sig_d, status
 
 
 def run_vqf(ch):
@@ -112,6 +116,7 @@ def main(argv=None) -> int:
           "| ratio | inclination RMSE ours / VQF* (deg) | us/sample |")
     print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
+    honesty = []  # per run: (heading error, sigma_d, cal_status) over every sample from the start
     worst_b = worst_c = 0.0
     for scen in scenarios:
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
             li = int(args.learn * 200.0)
             fs = FilterSettings(field_strength_uT=float(sim_settings.field_strength_uT)) if args.field_known else FilterSettings()
             fs = replace(fs, **overrides)
-            q, cal60, cal_end, us, _, _ = run_ours(ch, fs, li)
+            q, cal60, cal_end, us, _, _, sig_d, status = run_ours(ch, fs, li)
             ci = li
             if scen in ("attached_magnet", "clip_magnet"):
                 # the magnet is clipped on at 60 s (clip_magnet: and off at 120 s): judge the
@@ -130,6 +135,8 @@ def main(argv=None) -> int:
                 cal60, ci = cal_end, len(ch.t_s) - 1
             qv = run_vqf(ch)
             sl = slice(li, None)
+            _, h_all, _ = errors_deg(q, ch.quat_true)
+            honesty.append((h_all, sig_d, status))
             _, h, inc = errors_deg(q[sl], ch.quat_true[sl])
             _, hv, incv = errors_deg(qv[sl], ch.quat_true[sl])
             b_err = float(np.linalg.norm(cal60.b_uT - ch.hard_iron_true_uT[ci]))
@@ -142,6 +149,7 @@ def main(argv=None) -> int:
                   f"{rmse(inc):.3f} / {rmse(incv):.3f} | {us:.0f} |", flush=True)
     print(f"\nworst hard-iron error {worst_b:.3f} uT (target <= 1), worst soft-iron error {worst_c:.2f} % "
           f"(target <= 2), median heading ratio {np.median(ratios):.2f}, worst {max(ratios):.2f} (target <= 1.2)")
+    print(honesty_line(honesty))
     print("VQF* = VQF 2.x 9D defaults fed the magnetometer corrected with the TRUE calibration.")
     print("attached_magnet: a sensor-fixed +(25,-15,10) uT hard iron appears at 60 s; its calibration "
           "errors are taken at the end of the run (re-learned), not at 60 s.")
@@ -151,6 +159,25 @@ def main(argv=None) -> int:
         print("realism: heading and inclination errors are against the true attitude; the room field's direction "
               "varies by up to 5 deg along the path, so part of the heading error is the room's, for VQF* too.")
     return 0
+
+
+def honesty_line(runs) -> str:
+    """The published status and sigma against the truth, over every sample of every run
+    from its uncalibrated start (issue 8's honesty targets, as bench_broad.py reports them)."""
+    h = np.concatenate([r[0] for r in runs])
+    sig = np.concatenate([r[1] for r in runs])
+    st = np.concatenate([r[2] for r in runs])
+    ok = np.isfinite(h) & np.isfinite(sig)
+    h, sig, st = h[ok], sig[ok], st[ok]
+    within = 100.0 * float(np.mean(h < 3.0 * sig))
+    good = st >= 2
+    bad_good = 100.0 * float(np.mean((h > 10.0) & good))
+    exc = h[st == 3]
+    p95 = f"{np.percentile(exc, 95):.2f} deg ({exc.size} samples)" if exc.size else "n/a (never 3)"
+    return (f"honesty over all {h.size} samples (from the uncalibrated start): |heading error| < 3 sigma_d for "
+            f"{within:.1f} % (target >= 97); heading error > 10 deg while cal_status >= 2: {bad_good:.2f} % "
+            f"(target <= 0.5; cal_status >= 2 on {100.0 * float(np.mean(good)):.0f} % of samples); heading error "
+            f"p95 while cal_status = 3: {p95} (target <= 3)")
 
 
 def _fmt(v) -> str:
