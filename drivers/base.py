@@ -8,7 +8,9 @@ currently open.  Drivers never raise for bad bytes: they drop them, count them u
 
 Shared helpers here:
 
-* :class:`Counters`: thread-safe integer counters behind ``Device.stats``.
+* :class:`Counters`: thread-safe integer counters behind ``Device.stats``, declared up
+  front (an undeclared name raises).
+* :class:`Drops`: count a dropped input and log it, rate-limited (the one drop helper).
 * :class:`SampleQueue`: the bounded queue between a reader thread and ``read()``.
 * :class:`Timeline`: host arrival timestamps for devices that send no time, and the
   gap / duplicate / backwards detection of :class:`~drivers.sample.TimeFlags`.
@@ -28,6 +30,7 @@ from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
 
+from drivers.flow import DropOldestQueue, QueueClosed
 from drivers.sample import Sample, TimeFlags
 
 if TYPE_CHECKING:
@@ -44,6 +47,8 @@ __all__ = [
     "DROP_REASONS",
     "BASE_COUNTERS",
     "Counters",
+    "UndeclaredCounter",
+    "Drops",
     "SampleQueue",
     "Timeline",
     "SanityLimits",
@@ -109,25 +114,48 @@ BASE_COUNTERS: tuple[str, ...] = (
 )
 
 
+class UndeclaredCounter(KeyError):
+    """A counter name that was not declared when the :class:`Counters` were made (a typo)."""
+
+
 class Counters:
-    """Integer counters shared between a reader thread and ``stats`` readers."""
+    """Integer counters shared between a reader thread and ``stats`` readers.
+
+    The names are declared up front (``names``); counting one that was not declared raises
+    :class:`UndeclaredCounter`, so a misspelt name fails loudly instead of quietly starting
+    a new counter.
+    """
 
     def __init__(self, names: Iterable[str] = BASE_COUNTERS) -> None:
         self._lock = threading.Lock()
         self._c: dict[str, int] = {n: 0 for n in names}
 
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._c)
+
+    def _undeclared(self, name: str) -> UndeclaredCounter:
+        return UndeclaredCounter(f"counter {name!r} was not declared; declared: {', '.join(self._c)}")
+
     def inc(self, name: str, n: int = 1) -> None:
         with self._lock:
-            self._c[name] = self._c.get(name, 0) + n
+            if name not in self._c:
+                raise self._undeclared(name)
+            self._c[name] += n
 
     def add(self, values: dict[str, int]) -> None:
         with self._lock:
+            for k in values:
+                if k not in self._c:
+                    raise self._undeclared(k)
             for k, v in values.items():
-                self._c[k] = self._c.get(k, 0) + v
+                self._c[k] += v
 
     def get(self, name: str) -> int:
         with self._lock:
-            return self._c.get(name, 0)
+            if name not in self._c:
+                raise self._undeclared(name)
+            return self._c[name]
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
@@ -207,6 +235,42 @@ class RateLimitedLog:
 
     def warning(self, key: str, msg: str, *args: object) -> None:
         self.log(logging.WARNING, key, msg, *args)
+
+
+class Drops:
+    """The one way to drop bad input: count it under ``drops_<reason>`` and log it, rate-limited.
+
+    At most one log line per reason every ``interval_s`` (with how many were held back),
+    naming the source, the reason, the detail and the start of the raw input's ``repr``.
+
+    Args:
+        counters: where ``drops_<reason>`` is counted (the reason must be declared there).
+        logger: where the lines go.
+        name: the source named in each line (a device name such as ``vn100``).
+        interval_s: the rate limit, per reason.
+    """
+
+    RAW_CHARS = 300  # raw bytes shown in a log line
+
+    def __init__(self, counters: Counters, logger: logging.Logger | RateLimitedLog, name: str,
+                 interval_s: float = 5.0) -> None:
+        self.counters = counters
+        self.log = logger if isinstance(logger, RateLimitedLog) else RateLimitedLog(logger, interval_s)
+        self.name = name
+
+    def drop(self, reason: str, detail: str = "", raw: object = None, n: int = 1) -> None:
+        """Count ``n`` dropped items under ``drops_<reason>`` and log (rate-limited)."""
+        self.counters.inc(f"drops_{reason}", n)
+        if raw is None:
+            self.log.warning(reason, "%s: dropped (%s: %s)", self.name, reason, detail)
+        else:
+            if isinstance(raw, (bytes, bytearray, memoryview, str)):
+                raw = raw[: self.RAW_CHARS]
+            self.log.warning(reason, "%s: dropped (%s: %s): %r", self.name, reason, detail, raw)
+
+    def parse_error(self, e: ParseError, raw: object = None) -> None:
+        """:meth:`drop` for a :class:`ParseError` (its reason and detail)."""
+        self.drop(e.reason, e.detail, raw)
 
 
 # -- timestamps -------------------------------------------------------------------------
@@ -320,58 +384,32 @@ def count_flags(counters: Counters, flags: TimeFlags) -> None:
 
 # -- the queue between a reader thread and read() ---------------------------------------
 class SampleQueue:
-    """Bounded FIFO of samples; when full the oldest are dropped (``drops_queue_full``).
+    """Bounded FIFO of samples (a :class:`~drivers.flow.DropOldestQueue`); when full the
+    oldest are dropped and counted as ``drops_queue_full``.
 
     ``close()`` makes ``get()`` raise :class:`DeviceClosed` at once; ``finish()`` (end of
     data) lets ``get()`` return what is left, then raise.
     """
 
     def __init__(self, counters: Counters, maxlen: int = 20_000) -> None:
-        self._q: collections.deque[Sample] = collections.deque()
-        self._maxlen = maxlen
-        self._cond = threading.Condition()
-        self._closed = False
-        self._finished = False
-        self._counters = counters
+        self._q: DropOldestQueue[Sample] = DropOldestQueue(
+            maxlen, on_drop=lambda gone: counters.inc("drops_queue_full", len(gone)))
 
     def put_many(self, samples: list[Sample]) -> None:
-        if not samples:
-            return
-        with self._cond:
-            self._q.extend(samples)
-            over = len(self._q) - self._maxlen
-            if over > 0:
-                for _ in range(over):
-                    self._q.popleft()
-                self._counters.inc("drops_queue_full", over)
-            self._cond.notify_all()
+        if samples:
+            self._q.put_many(samples)
 
     def get(self, timeout_s: float, max_items: int = 10_000) -> list[Sample]:
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        with self._cond:
-            while True:
-                if self._closed:
-                    raise DeviceClosed("device is closed")
-                if self._q:
-                    n = min(len(self._q), max_items)
-                    return [self._q.popleft() for _ in range(n)]
-                if self._finished:
-                    raise DeviceClosed("end of data")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return []
-                self._cond.wait(remaining)
+        try:
+            return self._q.get_many(timeout_s, max_items)
+        except QueueClosed as e:
+            raise DeviceClosed("end of data" if e.finished else "device is closed") from None
 
     def finish(self) -> None:
-        with self._cond:
-            self._finished = True
-            self._cond.notify_all()
+        self._q.finish()
 
     def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._q.clear()
-            self._cond.notify_all()
+        self._q.close()
 
 
 # -- the interface ----------------------------------------------------------------------

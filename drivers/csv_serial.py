@@ -27,9 +27,10 @@ from drivers.base import DEFAULT_LIMITS, ParseError, SanityLimits, check_values
 from drivers.checksum import xor8
 from drivers.framing import LineFramer
 from drivers.sample import Sample
-from drivers.serial_link import SerialDevice
+from drivers.serial_device import Protocol, ProtocolContext, SerialDevice
+from drivers.serial_link import SerialLink
 
-__all__ = ["COLUMNS", "CsvLineParser", "CsvSerialDevice", "parse_columns"]
+__all__ = ["COLUMNS", "CsvLineParser", "CsvProtocol", "open_csv_serial", "parse_columns"]
 
 COLUMNS: tuple[str, ...] = ("t", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz", "temp", "pres", "_")
 _TRIPLES = (("gyro_rad_s", ("gx", "gy", "gz")), ("accel_m_s2", ("ax", "ay", "az")), ("mag_uT", ("mx", "my", "mz")))
@@ -140,41 +141,57 @@ class CsvLineParser:
         return s
 
 
-class CsvSerialDevice(SerialDevice):
-    """``csv+serial://``: :class:`CsvLineParser` behind a :class:`SerialDevice`."""
+class CsvProtocol(Protocol):
+    """``csv+serial://``: lines framed by :class:`~drivers.framing.LineFramer`, parsed by
+    :class:`CsvLineParser`.
 
-    def __init__(self, url: str, port: str, baud: int = 115200, columns: tuple[str, ...] | None = None,
-                 rate_hz: float | None = None) -> None:
+    Args:
+        columns: the column names from the URL (None: wait for a header line).
+        rate_hz: nominal sample rate, Hz (time-gap detection only), None to learn it.
+    """
+
+    name = "csv-serial"
+    counters = ("drops_no_columns", "header_lines", "partial_triples")
+
+    def __init__(self, columns: tuple[str, ...] | None = None, rate_hz: float | None = None) -> None:
         self._columns = columns
-        super().__init__(url, "csv-serial", port, baud, rate_hz=rate_hz,
-                         extra_counters=("drops_no_columns", "header_lines", "partial_triples", "internal_errors"))
-
-    def _init_parsers(self) -> None:
-        self._parser = CsvLineParser(self._columns)
-        self._framer = LineFramer(MAX_LINE_BYTES, self._counters)
+        self.rate_hz = rate_hz
+        self._parser = CsvLineParser(columns)
+        self._framer: LineFramer | None = None
         self._warned_header = False
 
-    def _reset_parser(self) -> None:
-        self._framer.reset()
+    def attach(self, ctx: ProtocolContext) -> None:
+        super().attach(ctx)
+        self._framer = LineFramer(MAX_LINE_BYTES, ctx.counters)
 
-    def _process(self, data: bytes, t_arrival: float) -> list[Sample]:
+    def reset(self) -> None:
+        if self._framer is not None:
+            self._framer.reset()
+
+    def feed(self, data: bytes, t_arrival: float) -> list[Sample]:
+        counters = self.ctx.counters
         out = []
-        for line in self._framer.feed(data):
+        for line in self._framer.feed(data):  # type: ignore[union-attr]
             before = self._parser.partial_triples
             try:
                 s = self._parser.parse(line, t_arrival)
             except ParseError as e:
-                self._counters.inc(f"drops_{e.reason}")
-                self._rlog.warning(e.reason, "%s: dropped (%s: %s): %r", self.name, e.reason, e.detail, line[:300])
+                self.ctx.drops.parse_error(e, line)
                 continue
             if self._parser.partial_triples != before:
-                self._counters.inc("partial_triples")
+                counters.inc("partial_triples")
             if s is None:
-                self._counters.inc("header_lines")
+                counters.inc("header_lines")
                 if self._parser.header_mismatch and not self._warned_header:
                     self._warned_header = True
-                    self._rlog.warning("header", "%s: header line %r differs from the URL's columns %s; "
-                                       "using the URL's", self.name, line[:200], ",".join(self._columns or ()))
+                    self.ctx.rlog.warning("header", "%s: header line %r differs from the URL's columns %s; "
+                                          "using the URL's", self.name, line[:200], ",".join(self._columns or ()))
                 continue
             out.append(s)
         return out
+
+
+def open_csv_serial(url: str, port: str, baud: int = 115200, columns: tuple[str, ...] | None = None,
+                    rate_hz: float | None = None) -> SerialDevice:
+    """A ``csv+serial`` device on ``port`` (path or pyserial URL)."""
+    return SerialDevice(url, SerialLink(port, baud), CsvProtocol(columns, rate_hz))

@@ -39,6 +39,7 @@ from drivers.checksum import append_checksum
 from drivers.vn100_ascii import (
     ASCII_RATES_HZ,
     ASYNC_OUTPUT_TYPES,
+    BAUD_RATES,
     ParseError,
     format_vnimu,
     format_vnmar,
@@ -46,6 +47,7 @@ from drivers.vn100_ascii import (
     format_vnymr,
     verify_checksum,
 )
+from drivers.units import GAUSS_TO_UT
 from drivers.vn100_binary import BINARY_OUTPUTS, FIELDS, IMU_RATE_HZ, encode_packet
 
 __all__ = ["FakeVn100"]
@@ -54,7 +56,6 @@ log = logging.getLogger(__name__)
 
 _TICK_S = 0.005
 _MAX_PENDING = 1 << 18
-GAUSS = 100.0  # uT per Gauss
 PRESSURE_KPA = 101.325
 
 _READ_ONLY = {1, 3, 4, 47}
@@ -279,7 +280,7 @@ class FakeVn100:
 
     def _mag_cal(self) -> HardSoftIron:
         p = np.array([float(v) for v in self.registers[23]])
-        p[9:] *= GAUSS
+        p[9:] *= GAUSS_TO_UT
         try:
             cal = HardSoftIron.from_params(p)
         except ValueError:
@@ -338,8 +339,8 @@ class FakeVn100:
         sel = [g for g in range(7) if groups >> g & 1]
         g_ = c.gyro_rad_s[j].tolist()
         a_ = c.accel_m_s2[j].tolist()
-        raw = (mag / GAUSS).tolist()
-        comp = ((cal.apply(mag) if cal is not None else mag) / GAUSS).tolist()
+        raw = (mag / GAUSS_TO_UT).tolist()
+        comp = ((cal.apply(mag) if cal is not None else mag) / GAUSS_TO_UT).tolist()
         q = c.quat_true[j]
         qv = [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
         ypr = list(quat_to_euler_deg(q))
@@ -440,7 +441,7 @@ class FakeVn100:
     def _read_reg(self, reg: int) -> list[str]:
         if reg == 47:
             p = self._hsi_estimate().params().astype(float)
-            p[9:] /= GAUSS
+            p[9:] /= GAUSS_TO_UT
             return [_f(x) for x in p]
         return self.registers[reg]
 
@@ -451,7 +452,7 @@ class FakeVn100:
             return 5 if len(vals) < want else 6
         try:
             if reg == 5:
-                if int(vals[0]) not in (9600, 19200, 38400, 57600, 115200, 128000, 230400, 460800, 921600):
+                if int(vals[0]) not in BAUD_RATES:
                     return 7
             elif reg == 6:
                 if int(vals[0]) not in _ADOR_VALUES:

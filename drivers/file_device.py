@@ -22,6 +22,7 @@ from drivers.base import (
     Device,
     DeviceClosed,
     DeviceOpenError,
+    Drops,
     ParseError,
     RateLimitedLog,
     Timeline,
@@ -68,7 +69,7 @@ class FileDevice(Device):
         self._speed = speed
         self._counters = Counters((*BASE_COUNTERS, "rows", "nonfinite_cells", "partial_triples"))
         self._timeline = Timeline()
-        self._rlog = RateLimitedLog(log)
+        self._drops = Drops(self._counters, RateLimitedLog(log), "file")
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._closed = False
@@ -102,8 +103,7 @@ class FileDevice(Device):
             except StopIteration:
                 return None
             except RecordingError as e:
-                self._counters.inc("drops_malformed")
-                self._rlog.warning("malformed", "file: row dropped: %s", e)
+                self._drops.drop("malformed", f"row: {e}")
                 self._reader = self._new_reader()
                 continue
             self._counters.inc("rows")
@@ -113,8 +113,7 @@ class FileDevice(Device):
             try:
                 check_values(s, DEFAULT_LIMITS)
             except ParseError as e:
-                self._counters.inc(f"drops_{e.reason}")
-                self._rlog.warning(e.reason, "file: row at t=%.6f dropped: %s", s.t_s, e)
+                self._drops.drop(e.reason, f"row at t={s.t_s:.6f}: {e.detail}")
                 continue
             return s
 

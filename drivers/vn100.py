@@ -35,7 +35,9 @@ from calib.model import HardSoftIron
 from drivers.base import DeviceClosed, DeviceNotConnected, ParseError
 from drivers.framing import LineFramer
 from drivers.sample import Sample
-from drivers.serial_link import SerialDevice
+from drivers.serial_device import Protocol, ProtocolContext, SerialDevice
+from drivers.serial_link import SerialLink
+from drivers.units import GAUSS_TO_UT
 from drivers.vn100_ascii import (
     ASYNC_OUTPUT_TYPES,
     MAX_SENTENCE_BYTES,
@@ -47,11 +49,9 @@ from drivers.vn100_ascii import (
 )
 from drivers.vn100_binary import BINARY_OUTPUTS, IMU_RATE_HZ, BinaryDecoder
 
-__all__ = ["Vn100Device", "VnCommandError", "VnCommandTimeout", "HsiControl", "REG"]
+__all__ = ["Vn100Device", "Vn100Protocol", "open_vn100", "VnCommandError", "VnCommandTimeout", "HsiControl", "REG"]
 
 log = logging.getLogger(__name__)
-
-GAUSS_TO_UT = 100.0
 
 
 class REG:
@@ -99,13 +99,10 @@ class _Pending:
     response: VnResponse | None = None
 
 
-class Vn100Device(SerialDevice):
-    """A VN-100 (ASCII or binary output).
+class Vn100Protocol(Protocol):
+    """The VN-100 protocol (ASCII or binary output, ASCII commands) behind a :class:`SerialDevice`.
 
     Args:
-        url: the device URL.
-        port: path or pyserial URL of the port.
-        baud: baud rate.
         binary: decode binary packets (else ASCII sentences).
         rate_hz: output rate to configure (None: leave the device as it is).
         output: output to configure: ASCII ``imu`` / ``ymr`` / ``qmr`` / ``mar``, binary
@@ -114,54 +111,52 @@ class Vn100Device(SerialDevice):
         checksum: checksum appended to commands: ``"8"``, ``"16"`` or ``"none"``.
     """
 
+    COUNTERS = ("device_errors", "config_no_response", "config_errors")
+    BINARY_COUNTERS = COUNTERS + BinaryDecoder.COUNTERS + ("ascii_data_ignored",)
+
     def __init__(
         self,
-        url: str,
-        port: str,
-        baud: int = 115200,
         binary: bool = False,
         rate_hz: float | None = None,
         output: str | None = None,
         command_timeout_s: float = 1.0,
         checksum: str = "8",
     ) -> None:
-        self._binary = binary
+        self.binary = binary
+        self.name = "vn100-binary" if binary else "vn100"
+        self.counters = self.BINARY_COUNTERS if binary else self.COUNTERS
+        self.rate_hz = rate_hz
         self._rate_cfg = rate_hz
         self._output_cfg = output
         self._timeout = command_timeout_s
         self._checksum = checksum
         self._cmd_lock = threading.Lock()
         self._pending: _Pending | None = None
-        counters = ("device_errors", "config_no_response", "config_errors", "internal_errors")
-        if binary:
-            counters += ("packets", "resync_bytes", "text_lines", "ascii_data_ignored")
-        super().__init__(
-            url,
-            "vn100-binary" if binary else "vn100",
-            port,
-            baud,
-            rate_hz=rate_hz,
-            extra_counters=counters,
-        )
+        self._framer: LineFramer | None = None
+        self._decoder: BinaryDecoder | None = None
+
+    def attach(self, ctx: ProtocolContext) -> None:
+        super().attach(ctx)
+        self._framer = LineFramer(MAX_SENTENCE_BYTES, ctx.counters)
+        if self.binary:
+            self._decoder = BinaryDecoder(on_text=self._on_text_line, counters=ctx.counters, drops=ctx.drops)
 
     # -- stream --------------------------------------------------------------------------
-    def _init_parsers(self) -> None:
-        self._framer = LineFramer(MAX_SENTENCE_BYTES, self._counters)
-        self._decoder = BinaryDecoder(on_text=self._on_text_line, counters=self._counters)
-
-    def _on_connect(self) -> None:
+    def on_connect(self) -> None:
         if self._rate_cfg is not None or self._output_cfg is not None:
             threading.Thread(target=self._configure, name=f"{self.name}-config", daemon=True).start()
 
-    def _reset_parser(self) -> None:
-        self._framer.reset()
-        self._decoder.reset()
+    def reset(self) -> None:
+        if self._framer is not None:
+            self._framer.reset()
+        if self._decoder is not None:
+            self._decoder.reset()
 
-    def _process(self, data: bytes, t_arrival: float) -> list[Sample]:
-        if self._binary:
+    def feed(self, data: bytes, t_arrival: float) -> list[Sample]:
+        if self._decoder is not None:
             return self._decoder.feed(data, t_arrival)
         out: list[Sample] = []
-        for line in self._framer.feed(data):
+        for line in self._framer.feed(data):  # type: ignore[union-attr]
             if line.count(b"$") > 1 or not line.startswith(b"$"):
                 # resynchronise on the last '$': what precedes it is noise or a cut sentence
                 head, sep, tail = line.rpartition(b"$")
@@ -181,29 +176,25 @@ class Vn100Device(SerialDevice):
     def _on_text_line(self, line: bytes) -> None:
         r = self._parse(line)
         if isinstance(r, Sample):  # ASCII async output while in binary mode: not mixed in
-            self._counters.inc("ascii_data_ignored")
+            self.ctx.counters.inc("ascii_data_ignored")
 
     def _parse(self, line: bytes) -> Sample | VnResponse | None:
         try:
             r = parse_sentence(line)
         except ParseError as e:
-            self._drop(e.reason, e.detail, line)
+            self.ctx.drops.parse_error(e, line)
             return None
         if isinstance(r, VnResponse):
             self._deliver(r)
         return r
 
-    def _drop(self, reason: str, detail: str, raw: bytes) -> None:
-        self._counters.inc(f"drops_{reason}")
-        self._rlog.warning(reason, "%s: dropped (%s: %s): %r", self.name, reason, detail, raw[:300])
-
     # -- commands ------------------------------------------------------------------------
     def _deliver(self, r: VnResponse) -> None:
         p = self._pending
         if r.kind == "ERR":
-            self._counters.inc("device_errors")
-            self._rlog.warning(f"err{r.error_code}", "%s: device reports error %s (%s)", self.name,
-                               r.error_code, r.error_name)
+            self.ctx.counters.inc("device_errors")
+            self.ctx.rlog.warning(f"err{r.error_code}", "%s: device reports error %s (%s)", self.name,
+                                  r.error_code, r.error_name)
         if p is None:
             return
         if r.kind == "ERR" or (r.kind == p.kind and (p.register is None or r.register == p.register)):
@@ -212,17 +203,18 @@ class Vn100Device(SerialDevice):
 
     def _command(self, line: bytes, kind: str, register: int | None, timeout_s: float | None) -> VnResponse:
         timeout = self._timeout if timeout_s is None else timeout_s
+        closed = self.ctx.is_closed
         with self._cmd_lock:
-            if self._closed:
+            if closed():
                 raise DeviceClosed(f"{self.name} is closed")
             p = _Pending(kind, register, threading.Event())
             self._pending = p
             try:
-                self._write(line)
+                self.ctx.write(line)
                 answered = p.event.wait(timeout)
             finally:
                 self._pending = None
-        if self._closed:
+        if closed():
             raise DeviceClosed(f"{self.name} is closed")
         text = line.decode(errors="replace").strip()
         if not answered or p.response is None:
@@ -232,14 +224,10 @@ class Vn100Device(SerialDevice):
             raise VnCommandError(r.error_code, f"{self.name}: {text!r} answered with error {r.error_code} ({r.error_name})")
         return r
 
-    def _on_close(self) -> None:
+    def on_close(self) -> None:
         p = self._pending
         if p is not None:
             p.event.set()
-
-    def send(self, line: bytes) -> None:
-        """Send raw bytes (e.g. a hand-made command ending in CR LF); replies are not awaited."""
-        self._write(line)
 
     def read_register(self, reg: int, timeout_s: float | None = None) -> tuple[str, ...]:
         """``$VNRRG``: the register's fields as text."""
@@ -256,7 +244,7 @@ class Vn100Device(SerialDevice):
     def set_async_output(self, output: str | None = None, rate_hz: float | None = None) -> str:
         """Configure the output type and/or rate (ASCII: registers 6, 7; binary: 75)."""
         done = []
-        if self._binary:
+        if self.binary:
             done.append(self._configure_binary(output, rate_hz))
         else:
             if output is not None:
@@ -291,11 +279,11 @@ class Vn100Device(SerialDevice):
             what = self.set_async_output(self._output_cfg, self._rate_cfg)
             log.info("%s: configured: %s", self.name, what)
         except VnCommandTimeout as e:
-            self._counters.inc("config_no_response")
+            self.ctx.counters.inc("config_no_response")
             log.warning("%s: %s; the device does not answer (listen-only tap?): streaming what it sends "
                         "without configuring it", self.name, e)
         except VnCommandError as e:
-            self._counters.inc("config_errors")
+            self.ctx.counters.inc("config_errors")
             log.error("%s: configuration refused: %s", self.name, e)
         except (DeviceClosed, DeviceNotConnected):
             pass
@@ -367,3 +355,60 @@ class Vn100Device(SerialDevice):
         else:
             summary += "; not saved to flash (lost at power-off)"
         return summary
+
+
+class Vn100Device(SerialDevice):
+    """A VN-100 on a serial link: a :class:`SerialDevice` with a :class:`Vn100Protocol`,
+    whose commands it offers as its own methods.
+
+    Args:
+        url: the device URL.
+        link: the port.
+        protocol: the VN-100 protocol (ASCII or binary).
+    """
+
+    protocol: Vn100Protocol
+
+    def __init__(self, url: str, link: SerialLink, protocol: Vn100Protocol) -> None:
+        super().__init__(url, link, protocol)
+
+    @property
+    def binary(self) -> bool:
+        return self.protocol.binary
+
+    def read_register(self, reg: int, timeout_s: float | None = None) -> tuple[str, ...]:
+        return self.protocol.read_register(reg, timeout_s)
+
+    def write_register(self, reg: int, values: list[str] | tuple[str, ...], timeout_s: float | None = None) -> tuple[str, ...]:
+        return self.protocol.write_register(reg, values, timeout_s)
+
+    def save_settings(self, timeout_s: float | None = None) -> None:
+        self.protocol.save_settings(timeout_s)
+
+    def set_async_output(self, output: str | None = None, rate_hz: float | None = None) -> str:
+        return self.protocol.set_async_output(output, rate_hz)
+
+    def read_mag_compensation(self) -> HardSoftIron:
+        return self.protocol.read_mag_compensation()
+
+    def read_hsi_estimate(self) -> HardSoftIron:
+        return self.protocol.read_hsi_estimate()
+
+    def read_hsi_control(self) -> HsiControl:
+        return self.protocol.read_hsi_control()
+
+    def write_hsi_control(self, ctl: HsiControl) -> HsiControl:
+        return self.protocol.write_hsi_control(ctl)
+
+    def write_mag_compensation(self, cal: HardSoftIron) -> tuple[str, ...]:
+        return self.protocol.write_mag_compensation(cal)
+
+    def write_mag_calibration(self, cal: HardSoftIron, save: bool = False) -> str:
+        return self.protocol.write_mag_calibration(cal, save)
+
+
+def open_vn100(url: str, port: str, baud: int = 115200, binary: bool = False, rate_hz: float | None = None,
+               output: str | None = None, command_timeout_s: float = 1.0, checksum: str = "8") -> Vn100Device:
+    """A :class:`Vn100Device` on ``port`` (path or pyserial URL)."""
+    return Vn100Device(url, SerialLink(port, baud),
+                       Vn100Protocol(binary, rate_hz, output, command_timeout_s, checksum))

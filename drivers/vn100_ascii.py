@@ -41,6 +41,7 @@ from ahrs.quat import euler_deg_to_quat
 from drivers.base import DEFAULT_LIMITS, ParseError, SanityLimits, check_values
 from drivers.checksum import append_checksum, crc16, xor8
 from drivers.sample import Sample
+from drivers.units import GAUSS_TO_UT
 
 __all__ = [
     "ParseError",
@@ -51,6 +52,7 @@ __all__ = [
     "DATA_SENTENCES",
     "ASYNC_OUTPUT_TYPES",
     "ASCII_RATES_HZ",
+    "BAUD_RATES",
     "VN_ERRORS",
     "cmd_read_register",
     "cmd_write_register",
@@ -63,13 +65,13 @@ __all__ = [
     "crc16",
 ]
 
-GAUSS_TO_UT = 100.0
-
 # The VN-100's serial input buffer holds 256 characters; its sentences are shorter.
 MAX_SENTENCE_BYTES = 256
 
 # Async data output type register (6): value -> header (VN-100 user manual, register 6).
 ASYNC_OUTPUT_TYPES: dict[str, int] = {"off": 0, "qmr": 8, "mar": 13, "ymr": 14, "imu": 19}
+# Baud rates of the serial port register (5).
+BAUD_RATES: tuple[int, ...] = (9600, 19200, 38400, 57600, 115200, 128000, 230400, 460800, 921600)
 # Async data output frequency register (7): the accepted values, Hz.
 ASCII_RATES_HZ: tuple[int, ...] = (1, 2, 4, 5, 10, 20, 25, 40, 50, 100, 200)
 

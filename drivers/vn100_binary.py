@@ -39,9 +39,10 @@ from typing import Callable
 import numpy as np
 
 from ahrs.quat import euler_deg_to_quat
-from drivers.base import DEFAULT_LIMITS, Counters, ParseError, RateLimitedLog, SanityLimits, check_values
+from drivers.base import BASE_COUNTERS, DEFAULT_LIMITS, Counters, Drops, ParseError, RateLimitedLog, SanityLimits, check_values
 from drivers.checksum import crc16
 from drivers.sample import Sample
+from drivers.units import GAUSS_TO_UT
 
 __all__ = [
     "SYNC",
@@ -122,7 +123,6 @@ BINARY_OUTPUTS: dict[str, dict[int, tuple[int, ...]]] = {
 _MAX_TEXT = 258  # '$' line plus CR LF
 _SCAN = re.compile(rb"[\xfa$]")
 _PRINTABLE_CRLF = bytes(range(0x20, 0x7F)) + b"\r\n"
-GAUSS_TO_UT = 100.0
 
 
 class _Unknown(Exception):
@@ -197,21 +197,27 @@ class BinaryDecoder:
 
     Args:
         on_text: called with each ``$...\\n`` ASCII line found between packets.
-        counters: where to count (a new :class:`Counters` if None).
+        counters: where to count (a new :class:`Counters` of :data:`BASE_COUNTERS` and
+            :attr:`COUNTERS` if None); it must declare those names.
         limits: sanity limits for readings.
+        drops: the drop helper (a new one on ``counters`` if None).
     """
+
+    COUNTERS: tuple[str, ...] = ("packets", "resync_bytes", "text_lines")  # besides BASE_COUNTERS
 
     def __init__(
         self,
         on_text: Callable[[bytes], None] | None = None,
         counters: Counters | None = None,
         limits: SanityLimits = DEFAULT_LIMITS,
+        drops: Drops | None = None,
     ) -> None:
         self._buf = bytearray()
         self._on_text = on_text
-        self.counters = counters if counters is not None else Counters(())
+        self.counters = counters if counters is not None else Counters((*BASE_COUNTERS, *self.COUNTERS))
         self._limits = limits
-        self._rlog = RateLimitedLog(log)
+        self._rlog = drops.log if drops is not None else RateLimitedLog(log)
+        self._drops = drops if drops is not None else Drops(self.counters, self._rlog, "vn100-binary")
 
     def reset(self) -> None:
         """Forget buffered bytes (after a reconnect)."""
@@ -258,7 +264,7 @@ class BinaryDecoder:
                         self._on_text(line)
                     continue
                 if n - k >= _MAX_TEXT:
-                    c.inc("drops_overlong")
+                    self._drops.drop("overlong", f"'$' line without an end in {_MAX_TEXT} bytes")
                     skipped += 1
                     i = k + 1
                     continue
@@ -267,9 +273,7 @@ class BinaryDecoder:
             try:
                 h = _header(buf, k)
             except _Unknown as e:
-                c.inc("drops_unknown")
-                self._rlog.warning("unknown", "binary packet with a field of unknown size (%s) dropped: %r",
-                                   e, bytes(buf[k : k + 16]))
+                self._drops.drop("unknown", f"binary packet with a field of unknown size ({e})", bytes(buf[k : k + 16]))
                 skipped += 1
                 i = k + 1
                 continue
@@ -297,8 +301,7 @@ class BinaryDecoder:
                     t_arrival = time.monotonic()
                 out.append(self._decode(buf, off, selected, t_arrival))
             except ParseError as e:
-                c.inc(f"drops_{e.reason}")
-                self._rlog.warning(e.reason, "binary packet dropped (%s): %r", e, bytes(buf[k : k + total]))
+                self._drops.parse_error(e, bytes(buf[k : k + total]))
             i = k + total
         if skipped:
             c.inc("resync_bytes", skipped)

@@ -1,0 +1,177 @@
+"""Flow control shared by the drivers (and meant for ``service/`` too).
+
+* :class:`DropOldestQueue`: the bounded FIFO between a producer thread and a consumer;
+  when full the oldest items are dropped (and reported), never the producer blocked.
+* :class:`Backoff`: the delay between attempts to reopen something lost, doubling from a
+  first delay up to a cap, back to the first delay after a success.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from typing import Callable, Generic, Iterable, TypeVar
+
+__all__ = ["DropOldestQueue", "QueueClosed", "Backoff"]
+
+T = TypeVar("T")
+
+
+class QueueClosed(Exception):
+    """``get`` on a closed queue, or on a finished one once it is empty; ``finished`` tells which."""
+
+    def __init__(self, message: str, finished: bool) -> None:
+        super().__init__(message)
+        self.finished = finished
+
+
+class DropOldestQueue(Generic[T]):
+    """Bounded FIFO; when full, the oldest items go to make room for the new ones.
+
+    A second, unbounded *priority* lane (``put_priority``: control messages, replies) is
+    never dropped and is served first.
+
+    Args:
+        maxlen: most items held in the normal lane (> 0).
+        on_drop: called (under the queue's lock: keep it cheap) with the list of items
+            dropped by a ``put``/``put_many``.
+
+    Attributes ``enqueued`` (items put in the normal lane), ``dropped`` (items dropped) and
+    ``high_water`` (most items ever held) are read without the lock (plain ints).
+
+    ``close()`` makes ``get``/``get_many`` raise :class:`QueueClosed` at once (items
+    discarded); ``finish()`` (end of data) lets them return what is left, then raise.
+    """
+
+    def __init__(self, maxlen: int, on_drop: Callable[[list[T]], None] | None = None) -> None:
+        if int(maxlen) != maxlen or maxlen <= 0:
+            raise ValueError(f"maxlen must be a positive integer, got {maxlen!r}")
+        self.maxlen = int(maxlen)
+        self._q: collections.deque[T] = collections.deque()
+        self._prio: collections.deque[T] = collections.deque()
+        self._cond = threading.Condition()
+        self._on_drop = on_drop
+        self._closed = False
+        self._finished = False
+        self.enqueued = 0
+        self.dropped = 0
+        self.high_water = 0
+
+    def put(self, item: T) -> int:
+        """Add one item; returns how many old items were dropped for it (0 or 1)."""
+        return self.put_many((item,))
+
+    def put_many(self, items: Iterable[T]) -> int:
+        """Add items in order; returns how many old items were dropped for them."""
+        with self._cond:
+            before = len(self._q)
+            self._q.extend(items)
+            n = len(self._q)
+            if n == before:
+                return 0
+            self.enqueued += n - before
+            over = n - self.maxlen
+            if over > 0:
+                gone = [self._q.popleft() for _ in range(over)]
+                self.dropped += over
+                if self._on_drop is not None:
+                    self._on_drop(gone)
+                n = self.maxlen
+            else:
+                over = 0
+            if n > self.high_water:
+                self.high_water = n
+            self._cond.notify_all()
+            return over
+
+    def put_priority(self, item: T) -> None:
+        """Add to the priority lane (never dropped, served before the normal lane)."""
+        with self._cond:
+            self._prio.append(item)
+            self._cond.notify_all()
+
+    def get(self, timeout_s: float) -> T | None:
+        """The next item (priority lane first), or None after ``timeout_s`` without one."""
+        got = self.get_many(timeout_s, 1)
+        return got[0] if got else None
+
+    def get_many(self, timeout_s: float, max_items: int = 10_000) -> list[T]:
+        """Up to ``max_items`` items (priority lane first), ``[]`` after ``timeout_s`` without any."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cond:
+            while True:
+                if self._closed:
+                    raise QueueClosed("queue is closed", finished=False)
+                if self._prio or self._q:
+                    out: list[T] = []
+                    while self._prio and len(out) < max_items:
+                        out.append(self._prio.popleft())
+                    while self._q and len(out) < max_items:
+                        out.append(self._q.popleft())
+                    return out
+                if self._finished:
+                    raise QueueClosed("end of data", finished=True)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return []
+                self._cond.wait(remaining)
+
+    def finish(self) -> None:
+        """End of data: ``get`` returns what is left, then raises."""
+        with self._cond:
+            self._finished = True
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        """Discard everything; ``get`` raises from now on."""
+        with self._cond:
+            self._closed = True
+            self._q.clear()
+            self._prio.clear()
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        """Items in the normal lane."""
+        with self._cond:
+            return len(self._q)
+
+
+class Backoff:
+    """Delays between attempts: ``first_s``, doubling (``factor``) up to ``max_s``.
+
+    ``next_delay()`` gives the delay to wait before the next attempt and lengthens the one
+    after; ``reset()`` (after a success) starts again from ``first_s``::
+
+        backoff = Backoff(0.1, 2.0)
+        while not stop.wait(backoff.next_delay()):
+            if try_again():
+                backoff.reset()
+                break
+    """
+
+    def __init__(self, first_s: float, max_s: float, factor: float = 2.0) -> None:
+        for name, v in (("first_s", first_s), ("max_s", max_s), ("factor", factor)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if first_s <= 0.0 or max_s < first_s or factor < 1.0:
+            raise ValueError(f"need 0 < first_s <= max_s and factor >= 1, got first_s={first_s!r}, "
+                             f"max_s={max_s!r}, factor={factor!r}")
+        self.first_s = float(first_s)
+        self.max_s = float(max_s)
+        self.factor = float(factor)
+        self._delay = self.first_s
+
+    @property
+    def delay_s(self) -> float:
+        """The delay ``next_delay()`` will return."""
+        return self._delay
+
+    def next_delay(self) -> float:
+        d = self._delay
+        self._delay = min(d * self.factor, self.max_s)
+        return d
+
+    def reset(self) -> None:
+        self._delay = self.first_s
