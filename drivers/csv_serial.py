@@ -27,10 +27,9 @@ from drivers.base import DEFAULT_LIMITS, ParseError, SanityLimits, check_values
 from drivers.checksum import xor8
 from drivers.framing import LineFramer
 from drivers.sample import Sample
-from drivers.serial_device import Protocol, ProtocolContext, SerialDevice
-from drivers.serial_link import SerialLink
+from drivers.serial_device import Protocol, ProtocolContext
 
-__all__ = ["COLUMNS", "CsvLineParser", "CsvProtocol", "open_csv_serial", "parse_columns"]
+__all__ = ["COLUMNS", "CsvLineParser", "CsvProtocol", "parse_columns"]
 
 COLUMNS: tuple[str, ...] = ("t", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz", "temp", "pres", "_")
 _TRIPLES = (("gyro_rad_s", ("gx", "gy", "gz")), ("accel_m_s2", ("ax", "ay", "az")), ("mag_uT", ("mx", "my", "mz")))
@@ -190,8 +189,3 @@ class CsvProtocol(Protocol):
             out.append(s)
         return out
 
-
-def open_csv_serial(url: str, port: str, baud: int = 115200, columns: tuple[str, ...] | None = None,
-                    rate_hz: float | None = None) -> SerialDevice:
-    """A ``csv+serial`` device on ``port`` (path or pyserial URL)."""
-    return SerialDevice(url, SerialLink(port, baud), CsvProtocol(columns, rate_hz))

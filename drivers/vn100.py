@@ -2,6 +2,9 @@
 
 ``vn100://`` streams ASCII sentences (:mod:`drivers.vn100_ascii`), ``vn100+binary://``
 binary packets (:mod:`drivers.vn100_binary`); command replies are ASCII in both modes.
+:class:`Vn100Protocol` does the parsing and the commands; :class:`Vn100Device` is the
+:class:`~drivers.serial_device.SerialDevice` that runs it and offers its commands as
+methods (both schemes are registered in :mod:`drivers.schemes`).
 
 Configuration is sent only when the URL asks for it (``rate=``, ``output=``), after every
 (re)connect (a power-cycled VN-100 comes back with its saved settings), from a helper
@@ -36,7 +39,6 @@ from drivers.base import DeviceClosed, DeviceNotConnected, ParseError
 from drivers.framing import LineFramer
 from drivers.sample import Sample
 from drivers.serial_device import Protocol, ProtocolContext, SerialDevice
-from drivers.serial_link import SerialLink
 from drivers.units import GAUSS_TO_UT
 from drivers.vn100_ascii import (
     ASYNC_OUTPUT_TYPES,
@@ -49,7 +51,7 @@ from drivers.vn100_ascii import (
 )
 from drivers.vn100_binary import BINARY_OUTPUTS, IMU_RATE_HZ, BinaryDecoder
 
-__all__ = ["Vn100Device", "Vn100Protocol", "open_vn100", "VnCommandError", "VnCommandTimeout", "HsiControl", "REG"]
+__all__ = ["Vn100Device", "Vn100Protocol", "VnCommandError", "VnCommandTimeout", "HsiControl", "REG"]
 
 log = logging.getLogger(__name__)
 
@@ -137,9 +139,10 @@ class Vn100Protocol(Protocol):
 
     def attach(self, ctx: ProtocolContext) -> None:
         super().attach(ctx)
-        self._framer = LineFramer(MAX_SENTENCE_BYTES, ctx.counters)
         if self.binary:
             self._decoder = BinaryDecoder(on_text=self._on_text_line, counters=ctx.counters, drops=ctx.drops)
+        else:
+            self._framer = LineFramer(MAX_SENTENCE_BYTES, ctx.counters)
 
     # -- stream --------------------------------------------------------------------------
     def on_connect(self) -> None:
@@ -369,9 +372,6 @@ class Vn100Device(SerialDevice):
 
     protocol: Vn100Protocol
 
-    def __init__(self, url: str, link: SerialLink, protocol: Vn100Protocol) -> None:
-        super().__init__(url, link, protocol)
-
     @property
     def binary(self) -> bool:
         return self.protocol.binary
@@ -406,9 +406,3 @@ class Vn100Device(SerialDevice):
     def write_mag_calibration(self, cal: HardSoftIron, save: bool = False) -> str:
         return self.protocol.write_mag_calibration(cal, save)
 
-
-def open_vn100(url: str, port: str, baud: int = 115200, binary: bool = False, rate_hz: float | None = None,
-               output: str | None = None, command_timeout_s: float = 1.0, checksum: str = "8") -> Vn100Device:
-    """A :class:`Vn100Device` on ``port`` (path or pyserial URL)."""
-    return Vn100Device(url, SerialLink(port, baud),
-                       Vn100Protocol(binary, rate_hz, output, command_timeout_s, checksum))
