@@ -148,20 +148,31 @@ class Param:
             Its checks are the parameter's range/type checks.
         help: what it means, with its unit.
         default: the value when absent (None: absent means "not set", e.g. leave the
-            device's own setting, or the simulator's default named in ``help``).
+            device's own setting).
+        default_from: instead of ``default``, where the default lives (called when
+            needed), e.g. a settings dataclass's field, so it is written once.
     """
 
     name: str
     parse: Callable[[str], object]
     help: str
     default: object = None
+    default_from: Callable[[], object] | None = None
+
+    def __post_init__(self) -> None:
+        if self.default is not None and self.default_from is not None:
+            raise ValueError(f"parameter {self.name!r}: give default or default_from, not both")
+
+    def default_value(self) -> object:
+        """The value when the parameter is absent."""
+        return self.default_from() if self.default_from is not None else self.default
 
     @property
     def description(self) -> str:
         """``help`` with the default, as error messages and the README show it."""
-        if self.default is None:
+        d = self.default_value()
+        if d is None:
             return self.help
-        d = self.default
         shown = ("1" if d else "0") if isinstance(d, bool) else f"{d:g}" if isinstance(d, float) else str(d)
         return f"{self.help} (default {shown})"
 

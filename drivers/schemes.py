@@ -137,6 +137,17 @@ _SIM_FIELDS = {"rate": "rate_hz", "mag_rate": "mag_rate_hz", "seed": "seed", "sc
                "declination": "declination_deg", "temp": "temp_start_C"}
 
 
+def _sim_default(field: str):  # noqa: ANN202
+    """The simulator's own default of a SimSettings field (written once, there)."""
+
+    def get() -> object:
+        from ahrs.sim import SimSettings
+
+        return getattr(SimSettings(), field)
+
+    return get
+
+
 def _open_sim(spec: DeviceSpec) -> Device:
     from ahrs.sim import SimSettings
     from drivers.sim_device import SimDevice
@@ -160,17 +171,19 @@ def _open_sim(spec: DeviceSpec) -> Device:
 register(Scheme(
     "sim", Address.NONE,
     (
-        Param("rate", float_range(1.0, 10_000.0), "sample rate, Hz (default 200)"),
+        Param("rate", float_range(1.0, 10_000.0), "sample rate, Hz", default_from=_sim_default("rate_hz")),
         Param("mag_rate", float_range(0.0, 10_000.0, lo_open=True), "magnetometer rate, Hz (default: every sample)"),
-        Param("seed", int_range(0, 2**63 - 1), "random seed (default 1)"),
-        Param("scenario", choice(_scenarios), "motion scenario (default mixed)"),
+        Param("seed", int_range(0, 2**63 - 1), "random seed", default_from=_sim_default("seed")),
+        Param("scenario", choice(_scenarios), "motion scenario", default_from=_sim_default("scenario")),
         Param("hard_iron", floats(3), "hard-iron offset b, uT, as bx,by,bz"),
         Param("soft_iron", floats(9), "soft-iron matrix C of M = C (H - b), 9 numbers row-major, symmetric positive "
               "definite"),
-        Param("field", float_range(0.0, 1000.0, lo_open=True), "Earth field strength, uT (default 50)"),
-        Param("dip", float_range(-90.0, 90.0), "inclination, deg (default 66)"),
-        Param("declination", float_range(-180.0, 180.0), "declination, deg (default 0)"),
-        Param("temp", float_range(-100.0, 200.0), "start temperature, deg C (default 25)"),
+        Param("field", float_range(0.0, 1000.0, lo_open=True), "Earth field strength, uT",
+              default_from=_sim_default("field_strength_uT")),
+        Param("dip", float_range(-90.0, 90.0), "inclination, deg", default_from=_sim_default("dip_deg")),
+        Param("declination", float_range(-180.0, 180.0), "declination, deg",
+              default_from=_sim_default("declination_deg")),
+        Param("temp", float_range(-100.0, 200.0), "start temperature, deg C", default_from=_sim_default("temp_start_C")),
         Param("noise", boolean, "sensor noise on/off", default=True),
         Param("realism", boolean, "real-sensor errors on/off: SimSettings.with_realism(), i.e. scale/misalignment, "
               "bias instability, 10 ms magnetometer delay at half rate (unless mag_rate is given), quantisation, "

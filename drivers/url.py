@@ -57,7 +57,7 @@ class DeviceSpec:
         """A parameter's value: as given, else the scheme's declared default."""
         if name in self.params:
             return self.params[name]
-        return self.scheme.param(name).default
+        return self.scheme.param(name).default_value()
 
 
 def examples() -> tuple[str, ...]:
