@@ -3,7 +3,8 @@
 :class:`Daemon` composes, per device, a driver and the filter (:class:`DeviceWorker`, one
 thread each), the Zenoh entities (:class:`DeviceChannel`, one publisher thread each), the
 calibration files (:class:`CalibrationStore`, written by one :class:`BackgroundSaver`) and
-optionally a Rerun sink. :func:`run` is the whole life of the daemon, callable from tests;
+optionally a Rerun sink. Both the Zenoh channel and the Rerun sink are
+:class:`service.output.Sink` s fed by the worker's one output pipeline. :func:`run` is the whole life of the daemon, callable from tests;
 :mod:`service.daemon_cli` only parses arguments and installs signal handlers.
 
 Exit codes (:class:`ExitCode`):
@@ -107,13 +108,12 @@ class Daemon:
         today = self.today or _dt.date.today()
         cfg_dict = config_to_dict(cfg, redact=True)
         common = {k: v for k, v in cfg_dict.items() if k != "devices"}
-        rerun_fn = rerun_text_fn = None
+        rerun_text_fn = None
         if cfg.rerun.spec is not None:
             try:
                 from service.rerun_sink import RerunSink
 
                 self.rerun = RerunSink(cfg.rerun.spec, app_id=cfg.rerun.app_id)
-                rerun_fn = self.rerun.log_step
                 rerun_text_fn = self.rerun.log_text
             except ValueError as e:
                 raise StartupError(ExitCode.CONFIG, f"key 'rerun.spec': {e}") from None
@@ -123,7 +123,7 @@ class Daemon:
         for i, dcfg in enumerate(cfg.devices):
             try:
                 w = DeviceWorker(dcfg, state_dir=cfg.state_dir, commands_enabled=cfg.commands.enabled,
-                                 saver=self.saver, today=today, opener=self.opener, rerun_fn=rerun_fn,
+                                 saver=self.saver, today=today, opener=self.opener, rerun_sink=self.rerun,
                                  rerun_text_fn=rerun_text_fn,
                                  config_dict=dict(common, device=device_to_dict(dcfg, cfg.state_dir)), t0_mono=self.t0)
             except (ValueError, TypeError) as e:
@@ -139,7 +139,8 @@ class Daemon:
             ch = DeviceChannel(self.session, name, w.cfg.key_prefix, binary=w.cfg.encoding == "binary",
                                queue_size=cfg.zenoh.queue_size, publish_imu=w.cfg.publish_imu,
                                status_fn=w.status_snapshot, calibration_fn=w.calibration_snapshot,
-                               config_fn=w.config_snapshot, command_fn=w.submit_command, mounting=w.mounting)
+                               config_fn=w.config_snapshot, command_fn=w.submit_command,
+                               attitude_rate_hz=w.cfg.attitude_rate_hz)
             self.channels[name] = ch
             w.attach(ch)
         self.saver.start()

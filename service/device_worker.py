@@ -1,9 +1,12 @@
-"""One device's thread: read samples, step the filter, hand results to the publishers.
+"""One device's thread: read samples, step the filter, hand one record per step to every sink.
 
 The thread owns the device and the filter: nothing else touches the filter, so commands
-from Zenoh are queued here and executed between two read batches. Everything slow goes
-elsewhere: encoding and putting to the publisher thread (:class:`service.zenoh_io.DeviceChannel`),
-file writes to :class:`service.calstore.BackgroundSaver`, Rerun to its own thread.
+from Zenoh are queued here and executed between two read batches. Each filter step goes
+through the device's :class:`service.output.OutputPipeline` (mounting, compensated field,
+change events, once) and the record to every :class:`service.output.Sink`: the Zenoh
+channel, and the Rerun sink when it is on. Everything slow goes elsewhere: encoding and
+putting to the publisher thread (:class:`service.zenoh_io.DeviceChannel`), file writes to
+:class:`service.calstore.BackgroundSaver`, Rerun to its own buffers and thread.
 
 States (``status.state``):
 
@@ -33,7 +36,7 @@ import math
 import queue
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -43,7 +46,8 @@ from calib.model import HardSoftIron
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration
 from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
 from service.config import DeviceConfig
-from service.payloads import Mounting, calibration_dict
+from service.output import EventKind, Mounting, OutputPipeline, Sink
+from service.payloads import calibration_dict
 
 __all__ = ["DeviceWorker", "COMMANDS", "open_device_default"]
 
@@ -80,7 +84,7 @@ class DeviceWorker:
 
     def __init__(self, cfg: DeviceConfig, *, state_dir: Any, commands_enabled: bool, saver: BackgroundSaver,
                  today: _dt.date | None = None, opener: Callable[[str], Any] = open_device_default,
-                 rerun_fn: Callable[[str, Any, Any], None] | None = None,
+                 rerun_sink: Sink | None = None,
                  rerun_text_fn: Callable[[str, str, str], None] | None = None, config_dict: dict[str, Any] | None = None,
                  t0_mono: float | None = None):
         self.cfg = cfg
@@ -88,10 +92,14 @@ class DeviceWorker:
         self.commands_enabled = commands_enabled
         self.saver = saver
         self.opener = opener
-        self.rerun_fn = rerun_fn if cfg.rerun else None
         self.rerun_text_fn = rerun_text_fn if cfg.rerun else None
         self.config_dict = config_dict or {}
         self.mounting = Mounting(cfg.mounting.quat_wxyz)
+        self.pipeline = OutputPipeline(cfg.name, self.mounting)
+        # the Zenoh channel first (attach), then Rerun: the latency-sensitive sink goes first
+        self._extra_sinks: tuple[Sink, ...] = (rerun_sink,) if rerun_sink is not None and cfg.rerun else ()
+        self.sinks: tuple[Sink, ...] = self._extra_sinks
+        self.sink_errors = 0
         self.store = CalibrationStore(cfg.calibration_path(state_dir))
         self.channel: Any = None
         self._t0 = time.monotonic() if t0_mono is None else t0_mono
@@ -128,8 +136,6 @@ class DeviceWorker:
         self._cal_snapshot: dict[str, Any] = {}
         self._rate_prev: tuple[float, int] = (time.monotonic(), 0)
         self._rate_hz = 0.0
-        self._period = None if cfg.attitude_rate_hz is None else 1.0 / cfg.attitude_rate_hz
-        self._next_pub_t: float | None = None
         self._last_cal_rev = -1
         self._last_cal_pub = -math.inf
         self._next_status = 0.0
@@ -147,7 +153,9 @@ class DeviceWorker:
 
     # -- life cycle (daemon's thread) -------------------------------------------------------
     def attach(self, channel: Any) -> None:
+        """The device's Zenoh channel: its replies, status and calibration, and a sink."""
         self.channel = channel
+        self.sinks = (channel, *self._extra_sinks)
 
     def start(self) -> None:
         self._thread.start()
@@ -451,10 +459,8 @@ class DeviceWorker:
         self.state = "opened"
         f = self.filter
         step = f.step
-        chan = self.channel
-        rerun = self.rerun_fn
-        publish_imu = self.cfg.publish_imu
-        period = self._period
+        record = self.pipeline.step
+        sinks = self.sinks
         name = self.name
         mono_clock = time.monotonic
         wall_clock = time.time
@@ -486,22 +492,17 @@ class DeviceWorker:
                         self._last_temp = s.temp_C
                     if out is not None:
                         self.last_out = out
-                        if period is None:
-                            chan.publish_attitude(out, mono, unix)
-                        else:
-                            # decimation on sample time: publish when due; resync after a
-                            # gap or a time reset so that no burst follows
-                            t = out.t_s
-                            nxt = self._next_pub_t
-                            if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
-                                chan.publish_attitude(out, mono, unix)
-                                if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
-                                    nxt = t
-                                self._next_pub_t = nxt + period
-                    if publish_imu:
-                        chan.publish_imu(s, out, mono, unix)
-                    if rerun is not None:
-                        rerun(name, s, out)
+                    rec = record(s, out, mono, unix)
+                    if rec.events:
+                        self._on_events(rec.events)
+                    for sink in sinks:
+                        try:
+                            sink.write(rec)
+                        except Exception as e:  # noqa: BLE001 - a sink never stops the filter
+                            self.sink_errors += 1
+                            if self.sink_errors <= 3 or self.sink_errors % 1000 == 0:
+                                log.warning("%s: %s failed (%d so far): %s", name, type(sink).__name__,
+                                            self.sink_errors, e)
             elif not getattr(dev, "connected", True):
                 if self.state != "disconnected":
                     self.state = "disconnected"
@@ -514,6 +515,13 @@ class DeviceWorker:
             self._run_commands()
             self._periodic(mono)
         return False
+
+    def _on_events(self, events) -> None:
+        """A calibration status change goes out on ``<prefix>/calibration`` at once (at most
+        10 Hz), as a new revision does."""
+        for ev in events:
+            if ev.kind is EventKind.CALIBRATION:
+                self._last_cal_rev = -1
 
     # -- periodic work (device thread) -----------------------------------------------------------
     def _periodic(self, now: float) -> None:

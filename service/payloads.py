@@ -18,8 +18,8 @@ IMU body ``<3d3d3d3dd`` (104 bytes): t_s, host_mono_s, host_unix_s; gyro_rad_s (
 removed), accel_m_s2, mag_uT (compensated, M = C (H - b)), all in the body frame; temp_C.
 Flags: bit 0 gyro, 1 accel, 2 mag, 3 temp present.
 
-Mounting: the filter runs in the sensor frame; :class:`Mounting` turns its output into the
-body frame (quaternion ``q_wb = q_ws * conj(q_bs)``, vectors ``v_b = R_bs v_s``).
+Attitude and imu messages are formatted from a :class:`service.output.OutputRecord`: the
+mounting (body frame) and the compensated field are applied there, once, for every sink.
 """
 
 from __future__ import annotations
@@ -31,11 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from ahrs.quat import quat_conj, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat
-from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
+from ahrs.types import CalibrationEstimate, CalStatus
+from service.output import OutputRecord
 
 __all__ = [
-    "Mounting",
     "MAGIC",
     "VERSION",
     "MSG_ATTITUDE",
@@ -76,67 +75,35 @@ IMU_TEMP = 1 << 3
 _NAN = float("nan")
 
 
-class Mounting:
-    """Sensor-to-body rotation applied to the filter's output.
-
-    ``q_bs`` rotates sensor vectors into the body frame (``v_b = R(q_bs) v_s``). The filter
-    estimates ``q_ws`` (sensor to world); the body's attitude is ``q_wb = q_ws * conj(q_bs)``
-    (Sola 2017, eq. 13 composition of rotations).
-    """
-
-    def __init__(self, q_bs: tuple[float, float, float, float] | np.ndarray = (1.0, 0.0, 0.0, 0.0)):
-        q = quat_normalize(np.asarray(q_bs, dtype=float))
-        self.identity = bool(abs(q[0]) >= 1.0 - 1e-12)
-        self.q_bs_conj = quat_conj(q)
-        self.R_bs = quat_to_rotmat(q)
-
-    def quat(self, q_ws: np.ndarray) -> np.ndarray:
-        return np.asarray(q_ws, dtype=float) if self.identity else quat_normalize(quat_mul(q_ws, self.q_bs_conj))
-
-    def vec(self, v: np.ndarray | None) -> np.ndarray | None:
-        if v is None:
-            return None
-        return np.asarray(v, dtype=float) if self.identity else self.R_bs @ np.asarray(v, dtype=float)
-
-
 def _f(x: float | None) -> float | None:
     return None if x is None else float(x)
 
 
-def _wrap360(a: float) -> float:
-    a = math.fmod(a, 360.0)
-    return a + 360.0 if a < 0.0 else a
+def attitude_dict(rec: OutputRecord, seq: int) -> dict[str, Any]:
+    """The ``attitude`` message as plain data (the JSON schema, body frame).
 
-
-def attitude_dict(device: str, seq: int, out: AhrsOutput, mount: Mounting, host_mono_s: float,
-                  host_unix_s: float) -> dict[str, Any]:
-    """The ``attitude`` message as plain data (the JSON schema, body frame)."""
-    if mount.identity:
-        q = np.asarray(out.quat, dtype=float)
-        yaw, pitch, roll = float(out.yaw_deg), float(out.pitch_deg), float(out.roll_deg)
-        hmag = float(out.heading_mag_deg)
-        htrue = _f(out.heading_true_deg)
-    else:
-        q = mount.quat(out.quat)
-        yaw, pitch, roll = quat_to_euler_deg(q)
-        hmag = _wrap360(yaw + (float(out.heading_mag_deg) - float(out.yaw_deg)))
-        htrue = None if out.heading_true_deg is None else _wrap360(yaw + (float(out.heading_true_deg) - float(out.yaw_deg)))
+    ``rec`` is an initialised record (:attr:`OutputRecord.initialised`): the mounting is
+    already applied (:mod:`service.output`).
+    """
+    out = rec.out
+    if out is None:
+        raise ValueError("attitude_dict needs an initialised record (the filter gave no output yet)")
     cal = out.calibration
     return {
-        "device": device,
+        "device": rec.device,
         "seq": seq,
-        "t_s": float(out.t_s),
-        "host_mono_s": host_mono_s,
-        "host_unix_s": host_unix_s,
-        "quat_wxyz": [float(c) for c in q],
-        "yaw_deg": yaw,
-        "pitch_deg": pitch,
-        "roll_deg": roll,
-        "heading_mag_deg": hmag,
-        "heading_true_deg": htrue,
+        "t_s": rec.t_s,
+        "host_mono_s": rec.host_mono_s,
+        "host_unix_s": rec.host_unix_s,
+        "quat_wxyz": [float(c) for c in rec.quat_wxyz],
+        "yaw_deg": rec.yaw_deg,
+        "pitch_deg": rec.pitch_deg,
+        "roll_deg": rec.roll_deg,
+        "heading_mag_deg": rec.heading_mag_deg,
+        "heading_true_deg": rec.heading_true_deg,
         "declination_deg": _f(out.declination_deg),
         "sigma_deg": [float(c) for c in out.attitude_sigma_deg],
-        "gyro_bias_rad_s": [float(c) for c in mount.vec(out.gyro_bias_rad_s)],
+        "gyro_bias_rad_s": [float(c) for c in rec.gyro_bias_rad_s],
         "mag_disturbed": bool(out.mag_disturbed),
         "accel_disturbed": bool(out.accel_disturbed),
         "mag_used": bool(out.mag_used),
@@ -167,32 +134,24 @@ def encode_attitude(d: dict[str, Any], binary: bool) -> bytes:
     return head + body
 
 
-def imu_dict(device: str, seq: int, sample: Any, out: AhrsOutput | None, mount: Mounting, host_mono_s: float,
-             host_unix_s: float) -> dict[str, Any]:
+def imu_dict(rec: OutputRecord, seq: int) -> dict[str, Any]:
     """The ``imu`` message: the sample with the current calibration applied, body frame.
 
-    gyro: minus the estimated bias; mag: ``M = C (H - b)``; accel: as measured. Before the
-    filter is initialised (``out`` None) the raw values are sent and ``calibrated`` is false.
+    gyro: minus the estimated bias; mag: ``M = C (H - b)``; accel: as measured (all from
+    the record, :mod:`service.output`). Before the filter is initialised the raw values are
+    sent and ``calibrated`` is false.
     """
-    gyro = None if sample.gyro_rad_s is None else np.asarray(sample.gyro_rad_s, dtype=float)
-    mag = None if sample.mag_uT is None else np.asarray(sample.mag_uT, dtype=float)
-    if out is not None:
-        if gyro is not None:
-            gyro = gyro - np.asarray(out.gyro_bias_rad_s, dtype=float)
-        if mag is not None:
-            cal = out.calibration
-            mag = np.asarray(cal.C, dtype=float) @ (mag - np.asarray(cal.b_uT, dtype=float))
     return {
-        "device": device,
+        "device": rec.device,
         "seq": seq,
-        "t_s": float(sample.t_s),
-        "host_mono_s": host_mono_s,
-        "host_unix_s": host_unix_s,
-        "gyro_rad_s": _list(mount.vec(gyro)),
-        "accel_m_s2": _list(mount.vec(sample.accel_m_s2)),
-        "mag_uT": _list(mount.vec(mag)),
-        "temp_C": _f(sample.temp_C),
-        "calibrated": out is not None,
+        "t_s": rec.t_s,
+        "host_mono_s": rec.host_mono_s,
+        "host_unix_s": rec.host_unix_s,
+        "gyro_rad_s": _list(rec.gyro_rad_s),
+        "accel_m_s2": _list(rec.accel_m_s2),
+        "mag_uT": _list(rec.mag_uT),
+        "temp_C": _f(rec.sample.temp_C),
+        "calibrated": rec.initialised,
     }
 
 

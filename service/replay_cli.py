@@ -19,7 +19,8 @@ config device's explicit ``[devices.filter]`` keys < ``--set`` < ``--no-online-c
 With ``--config`` the device (``--device-name``, default the first) also gives the location
 (``--location``/``--date`` win; ``--date`` alone re-dates the config's location) and the
 start calibration: its calibration file when it exists (``--calibration-in`` wins). The
-device's mounting is not applied: the output is the sensor's attitude.
+device's mounting is applied as in ``ahrsd`` (one output pipeline, :mod:`service.output`):
+the output is the body's attitude, the one ``ahrsd`` publishes and shows in Rerun.
 
 Exit codes: 0 done, 2 bad arguments, configuration or input (the message names the file and
 line), 3 calibration file error.
@@ -31,7 +32,6 @@ it).
 from __future__ import annotations
 
 import argparse
-import csv
 import datetime as dt
 import os
 import sys
@@ -45,12 +45,10 @@ from calib.atomicfile import atomic_text_writer
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
 from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
+from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
+from service.output import Mounting, OutputPipeline
 
 __all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
-
-OUTPUT_COLUMNS = ("t", "qw", "qx", "qy", "qz", "yaw_deg", "pitch_deg", "roll_deg", "heading_deg",
-                  "cal_status", "mag_disturbed", "sigma_n_deg", "sigma_e_deg", "sigma_d_deg")
-
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
@@ -193,17 +191,15 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
                        device=device, config_source=source, calibration_in=cal_in, calibration_from=cal_from)
 
 
-def _fmt(v: float) -> str:
-    return f"{v:.9g}"
-
-
 def replay(args: argparse.Namespace) -> int:
     """Run one replay from parsed arguments (errors as exceptions; :func:`main` maps them)."""
     setup = resolve_setup(args)
     print(f"ahrs-replay: {setup.describe()}", file=sys.stderr)
+    mounting = Mounting()
     if setup.device is not None and not setup.device.mounting.is_identity:
-        print(f"ahrs-replay: note: device {setup.device.name}'s mounting is not applied (the output is the "
-              "sensor's attitude)", file=sys.stderr)
+        mounting = Mounting(setup.device.mounting.quat_wxyz)
+        print(f"ahrs-replay: device {setup.device.name}'s mounting applied: the output is the body's attitude "
+              f"(sensor to body quat_wxyz {[round(float(c), 6) for c in mounting.q_bs]})", file=sys.stderr)
     start = None
     if setup.calibration_in:
         try:
@@ -214,25 +210,16 @@ def replay(args: argparse.Namespace) -> int:
     f = AhrsFilter(setup.settings)
     if start is not None:
         f.load_calibration(start.calibration, field_uT=start.field_uT, bank=start.bank)
-    rows = 0
-    empty = [""] * (len(OUTPUT_COLUMNS) - 1)
+    pipeline = OutputPipeline(setup.device.name if setup.device is not None else "replay", mounting)
     with open(args.input, newline="", encoding="utf-8") as fin, \
             atomic_text_writer(args.output, newline="") as fout:
         reader = RecordingReader(fin, name=args.input)
-        w = csv.writer(fout, lineterminator="\n")
-        w.writerow(OUTPUT_COLUMNS)
+        sink = ReplayCsvWriter(fout)
         for s in reader:
             out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
-            rows += 1
-            if out is None:
-                w.writerow([_fmt(s.t_s)] + empty)
-                continue
-            heading = out.heading_true_deg if out.heading_true_deg is not None else out.heading_mag_deg
-            q = out.quat
-            sg = out.attitude_sigma_deg
-            w.writerow([_fmt(s.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(out.yaw_deg),
-                        _fmt(out.pitch_deg), _fmt(out.roll_deg), _fmt(heading), int(out.calibration.status),
-                        int(out.mag_disturbed), _fmt(sg[0]), _fmt(sg[1]), _fmt(sg[2])])
+            sink.write(pipeline.step(s, out))
+        sink.close()
+    rows = sink.rows
     st = reader.stats
     est = f.calibration_estimate()
     print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "

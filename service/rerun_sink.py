@@ -1,5 +1,10 @@
 """Rerun debugging sink of ``ahrsd``: what the filter believes, shown next to what it measured.
 
+A :class:`service.output.Sink`: it is given the device's :class:`service.output.OutputRecord`
+per step, the same record Zenoh publishes, so the attitude here is the body's (mounting
+applied) and equals the one on ``<prefix>/attitude``; the compensated field and the
+change events (calibration status, disturbance start/end) come from the record too.
+
 Open the result with ``rerun FILE.rrd`` (or stream it live, see :func:`parse_spec`). Every
 entity lives under ``<device>/`` (the device name, with characters other than letters,
 digits, ``_``, ``-`` and ``.`` replaced by ``_``). Timeline: ``sensor_time`` (a duration, the
@@ -11,12 +16,14 @@ entity                                      content
 ==========================================  ==========================================================
 ``<dev>/world``                             ViewCoordinates FRD: the world is NED (static)
 ``<dev>/world/axes``                        N, E, D unit arrows (static)
-``<dev>/world/body``                        Transform3D: body-to-world rotation from ``AhrsOutput.quat``
+``<dev>/world/body``                        Transform3D: body-to-world rotation (the record's
+                                            ``quat_wxyz``: the mounting applied, as on Zenoh)
 ``<dev>/world/body/box``                    Boxes3D: the body, longest along forward (static)
 ``<dev>/world/body/axes``                   F, R, D body axes (static; they turn with the body)
-``<dev>/world/gravity``                     measured gravity ``-R(q) a / g0`` (unit length at rest,
-                                            points down when roll and pitch are right)
-``<dev>/world/field``                       calibrated field in the world ``R(q) C (H - b) / |B_ref|``
+``<dev>/world/gravity``                     measured gravity ``-R(q) a / g0`` (body ``a``; unit length
+                                            at rest, points down when roll and pitch are right)
+``<dev>/world/field``                       calibrated field in the world ``R(q) M / |B_ref|``, ``M``
+                                            the record's ``C (H - b)`` in the body frame
 ``<dev>/world/field_reference``             expected field direction from the reference dip and the
                                             declination (the heading is right when ``field`` lies on
                                             it); a row only when it changes
@@ -28,31 +35,32 @@ entity                                      content
                                             of radius field under ``H = C^-1 M + b`` (centre b)
 ``<dev>/mag/sphere``                        where calibrated readings should lie: sphere of the field
 ``<dev>/mag/current``                       the latest raw and calibrated reading (pose rate)
-``<dev>/series/attitude/euler_deg``         yaw, pitch, roll
+``<dev>/series/attitude/euler_deg``         yaw, pitch, roll of the body
 ``<dev>/series/attitude/sigma_deg``         1-sigma attitude uncertainty about north, east, down
 ``<dev>/series/heading_deg``                heading from magnetic north, and from true north (with a
                                             location only), 0-360
-``<dev>/series/gyro_bias_rad_s``            estimated gyro bias x, y, z
+``<dev>/series/gyro_bias_rad_s``            estimated gyro bias x, y, z, body frame
 ``<dev>/series/calib/hard_iron_uT``         b x, y, z and their 1-sigma
 ``<dev>/series/calib/soft_iron_diag``       C00, C11, C22
 ``<dev>/series/calib/quality``              status (0 uncalibrated .. 3 excellent), coverage (0-1),
                                             residual: RMS of ``|M| - field``, percent of field
 ``<dev>/series/mag/field_uT``               ``|H|`` raw, ``|M|`` calibrated, and the reference field
                                             strength C is scaled to (when known)
-``<dev>/series/mag/innovation_uT``          innovation of the magnetometer update x, y, z
+``<dev>/series/mag/innovation_uT``          innovation of the magnetometer update x, y, z (sensor)
 ``<dev>/series/mag/nis``                    its normalised innovation squared (3 dof)
-``<dev>/series/accel/innovation_m_s2``      innovation of the accelerometer update x, y, z
+``<dev>/series/accel/innovation_m_s2``      innovation of the accelerometer update x, y, z (sensor)
 ``<dev>/series/accel/nis``                  its NIS (3 dof)
 ``<dev>/series/flags``                      0/1: mag_disturbed, accel_disturbed (both latched: set if
                                             any step since the previous row had it), mag_used,
                                             accel_used, at_rest
 ``<dev>/series/temp_C``                     sensor temperature
-``<dev>/log``                               TextLog: :meth:`RerunSink.log_text` lines, and the sink's own
-                                            notes (calibration status changes, disturbance start/end)
+``<dev>/log``                               TextLog: :meth:`RerunSink.log_text` lines, and the record's
+                                            events (calibration status changes, disturbance start/end)
 ==========================================  ==========================================================
 
-Cost: :meth:`RerunSink.log_step` runs at the full sensor rate. When nothing is due it does a
-dictionary look-up and one chained time comparison (well under a microsecond) and returns. Due
+Cost: :meth:`RerunSink.write` runs at the full sensor rate. When nothing is due (and the
+record has no event) it does a dictionary look-up and one chained time comparison (well
+under a microsecond) and returns. Due
 rows are buffered in Python lists and sent every ``series_send_period_s`` as columns
 (``RecordingStream.send_columns``, one call per entity), because one ``log`` call costs
 tens of microseconds and one column send of a hundred rows costs about the same; see
@@ -84,9 +92,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ahrs.quat import rotmat_to_quat
-from ahrs.types import AhrsOutput, CalStatus
 from calib.model import HardSoftIron
-from drivers.sample import Sample
+from service.output import OutputRecord
 
 __all__ = ["RerunSettings", "RerunSink", "SinkSpec", "parse_spec", "viewer_command", "ACCEPTED_SPECS"]
 
@@ -265,20 +272,15 @@ class _Row:
     C = slice(16, 25)  # row-major
     MAG_INNOV = slice(25, 28)
     ACCEL_INNOV = slice(28, 31)
-    ACCEL = slice(31, 34)  # the sample's specific force, body FRD
-    MAG = slice(34, 37)  # the sample's raw field, sensor frame
-    N_VECTOR = 37
+    M_SENSOR = slice(31, 34)  # the record's C (H - b), sensor frame
+    M_BODY = slice(34, 37)  # the same in the body frame
+    ACCEL = slice(37, 40)  # the sample's specific force, body FRD
+    MAG = slice(40, 43)  # the sample's raw field, sensor frame
+    N_VECTOR = 43
 
 
 _NAN3 = np.full(3, math.nan)
 _NAN_OUT = np.full(_Row.ACCEL.start, math.nan)  # every filter-output part of the vector
-
-
-def _fmt(x: object, spec: str, unit: str = "") -> str:
-    try:
-        return format(float(x), spec) + unit
-    except (TypeError, ValueError):
-        return "n/a"
 
 
 def _nan_if_none(x: float | None) -> float:
@@ -325,7 +327,7 @@ class _Device:
     __slots__ = (
         "name", "path", "t_lo", "t_next", "next_pose_t", "next_cloud_t", "next_ellipsoid_t", "next_send_t",
         "mag_dist_seen", "accel_dist_seen", "ring", "ring_n", "ring_i", "rows_s", "rows_v",
-        "last_t", "last_out", "last_status", "last_learning", "last_mag_dist", "last_accel_dist", "last_expected",
+        "last_t", "last_out", "last_expected",
     )
 
     def __init__(self, name: str, path: str, max_points: int) -> None:
@@ -345,11 +347,7 @@ class _Device:
         self.rows_s: list[list[float]] = []
         self.rows_v: list[np.ndarray] = []
         self.last_t: float | None = None
-        self.last_out: AhrsOutput | None = None
-        self.last_status: CalStatus | None = None
-        self.last_learning: str | None = None
-        self.last_mag_dist = False
-        self.last_accel_dist = False
+        self.last_out = None  # the last initialised record's AhrsOutput (calibration for the mag view)
         self.last_expected: np.ndarray | None = None  # last expected-field direction sent
 
     def reset_schedule(self, t: float, send_period_s: float) -> None:
@@ -409,7 +407,7 @@ class RerunSink:
     Thread safety: calls for one device must come from one thread at a time; different
     devices and :meth:`log_text` may be called from other threads.
 
-    Rerun errors never propagate out of :meth:`log_step` / :meth:`log_text`: they are
+    Rerun errors never propagate out of :meth:`write` / :meth:`log_text`: they are
     counted in :attr:`errors` and logged.
     """
 
@@ -451,17 +449,18 @@ class RerunSink:
         log.info("Rerun sink: %s", spec)
 
     # -- public API ---------------------------------------------------------------------
-    def log_step(self, device: str, sample: Sample, out: AhrsOutput | None) -> None:
-        """Called for every sample; costs a time comparison unless something is due."""
-        st = self._devices.get(device)
-        if st is not None:
-            t = sample.t_s
+    def write(self, record: OutputRecord) -> None:
+        """Called for every record; costs a time comparison unless something is due."""
+        st = self._devices.get(record.device)
+        if st is not None and not record.events:
+            t = record.t_s
             if st.t_lo <= t < st.t_next:
+                out = record.out
                 if out is not None and (out.mag_disturbed or out.accel_disturbed):
                     st.mag_dist_seen = st.mag_dist_seen or out.mag_disturbed
                     st.accel_dist_seen = st.accel_dist_seen or out.accel_disturbed
                 return
-        self._slow_step(device, sample, out)
+        self._slow_step(record)
 
     def log_text(self, device: str, level: str, message: str) -> None:
         """A line in ``<device>/log`` at the device's latest sensor time."""
@@ -501,11 +500,12 @@ class RerunSink:
         self.close()
 
     # -- slow path ----------------------------------------------------------------------
-    def _slow_step(self, device: str, sample: Sample, out: AhrsOutput | None) -> None:
+    def _slow_step(self, record: OutputRecord) -> None:
         with self._lock:
             if self._closed:
                 return
-            t = sample.t_s
+            sample, out = record.sample, record.out
+            t = record.t_s
             try:
                 t = float(t)
             except (TypeError, ValueError):
@@ -513,7 +513,7 @@ class RerunSink:
             if not math.isfinite(t):
                 self.dropped_samples += 1
                 return
-            st = self._device(device)
+            st = self._device(record.device)
             if out is not None:
                 st.mag_dist_seen = st.mag_dist_seen or bool(out.mag_disturbed)
                 st.accel_dist_seen = st.accel_dist_seen or bool(out.accel_disturbed)
@@ -530,7 +530,9 @@ class RerunSink:
             # one error, not a retry on every following sample.
             if t >= st.next_pose_t:
                 st.next_pose_t = _next_due(st.next_pose_t, t, self._pose_period_s)
-                self._guarded("pose row", self._pose_row, st, t, sample, out)
+                self._guarded("pose row", self._pose_row, st, t, record)
+            for ev in record.events:
+                self._text(st, "WARN" if ev.warning else "INFO", ev.message, t_s=t)
             if t >= st.next_cloud_t:
                 mag = _finite3(sample.mag_uT)
                 if mag is not None:
@@ -616,9 +618,10 @@ class RerunSink:
             rec.log(f"{p}/{sub}", rr.SeriesLines(names=names), static=True, strict=True)
 
     # -- rows ---------------------------------------------------------------------------
-    def _pose_row(self, st: _Device, t: float, sample: Sample, out: AhrsOutput | None) -> None:
+    def _pose_row(self, st: _Device, t: float, rec: OutputRecord) -> None:
         """Buffer one row (values copied: the records' arrays may be reused by their producer)."""
-        accel = _NAN3 if sample.accel_m_s2 is None else sample.accel_m_s2
+        sample, out = rec.sample, rec.out
+        accel = _NAN3 if rec.accel_m_s2 is None else rec.accel_m_s2
         mag = _NAN3 if sample.mag_uT is None else sample.mag_uT
         temp = _nan_if_none(sample.temp_C)
         if out is None:
@@ -632,43 +635,26 @@ class RerunSink:
             accel_dist = st.accel_dist_seen or bool(out.accel_disturbed)
             st.mag_dist_seen = st.accel_dist_seen = False
             vals = [
-                t, out.yaw_deg, out.pitch_deg, out.roll_deg, out.heading_mag_deg,
-                _nan_if_none(out.heading_true_deg), _nan_if_none(out.declination_deg),
+                t, rec.yaw_deg, rec.pitch_deg, rec.roll_deg, rec.heading_mag_deg,
+                _nan_if_none(rec.heading_true_deg), _nan_if_none(out.declination_deg),
                 int(cal.status), cal.coverage, _nan_if_none(cal.residual_pct), _nan_if_none(cal.field_uT),
                 _nan_if_none(cal.dip_deg),
                 mag_dist, accel_dist, bool(out.mag_used), bool(out.accel_used), bool(out.at_rest),
                 _nan_if_none(out.mag_nis), _nan_if_none(out.accel_nis), temp,
             ]
+            m_sensor, m_body = rec.mag_sensor_uT, rec.mag_uT
+            if m_sensor is None:
+                m_sensor = m_body = _NAN3
             vec = np.concatenate((
-                out.quat, out.attitude_sigma_deg, out.gyro_bias_rad_s, cal.b_uT, cal.b_sigma_uT,
+                rec.quat_wxyz, out.attitude_sigma_deg, rec.gyro_bias_rad_s, cal.b_uT, cal.b_sigma_uT,
                 np.reshape(cal.C, 9), _NAN3 if out.mag_innovation_uT is None else out.mag_innovation_uT,
-                _NAN3 if out.accel_innovation_m_s2 is None else out.accel_innovation_m_s2, accel, mag,
+                _NAN3 if out.accel_innovation_m_s2 is None else out.accel_innovation_m_s2, m_sensor, m_body,
+                accel, mag,
             ))
         if vec.shape != (_Row.N_VECTOR,):
             raise ValueError(f"malformed record at t={t}: {vec.size} values instead of {_Row.N_VECTOR}")
         st.rows_s.append(vals)
         st.rows_v.append(vec.astype(float, copy=False))
-        if out is not None:
-            self._transitions(st, t, out, mag_dist, accel_dist)
-
-    def _transitions(self, st: _Device, t: float, out: AhrsOutput, mag_dist: bool, accel_dist: bool) -> None:
-        cal = out.calibration
-        status = CalStatus(int(cal.status))
-        if status != st.last_status or cal.learning != st.last_learning:
-            before = "none" if st.last_status is None else f"{st.last_status.name} ({st.last_learning})"
-            self._text(st, "INFO", f"calibration {before} -> {status.name} ({cal.learning}); "
-                       f"coverage {_fmt(cal.coverage, '.2f')}, residual {_fmt(cal.residual_pct, '.1f', ' %')}", t_s=t)
-            st.last_status, st.last_learning = status, cal.learning
-        if mag_dist != st.last_mag_dist:
-            self._text(st, "WARN" if mag_dist else "INFO",
-                       "magnetic disturbance flagged (mag_disturbed)" if mag_dist
-                       else "magnetic disturbance cleared", t_s=t)
-            st.last_mag_dist = mag_dist
-        if accel_dist != st.last_accel_dist:
-            self._text(st, "WARN" if accel_dist else "INFO",
-                       "acceleration disturbance flagged (accel_disturbed)" if accel_dist
-                       else "acceleration disturbance cleared", t_s=t)
-            st.last_accel_dist = accel_dist
 
     def _log_mag_view(self, st: _Device, t: float) -> None:
         """Clouds, fitted ellipsoid and calibrated sphere, with the latest calibration."""
@@ -788,13 +774,13 @@ class RerunSink:
         has_out = ok(q)
         C = V[:, _Row.C].reshape(-1, 3, 3)
         H = V[:, _Row.MAG]
-        M = np.einsum("nij,nj->ni", C, H - V[:, _Row.B])  # calib.model: M = C (H - b)
+        M = V[:, _Row.M_SENSOR]  # the record's C (H - b)
         norm_M = np.linalg.norm(M, axis=1)
         field_ref_uT = S[:, _Row.FIELD]
         ref = np.where(np.isfinite(field_ref_uT) & (field_ref_uT > 0), field_ref_uT, norm_M)
         with np.errstate(invalid="ignore", divide="ignore"):
             gravity = -_rotate(q, V[:, _Row.ACCEL]) / STANDARD_GRAVITY_M_S2
-            field = _rotate(q, M) / ref[:, None]
+            field = _rotate(q, V[:, _Row.M_BODY]) / ref[:, None]
         dip = np.radians(S[:, _Row.DIP])
         dec = np.radians(np.where(np.isfinite(S[:, _Row.DECL]), S[:, _Row.DECL], 0.0))
         expected = np.stack((np.cos(dip) * np.cos(dec), np.cos(dip) * np.sin(dec), np.sin(dip)), axis=1)

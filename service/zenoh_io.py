@@ -3,9 +3,10 @@
 * :func:`build_zenoh_config`: ``zenoh.Config`` from :class:`service.config.ZenohConfig`
   (optional passthrough file, then mode / listen / connect / multicast scouting, then the
   ``json5`` key/value pairs).
-* :class:`DeviceChannel`: everything one device has on Zenoh. The device thread only
-  *enqueues* (``publish_*``): a bounded queue with drop-oldest feeds a publisher thread
-  that encodes and puts, so publishing never blocks the filter. Drops are counted per kind
+* :class:`DeviceChannel`: everything one device has on Zenoh, and its
+  :class:`service.output.Sink`. The device thread only *enqueues* (``write(record)``,
+  ``publish_*``): a bounded queue with drop-oldest feeds a publisher thread that encodes
+  and puts, so publishing never blocks the filter. Drops are counted per kind
   (``stats``, published in ``status``). Replies to commands and the liveliness token go
   through a small control queue on the same thread, never dropped.
 
@@ -27,6 +28,7 @@ from typing import Any, Callable
 import zenoh
 
 from service.config import ConfigError, ZenohConfig
+from service.output import OutputRecord
 from service.payloads import attitude_dict, encode_attitude, encode_imu, imu_dict, to_json
 
 __all__ = ["ZenohOpenError", "build_zenoh_config", "open_session", "DeviceChannel", "DropOldestQueue", "JSON", "BINARY"]
@@ -131,16 +133,21 @@ CommandFn = Callable[[str, dict[str, Any], Any], None]  # (name, args, reply han
 
 
 class DeviceChannel:
-    """One device's Zenoh entities and its publisher thread."""
+    """One device's Zenoh entities and its publisher thread; the Zenoh :class:`~service.output.Sink`.
+
+    ``attitude_rate_hz`` decimates ``<prefix>/attitude`` on sample time (None: every
+    initialised record); ``publish_imu`` publishes every record on ``<prefix>/imu``.
+    """
 
     def __init__(self, session: zenoh.Session, device: str, prefix: str, *, binary: bool, queue_size: int,
                  publish_imu: bool, status_fn: SnapshotFn, calibration_fn: SnapshotFn, config_fn: SnapshotFn,
-                 command_fn: CommandFn, mounting: Any):
+                 command_fn: CommandFn, attitude_rate_hz: float | None = None):
         self.session = session
         self.device = device
         self.prefix = prefix
         self.binary = binary
-        self.mounting = mounting
+        self._period = None if attitude_rate_hz is None else 1.0 / float(attitude_rate_hz)
+        self._next_pub_t: float | None = None
         self._status_fn, self._calibration_fn, self._config_fn, self._command_fn = (
             status_fn, calibration_fn, config_fn, command_fn)
         self.queue = DropOldestQueue(queue_size)
@@ -169,12 +176,24 @@ class DeviceChannel:
         self._thread.start()
 
     # -- from the device thread: enqueue only ------------------------------------------
-    def publish_attitude(self, out: Any, host_mono_s: float, host_unix_s: float) -> None:
-        self.queue.put("attitude", (out, host_mono_s, host_unix_s))
-
-    def publish_imu(self, sample: Any, out: Any, host_mono_s: float, host_unix_s: float) -> None:
+    def write(self, record: OutputRecord) -> None:
+        """The sink: queue the record's ``attitude`` (when due) and ``imu`` messages."""
+        if record.out is not None:
+            period = self._period
+            if period is None:
+                self.queue.put("attitude", record)
+            else:
+                # decimation on sample time: publish when due; resync after a gap or a time
+                # reset so that no burst follows
+                t = record.t_s
+                nxt = self._next_pub_t
+                if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
+                    self.queue.put("attitude", record)
+                    if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
+                        nxt = t
+                    self._next_pub_t = nxt + period
         if "imu" in self._pubs:
-            self.queue.put("imu", (sample, out, host_mono_s, host_unix_s))
+            self.queue.put("imu", record)
 
     def publish_calibration(self, d: dict[str, Any]) -> None:
         self.queue.put("calibration", d)
@@ -281,17 +300,13 @@ class DeviceChannel:
 
     def _handle(self, kind: str, payload: Any) -> None:
         if kind == "attitude":
-            out, mono, unix = payload
             seq = self._seq["attitude"]
             self._seq["attitude"] = seq + 1
-            d = attitude_dict(self.device, seq, out, self.mounting, mono, unix)
-            self._pubs["attitude"].put(encode_attitude(d, self.binary))
+            self._pubs["attitude"].put(encode_attitude(attitude_dict(payload, seq), self.binary))
         elif kind == "imu":
-            sample, out, mono, unix = payload
             seq = self._seq["imu"]
             self._seq["imu"] = seq + 1
-            d = imu_dict(self.device, seq, sample, out, self.mounting, mono, unix)
-            self._pubs["imu"].put(encode_imu(d, self.binary))
+            self._pubs["imu"].put(encode_imu(imu_dict(payload, seq), self.binary))
         elif kind in ("calibration", "status"):
             self._pubs[kind].put(to_json(payload))
         elif kind == "alive":

@@ -1,4 +1,5 @@
-"""Wire formats: the JSON schema, the binary layout, mounting applied to the output."""
+"""Wire formats: the JSON schema, the binary layout, mounting applied to the output (by the
+output pipeline, :mod:`service.output`, before the payloads are formatted)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,11 @@ import pytest
 from ahrs.quat import euler_deg_to_quat, quat_mul, quat_to_euler_deg, rotate
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
 from drivers.sample import Sample
+from service.output import Mounting, OutputPipeline
 from service.payloads import (
     ATTITUDE_BODY,
     HEADER,
     IMU_BODY,
-    Mounting,
     attitude_dict,
     calibration_dict,
     decode_binary,
@@ -49,9 +50,18 @@ def _output(q, declination=None, t=12.5) -> AhrsOutput:
                       accel_innovation_m_s2=np.zeros(3), at_rest=False)
 
 
+def _att(out, mount=None, seq=0, mono=0.0, unix=0.0):
+    """The attitude message of one output, through the device's output pipeline."""
+    return attitude_dict(OutputPipeline("imu0", mount).step(Sample(t_s=out.t_s), out, mono, unix), seq)
+
+
+def _imu(sample, out, mount=None, seq=0, mono=0.0, unix=0.0):
+    return imu_dict(OutputPipeline("imu0", mount).step(sample, out, mono, unix), seq)
+
+
 def test_attitude_json_schema_and_binary_round_trip():
     out = _output(euler_deg_to_quat(30.0, 10.0, -5.0), declination=3.0)
-    d = attitude_dict("imu0", 7, out, Mounting(), 100.25, 1.7e9)
+    d = _att(out, Mounting(), 7, 100.25, 1.7e9)
     assert set(d) == ATTITUDE_KEYS
     assert d["yaw_deg"] == pytest.approx(30.0) and d["heading_true_deg"] == pytest.approx(30.0)
     assert d["heading_mag_deg"] == pytest.approx(27.0) and d["cal_status_name"] == "GOOD"
@@ -74,7 +84,7 @@ def test_attitude_json_schema_and_binary_round_trip():
 
 def test_absent_values_are_null_in_json_and_flagged_in_binary():
     out = _output(euler_deg_to_quat(-100.0, 0.0, 0.0))
-    d = attitude_dict("imu0", 0, out, Mounting(), 0.0, 0.0)
+    d = _att(out)
     assert d["heading_true_deg"] is None and d["declination_deg"] is None
     back = decode_binary(encode_attitude(d, binary=True))
     assert back["heading_true_deg"] is None and back["declination_deg"] is None
@@ -87,7 +97,7 @@ def test_mounting_rotates_the_output_into_the_body_frame():
     m = Mounting(q_bs)
     q_ws = euler_deg_to_quat(120.0, 0.0, 0.0)  # the sensor's x axis points 120 deg east of north
     out = _output(q_ws, declination=2.0)
-    d = attitude_dict("imu0", 0, out, m, 0.0, 0.0)
+    d = _att(out, m)
     assert d["yaw_deg"] == pytest.approx(30.0)  # so the body's nose points 30 deg
     assert d["heading_true_deg"] == pytest.approx(30.0) and d["heading_mag_deg"] == pytest.approx(28.0)
     # any body vector maps to the same world vector as the sensor vector it came from
@@ -95,11 +105,11 @@ def test_mounting_rotates_the_output_into_the_body_frame():
     np.testing.assert_allclose(rotate(np.array(d["quat_wxyz"]), rotate(q_bs, v_s)), rotate(q_ws, v_s), atol=1e-12)
     np.testing.assert_allclose(d["gyro_bias_rad_s"], rotate(q_bs, out.gyro_bias_rad_s), atol=1e-12)
     # identity mounting changes nothing
-    d0 = attitude_dict("imu0", 0, out, Mounting(), 0.0, 0.0)
+    d0 = _att(out, Mounting())
     np.testing.assert_allclose(d0["quat_wxyz"], q_ws)
     # a composed mounting (pitch and roll too) is still consistent
     q_bs2 = euler_deg_to_quat(10.0, 20.0, 30.0)
-    d2 = attitude_dict("imu0", 0, out, Mounting(q_bs2), 0.0, 0.0)
+    d2 = _att(out, Mounting(q_bs2))
     np.testing.assert_allclose(quat_mul(np.array(d2["quat_wxyz"]), q_bs2), q_ws, atol=1e-12)
 
 
@@ -108,7 +118,7 @@ def test_imu_message_is_calibrated_and_in_the_body_frame():
     s = Sample(t_s=1.0, gyro_rad_s=np.array([0.11, -0.02, 0.303]), accel_m_s2=np.array([0.0, 0.0, -9.81]),
                mag_uT=np.array([30.0, 5.0, 40.0]), temp_C=None)
     out = _output(euler_deg_to_quat(0, 0, 0))
-    d = imu_dict("imu0", 3, s, out, Mounting(q_bs), 5.0, 6.0)
+    d = _imu(s, out, Mounting(q_bs), 3, 5.0, 6.0)
     np.testing.assert_allclose(d["gyro_rad_s"], [0.1, -0.0, -0.3], atol=1e-12)  # bias removed, y/z flipped
     np.testing.assert_allclose(d["accel_m_s2"], [0.0, 0.0, 9.81], atol=1e-12)
     M = np.diag([1.1, 0.9, 1.0]) @ (np.array([30.0, 5.0, 40.0]) - [10.0, -5.0, 3.0])
@@ -119,7 +129,7 @@ def test_imu_message_is_calibrated_and_in_the_body_frame():
     back = decode_binary(raw)
     assert back["type"] == "imu" and back["seq"] == 3 and back["temp_C"] is None
     np.testing.assert_allclose(back["mag_uT"], d["mag_uT"])
-    d_raw = imu_dict("imu0", 0, Sample(t_s=0.0, mag_uT=np.array([1.0, 2.0, 3.0])), None, Mounting(), 0.0, 0.0)
+    d_raw = _imu(Sample(t_s=0.0, mag_uT=np.array([1.0, 2.0, 3.0])), None, Mounting())
     assert d_raw["gyro_rad_s"] is None and d_raw["mag_uT"] == [1.0, 2.0, 3.0] and not d_raw["calibrated"]
     assert decode_binary(encode_imu(d_raw, binary=True))["gyro_rad_s"] is None
 
@@ -135,7 +145,7 @@ def test_calibration_message_and_non_finite_numbers():
 def test_decoder_rejects_foreign_or_truncated_payloads():
     with pytest.raises(ValueError, match="magic"):
         decode_binary(b'{"json": 1}')
-    d = attitude_dict("imu0", 0, _output(euler_deg_to_quat(0, 0, 0)), Mounting(), 0.0, 0.0)
+    d = _att(_output(euler_deg_to_quat(0, 0, 0)))
     raw = encode_attitude(d, binary=True)
     with pytest.raises(ValueError, match="bytes"):
         decode_binary(raw[:-4])

@@ -2,7 +2,8 @@
 
 Synthetic records: a body turning in a known field, seen by a magnetometer with known
 hard/soft iron; the AhrsOutput records are built directly from the truth, so every value
-read back can be checked against what was logged.
+read back can be checked against what was logged. They reach the sink as the daemon's do,
+through an output pipeline (:mod:`service.output`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from rerun.chunk import RrdReader
 from ahrs.quat import euler_deg_to_quat, quat_to_rotmat
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
 from drivers.sample import Sample
+from service.output import OutputPipeline
 from service.rerun_sink import RerunSettings, RerunSink, parse_spec, raw_ellipsoid, viewer_command
 
 FIELD_UT = 50.0
@@ -69,6 +71,12 @@ def synthetic(duration_s: float, rate_hz: float, mag_every: int = 2, t0: float =
     return records
 
 
+def feed(sink: RerunSink, pipeline: OutputPipeline, records) -> None:
+    """(Sample, AhrsOutput) pairs through the device's pipeline into the sink."""
+    for sample, out in records:
+        sink.write(pipeline.step(sample, out))
+
+
 def read_rrd(path: Path) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, int], RrdReader]:
     """Temporal rows per entity as (sensor_time_s, {component: value}), static row counts."""
     rows: dict[str, list[tuple[float, dict]]] = defaultdict(list)
@@ -102,9 +110,9 @@ def recording(tmp_path_factory):
     records = synthetic(4.0, 200.0, disturbed_at={301})
     sink = RerunSink(f"save:{path}", app_id="ahrsd-test", recording_id="test-rec", settings=settings)
     sink.log_text("imu0", "info", "sink test started")
-    for sample, out in records:
-        sink.log_step("imu0", sample, out)
-    sink.log_step("imu0", Sample(t_s=math.nan), None)  # dropped and counted
+    pipe = OutputPipeline("imu0")
+    feed(sink, pipe, records)
+    feed(sink, pipe, [(Sample(t_s=math.nan), None)])  # dropped and counted
     sink.log_text("imu0", "warning", "sink test finished")
     sink.close()
     rows, static, reader = read_rrd(path)
@@ -275,14 +283,12 @@ def test_spawned_viewer_binds_loopback_only():
 def test_close_idempotent_and_logging_after_close_ignored(tmp_path):
     path = tmp_path / "tmp.rrd"
     sink = RerunSink(f"save:{path}")
-    records = synthetic(1.0, 100.0)
-    for s, o in records:
-        sink.log_step("dev", s, o)
+    pipe = OutputPipeline("dev")
+    feed(sink, pipe, synthetic(1.0, 100.0))
     sink.close()
     size = path.stat().st_size
     sink.close()
-    for s, o in synthetic(1.0, 100.0, t0=1.0):
-        sink.log_step("dev", s, o)
+    feed(sink, pipe, synthetic(1.0, 100.0, t0=1.0))
     sink.log_text("dev", "info", "late")
     sink.close()
     assert sink.closed and sink.errors == 0
@@ -294,12 +300,11 @@ def test_close_idempotent_and_logging_after_close_ignored(tmp_path):
 def test_two_devices_time_reset_and_no_filter_output(tmp_path):
     path = tmp_path / "tmp.rrd"
     with RerunSink(f"save:{path}", settings=RerunSettings(series_send_period_s=0.5)) as sink:
-        for s, o in synthetic(2.0, 100.0, t0=100.0):
-            sink.log_step("imu/a b", s, o)  # sanitised to imu_a_b
-        for s, o in synthetic(1.0, 100.0, t0=0.0):  # time went back (replay restarted)
-            sink.log_step("imu/a b", s, o)
-        for s, _ in synthetic(1.0, 100.0):
-            sink.log_step("imu1", s, None)  # filter not initialised yet: sensor rows only
+        pipe = OutputPipeline("imu/a b")  # sanitised to imu_a_b
+        feed(sink, pipe, synthetic(2.0, 100.0, t0=100.0))
+        feed(sink, pipe, synthetic(1.0, 100.0, t0=0.0))  # time went back (replay restarted)
+        # filter not initialised yet: sensor rows only
+        feed(sink, OutputPipeline("imu1"), [(s, None) for s, _ in synthetic(1.0, 100.0)])
     assert sink.errors == 0
     rows, _, reader = read_rrd(path)
     body_t = [t for t, _ in rows["/imu_a_b/world/body"]]
@@ -319,8 +324,7 @@ def test_malformed_records_are_counted_not_fatal(tmp_path):
            80: lambda o: dataclasses.replace(o, calibration=dataclasses.replace(o.calibration, coverage="bad")),
            110: lambda o: dataclasses.replace(o, quat=np.array([math.nan, 0.0, 0.0, 0.0]))}
     with RerunSink(f"save:{path}", settings=RerunSettings(pose_rate_hz=1000.0)) as sink:
-        for k, (s, o) in enumerate(records):
-            sink.log_step("imu0", s, bad[k](o) if k in bad else o)
+        feed(sink, OutputPipeline("imu0"), [(s, bad[k](o) if k in bad else o) for k, (s, o) in enumerate(records)])
     assert sink.errors == 2  # the NaN quaternion is no error: that row just has no pose
     rows, _, _ = read_rrd(path)
     assert len(rows["/imu0/world/body"]) == len(records) - 3
@@ -355,8 +359,7 @@ def test_connect_streams_to_a_loopback_server(tmp_path):
         else:
             pytest.fail("rerun server did not start")
         with RerunSink(f"connect:rerun+http://127.0.0.1:{port}/proxy", recording_id="conn") as sink:
-            for s, o in synthetic(1.0, 100.0):
-                sink.log_step("imu0", s, o)
+            feed(sink, OutputPipeline("imu0"), synthetic(1.0, 100.0))
         assert sink.errors == 0
         rows: dict = {}
         while time.monotonic() < deadline:

@@ -1,0 +1,57 @@
+"""The ``ahrs-replay`` output writer: one CSV row per :class:`service.output.OutputRecord`.
+
+Columns (:data:`OUTPUT_COLUMNS`): ``t,qw,qx,qy,qz,yaw_deg,pitch_deg,roll_deg,heading_deg,
+cal_status,mag_disturbed,sigma_n_deg,sigma_e_deg,sigma_d_deg``. The attitude is the
+record's, the body's (the mounting applied, as on Zenoh and in Rerun); the cells after
+``t`` are empty before the filter is initialised. ``heading_deg`` is the true heading when
+a location is known, else the magnetic heading; ``sigma_*_deg`` the 1-sigma attitude
+uncertainty about the world's north, east and down axes. Numbers are written with 9
+significant digits.
+"""
+
+from __future__ import annotations
+
+import csv
+from typing import TextIO
+
+from service.output import OutputRecord
+
+__all__ = ["OUTPUT_COLUMNS", "ReplayCsvWriter"]
+
+OUTPUT_COLUMNS = ("t", "qw", "qx", "qy", "qz", "yaw_deg", "pitch_deg", "roll_deg", "heading_deg",
+                  "cal_status", "mag_disturbed", "sigma_n_deg", "sigma_e_deg", "sigma_d_deg")
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.9g}"
+
+
+class ReplayCsvWriter:
+    """A :class:`service.output.Sink` writing rows to an open text file (header first).
+
+    ``close`` flushes; the file itself belongs to the caller (``ahrs-replay`` writes it
+    atomically).
+    """
+
+    def __init__(self, f: TextIO):
+        self._f = f
+        self._w = csv.writer(f, lineterminator="\n")
+        self._empty = [""] * (len(OUTPUT_COLUMNS) - 1)
+        self._w.writerow(OUTPUT_COLUMNS)
+        self.rows = 0
+
+    def write(self, record: OutputRecord) -> None:
+        out = record.out
+        self.rows += 1
+        if out is None:
+            self._w.writerow([_fmt(record.t_s)] + self._empty)
+            return
+        heading = record.heading_true_deg if record.heading_true_deg is not None else record.heading_mag_deg
+        q = record.quat_wxyz
+        sg = out.attitude_sigma_deg
+        self._w.writerow([_fmt(record.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(record.yaw_deg),
+                          _fmt(record.pitch_deg), _fmt(record.roll_deg), _fmt(heading), int(out.calibration.status),
+                          int(out.mag_disturbed), _fmt(sg[0]), _fmt(sg[1]), _fmt(sg[2])])
+
+    def close(self) -> None:
+        self._f.flush()
