@@ -36,7 +36,7 @@ import math
 import queue
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import numpy as np
 

@@ -50,10 +50,13 @@ class Mounting:
         self.identity = bool(abs(q[0]) >= 1.0 - 1e-12)
         self.q_bs = q
         self.q_bs_conj = quat_conj(q)
+        self._q_bs_conj = tuple(float(c) for c in self.q_bs_conj)  # float arithmetic in quat_mul
         self.R_bs = quat_to_rotmat(q)
 
     def quat(self, q_ws: np.ndarray) -> np.ndarray:
-        return np.asarray(q_ws, dtype=float) if self.identity else quat_normalize(quat_mul(q_ws, self.q_bs_conj))
+        if self.identity:
+            return np.asarray(q_ws, dtype=float)
+        return quat_normalize(quat_mul(np.asarray(q_ws, dtype=float).tolist(), self._q_bs_conj))
 
     def vec(self, v: np.ndarray | None) -> np.ndarray | None:
         if v is None:
@@ -92,9 +95,18 @@ class Event:
     status: CalStatus | None = None
 
 
-@dataclass(frozen=True, slots=True)
+_UNSET = object()
+
+
 class OutputRecord:
     """One step of one device, as published: the body frame, mounting applied.
+
+    Read-only by convention (plain slots: a frozen dataclass costs microseconds per step).
+    The sample's vectors (``gyro_rad_s``, ``accel_m_s2``, ``mag_uT``, ``mag_sensor_uT``)
+    are computed on first use and kept, so a record nobody asks them of (the default
+    daemon publishes the attitude only) costs nothing for them, and the sinks that do ask
+    share one computation (two sinks asking at the same moment from two threads both get
+    the same value: the inputs are the record's own).
 
     Attributes:
         device: device name.
@@ -104,12 +116,13 @@ class OutputRecord:
         sample: the sample as read (sensor frame, raw).
         out: the filter's output (sensor frame: calibration, innovations, aiding records),
             None before the filter is initialised.
-        quat_wxyz: body (FRD) to world (NED); None before initialisation, as every
-            attitude field.
+        quat_wxyz: body (FRD) to world (NED), scalar part >= 0; None before
+            initialisation, as every attitude field.
         yaw_deg, pitch_deg, roll_deg: ZYX angles of ``quat_wxyz``, deg.
         heading_mag_deg, heading_true_deg: the body's heading from magnetic / true north,
             0-360 (true: None without a location).
         gyro_bias_rad_s: estimated gyro bias, body frame.
+        events: the changes at this step (:class:`Event`), usually none.
         gyro_rad_s: the sample's rate minus the estimated bias (raw before
             initialisation), body frame; None without a gyro reading.
         accel_m_s2: the sample's specific force, body frame.
@@ -117,32 +130,79 @@ class OutputRecord:
             initialisation); None without a reading.
         mag_sensor_uT: ``M = C (H - b)`` in the sensor frame; None before initialisation
             or without a reading.
-        events: the changes at this step (:class:`Event`), usually none.
     """
 
-    device: str
-    t_s: float
-    host_mono_s: float | None
-    host_unix_s: float | None
-    sample: Sample
-    out: AhrsOutput | None
-    quat_wxyz: np.ndarray | None
-    yaw_deg: float | None
-    pitch_deg: float | None
-    roll_deg: float | None
-    heading_mag_deg: float | None
-    heading_true_deg: float | None
-    gyro_bias_rad_s: np.ndarray | None
-    gyro_rad_s: np.ndarray | None
-    accel_m_s2: np.ndarray | None
-    mag_uT: np.ndarray | None
-    mag_sensor_uT: np.ndarray | None
-    events: tuple[Event, ...] = ()
+    __slots__ = ("device", "t_s", "host_mono_s", "host_unix_s", "sample", "out", "quat_wxyz", "yaw_deg",
+                 "pitch_deg", "roll_deg", "heading_mag_deg", "heading_true_deg", "gyro_bias_rad_s", "events",
+                 "_mounting", "_gyro", "_accel", "_mag", "_mag_sensor")
+
+    def __init__(self, device: str, t_s: float, host_mono_s: float | None, host_unix_s: float | None,
+                 sample: Sample, out: AhrsOutput | None, mounting: Mounting, quat_wxyz: np.ndarray | None = None,
+                 yaw_deg: float | None = None, pitch_deg: float | None = None, roll_deg: float | None = None,
+                 heading_mag_deg: float | None = None, heading_true_deg: float | None = None,
+                 gyro_bias_rad_s: np.ndarray | None = None, events: tuple[Event, ...] = ()):
+        self.device = device
+        self.t_s = t_s
+        self.host_mono_s = host_mono_s
+        self.host_unix_s = host_unix_s
+        self.sample = sample
+        self.out = out
+        self.quat_wxyz = quat_wxyz
+        self.yaw_deg = yaw_deg
+        self.pitch_deg = pitch_deg
+        self.roll_deg = roll_deg
+        self.heading_mag_deg = heading_mag_deg
+        self.heading_true_deg = heading_true_deg
+        self.gyro_bias_rad_s = gyro_bias_rad_s
+        self.events = events
+        self._mounting = mounting
+        self._gyro = self._accel = self._mag = self._mag_sensor = _UNSET
+
+    def __repr__(self) -> str:
+        return (f"OutputRecord(device={self.device!r}, t_s={self.t_s!r}, initialised={self.initialised}, "
+                f"yaw_deg={self.yaw_deg!r}, events={len(self.events)})")
 
     @property
     def initialised(self) -> bool:
         """The filter gave an output at this step (the attitude fields are set)."""
         return self.out is not None
+
+    @property
+    def gyro_rad_s(self) -> np.ndarray | None:
+        v = self._gyro
+        if v is _UNSET:
+            g = self.sample.gyro_rad_s
+            if g is not None and self.out is not None:
+                g = np.asarray(g, dtype=float) - np.asarray(self.out.gyro_bias_rad_s, dtype=float)
+            v = self._gyro = self._mounting.vec(g)
+        return v
+
+    @property
+    def accel_m_s2(self) -> np.ndarray | None:
+        v = self._accel
+        if v is _UNSET:
+            v = self._accel = self._mounting.vec(self.sample.accel_m_s2)
+        return v
+
+    @property
+    def mag_sensor_uT(self) -> np.ndarray | None:
+        v = self._mag_sensor
+        if v is _UNSET:
+            H = self.sample.mag_uT
+            if H is None or self.out is None:
+                v = None
+            else:  # calib.model's M = C (H - b), with the filter's current C and b
+                cal = self.out.calibration
+                v = np.asarray(cal.C, dtype=float) @ (np.asarray(H, dtype=float) - np.asarray(cal.b_uT, dtype=float))
+            self._mag_sensor = v
+        return v
+
+    @property
+    def mag_uT(self) -> np.ndarray | None:
+        v = self._mag
+        if v is _UNSET:
+            v = self._mag = self._mounting.vec(self.sample.mag_uT if self.out is None else self.mag_sensor_uT)
+        return v
 
 
 def _wrap360(a: float) -> float:
@@ -175,19 +235,8 @@ class OutputPipeline:
     def step(self, sample: Sample, out: AhrsOutput | None, host_mono_s: float | None = None,
              host_unix_s: float | None = None) -> OutputRecord:
         mount = self.mounting
-        gyro = sample.gyro_rad_s
-        mag = sample.mag_uT
         if out is None:
-            return OutputRecord(
-                self.device, float(sample.t_s), host_mono_s, host_unix_s, sample, None,
-                None, None, None, None, None, None, None,
-                mount.vec(gyro), mount.vec(sample.accel_m_s2), mount.vec(mag), None)
-        if gyro is not None:
-            gyro = np.asarray(gyro, dtype=float) - np.asarray(out.gyro_bias_rad_s, dtype=float)
-        cal = out.calibration
-        m_sensor = None
-        if mag is not None:
-            m_sensor = np.asarray(cal.C, dtype=float) @ (np.asarray(mag, dtype=float) - np.asarray(cal.b_uT, dtype=float))
+            return OutputRecord(self.device, float(sample.t_s), host_mono_s, host_unix_s, sample, None, mount)
         if mount.identity:
             q = np.asarray(out.quat, dtype=float)
             yaw, pitch, roll = float(out.yaw_deg), float(out.pitch_deg), float(out.roll_deg)
@@ -200,16 +249,14 @@ class OutputPipeline:
             hmag = _wrap360(yaw + (float(out.heading_mag_deg) - float(out.yaw_deg)))
             htrue = (None if out.heading_true_deg is None
                      else _wrap360(yaw + (float(out.heading_true_deg) - float(out.yaw_deg))))
-        status = cal.status
-        if (status != self._status or cal.learning != self._learning or out.mag_disturbed != self._mag_dist
+        cal = out.calibration
+        if (cal.status != self._status or cal.learning != self._learning or out.mag_disturbed != self._mag_dist
                 or out.accel_disturbed != self._accel_dist):
             events = self._events(out)
         else:
             events = ()
-        return OutputRecord(
-            self.device, float(sample.t_s), host_mono_s, host_unix_s, sample, out,
-            q, yaw, pitch, roll, hmag, htrue, mount.vec(out.gyro_bias_rad_s),
-            mount.vec(gyro), mount.vec(sample.accel_m_s2), mount.vec(m_sensor), m_sensor, events)
+        return OutputRecord(self.device, float(sample.t_s), host_mono_s, host_unix_s, sample, out, mount,
+                            q, yaw, pitch, roll, hmag, htrue, mount.vec(out.gyro_bias_rad_s), events)
 
     def _events(self, out: AhrsOutput) -> tuple[Event, ...]:
         t = float(out.t_s)

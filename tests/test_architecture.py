@@ -1,5 +1,7 @@
 """The wall: ahrs/ and calib/ know no I/O (drivers, service, serial, zenoh, rerun) and read
-no clock; drivers/ know no filter. Checked statically (AST) and at run time (sys.modules)."""
+no clock; drivers/ know no filter; the output sinks (Zenoh, Rerun, the replay CSV) and the
+output pipeline know the filter only through its types. Checked statically (AST) and at run
+time (sys.modules)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,12 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 IO_MODULES = {"drivers", "service", "serial", "zenoh", "rerun", "socket", "scipy"}
 CLOCK_CALLS = {"now", "utcnow", "today", "time", "monotonic", "perf_counter", "time_ns", "monotonic_ns"}
+# The output pipeline and every sink: they format an OutputRecord, they do not reach into
+# the filter. From ahrs/ they may read the types (AhrsOutput, CalStatus...) and the
+# quaternion helpers, nothing else.
+SINK_MODULES = ("service/output.py", "service/payloads.py", "service/zenoh_io.py", "service/rerun_sink.py",
+                "service/csv_sink.py")
+SINK_ALLOWED_AHRS = {"ahrs.types", "ahrs.quat"}
 
 
 def _imports_and_calls(path: pathlib.Path):
@@ -71,6 +79,47 @@ def test_importing_the_core_loads_no_io_module():
         "import sys, ahrs.filter, ahrs.sim, calib.fit, calib.persistence, calib.temperature, calib.linear;"
         "bad=[m for m in ('serial','zenoh','rerun','drivers','service') if m in sys.modules];"
         "print(','.join(bad))"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == ""
+
+
+def _ahrs_imports(source: str, filename: str = "<source>"):
+    """(line, module) of every import from the ahrs package, ``from ahrs import x`` as ``ahrs.x``."""
+    for node in ast.walk(ast.parse(source, filename=filename)):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "ahrs":
+                    yield node.lineno, a.name
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").split(".")[0] == "ahrs":
+            if node.module == "ahrs":
+                for a in node.names:
+                    yield node.lineno, f"ahrs.{a.name}"
+            else:
+                yield node.lineno, node.module
+
+
+def test_sinks_do_not_import_the_filter_internals():
+    out = []
+    for rel in SINK_MODULES:
+        path = ROOT / rel
+        assert path.exists(), rel
+        for line, name in _ahrs_imports(path.read_text(), rel):
+            if name not in SINK_ALLOWED_AHRS:
+                out.append(f"{rel}:{line} imports {name}")
+    assert out == []
+    # the check sees both import forms
+    assert list(_ahrs_imports("from ahrs.filter import AhrsFilter\nfrom ahrs import aiding\nimport ahrs.models\n")) \
+        == [(1, "ahrs.filter"), (2, "ahrs.aiding"), (3, "ahrs.models")]
+
+
+def test_importing_the_sinks_loads_no_filter_module():
+    mods = ",".join(m[:-3].replace("/", ".") for m in SINK_MODULES)
+    code = (
+        f"import sys, {mods};"
+        "bad=[m for m in sys.modules if m in ('ahrs.filter','ahrs.calibrator','ahrs.calhealth','ahrs.models',"
+        "'ahrs.index') or (m.startswith('ahrs.aiding.') and m != 'ahrs.aiding.record')];"
+        "print(','.join(sorted(bad)))"
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert res.stdout.strip() == ""

@@ -1,7 +1,8 @@
-"""What the Rerun sink costs the filter loop: time per ``RerunSink.log_step`` call.
+"""What the Rerun sink costs the filter loop: time per ``RerunSink.write`` call.
 
-Feeds precomputed synthetic (Sample, AhrsOutput) records at 200 Hz and 800 Hz of sensor
-time into a sink writing a real .rrd (default RerunSettings), and prints the cost per call
+Feeds precomputed synthetic (Sample, AhrsOutput) steps, turned into output records by the
+device's pipeline (``service.output``) beforehand, at 200 Hz and 800 Hz of sensor time
+into a sink writing a real .rrd (default RerunSettings), and prints the cost per call
 averaged over every call (due and not due), the cost of a call when nothing is due (the
 fast path), the worst single call, all compared with a 100 us filter step budget (the
 target: logging under 10 % of it).
@@ -30,6 +31,7 @@ import rerun as rr  # noqa: E402
 from ahrs.quat import euler_deg_to_quat, quat_to_rotmat  # noqa: E402
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus  # noqa: E402
 from drivers.sample import Sample  # noqa: E402
+from service.output import OutputPipeline, OutputRecord  # noqa: E402
 from service.rerun_sink import RerunSettings, RerunSink  # noqa: E402
 
 BUDGET_US = 100.0
@@ -37,11 +39,13 @@ C_TRUE = np.array([[1.10, 0.05, 0.00], [0.05, 0.92, 0.03], [0.00, 0.03, 1.02]])
 B_TRUE = np.array([12.0, -7.0, 20.0])
 
 
-def records(seconds: float, rate_hz: float) -> list[tuple[Sample, AhrsOutput]]:
-    """A body turning in a 50 uT field; AhrsOutput built from the truth (no filter cost)."""
+def records(seconds: float, rate_hz: float) -> list[OutputRecord]:
+    """A body turning in a 50 uT field; AhrsOutput built from the truth (no filter cost),
+    through the output pipeline (its cost not counted here either)."""
     m_world = 50.0 * np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])
     C_inv = np.linalg.inv(C_TRUE)
     out_list = []
+    pipe = OutputPipeline("imu0")
     for k in range(int(seconds * rate_hz)):
         t = k / rate_hz
         yaw, pitch, roll = (30.0 * t) % 360.0, 15.0 * math.sin(0.5 * t), 25.0 * math.sin(0.9 * t)
@@ -58,26 +62,26 @@ def records(seconds: float, rate_hz: float) -> list[tuple[Sample, AhrsOutput]]:
                          gyro_bias_rad_s=np.zeros(3), calibration=cal, mag_disturbed=False, accel_disturbed=False,
                          mag_used=True, accel_used=True, mag_nis=1.0, accel_nis=2.0,
                          mag_innovation_uT=np.zeros(3), accel_innovation_m_s2=np.zeros(3), at_rest=False)
-        out_list.append((sample, out))
+        out_list.append(pipe.step(sample, out))
     return out_list
 
 
-def run(recs: list[tuple[Sample, AhrsOutput]], path: Path, settings: RerunSettings) -> dict:
+def run(recs: list[OutputRecord], path: Path, settings: RerunSettings) -> dict:
     sink = RerunSink(f"save:{path}", settings=settings)
-    sink.log_step("imu0", *recs[0])  # first call creates the device (statics, blueprint)
+    sink.write(recs[0])  # first call creates the device (statics, blueprint)
     per_call = np.empty(len(recs) - 1)
     clock = time.perf_counter_ns
-    for i, (s, o) in enumerate(recs[1:]):
+    for i, rec in enumerate(recs[1:]):
         t0 = clock()
-        sink.log_step("imu0", s, o)
+        sink.write(rec)
         per_call[i] = clock() - t0
     # The same loop without the per-call timers, for the CPU time the filter's thread loses.
     sink2 = RerunSink(f"save:{path.with_suffix('.2.rrd')}", settings=settings)
-    sink2.log_step("imu0", *recs[0])
-    log_step = sink2.log_step
+    sink2.write(recs[0])
+    write = sink2.write
     cpu0 = time.thread_time_ns()
-    for s, o in recs[1:]:
-        log_step("imu0", s, o)
+    for rec in recs[1:]:
+        write(rec)
     cpu_plain = time.thread_time_ns() - cpu0
     sink2.close()
     t_close0 = clock()
