@@ -211,9 +211,43 @@ def _replay_rows(path) -> dict[int, dict[str, str]]:
         return {_key(float(r["t"])): r for r in csv.DictReader(f) if r["qw"]}
 
 
-def test_mounted_attitude_is_the_same_in_rerun_zenoh_and_ahrs_replay(tmp_path):
+def _run_daemon(cfg_path, port: int, key_expr: str) -> list[tuple[str, dict]]:
+    """Run ``ahrsd`` on the config until its source ends; (key, JSON) of every publication
+    under ``key_expr``, in arrival order. The device opens once our subscriber is known to
+    the daemon, so nothing is missed."""
     from drivers import open_device
 
+    go = threading.Event()
+    got: list[tuple[str, dict]] = []
+    lock = threading.Lock()
+    sessions = []
+
+    def opener(url):
+        go.wait(10.0)
+        return open_device(url)
+
+    def on_sample(s):
+        with lock:
+            got.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
+
+    def ready(_daemon):
+        sess = client_session(port)
+        sessions.append((sess, sess.declare_subscriber(key_expr, on_sample)))
+        assert query_json(sess, "ahrs/imu0/status"), "the daemon did not answer"
+        time.sleep(0.3)
+        go.set()
+
+    try:
+        assert run(load_config(cfg_path), opener=opener, daemon_ready=ready) == ExitCode.OK
+    finally:
+        for sess, sub in sessions:
+            sub.undeclare()
+            sess.close()
+    with lock:
+        return list(got)
+
+
+def test_mounted_attitude_is_the_same_in_rerun_zenoh_and_ahrs_replay(tmp_path):
     rec_csv = tmp_path / "rec.csv"
     assert record_cli.main(["sim://?rate=100&seed=5&scenario=tumble&realtime=0&duration=8", "-o", str(rec_csv)]) == 0
     port = free_port()
@@ -230,34 +264,7 @@ def test_mounted_attitude_is_the_same_in_rerun_zenoh_and_ahrs_replay(tmp_path):
     assert replay_cli.main([str(rec_csv), "-o", str(body_csv), "--config", str(cfg_path)]) == 0
     assert replay_cli.main([str(rec_csv), "-o", str(sensor_csv)]) == 0
 
-    # the daemon: the device opens once our subscriber is known to it, so nothing is missed
-    go = threading.Event()
-    got: list[dict] = []
-    lock = threading.Lock()
-    sessions = []
-
-    def opener(url):
-        go.wait(10.0)
-        return open_device(url)
-
-    def on_attitude(s):
-        with lock:
-            got.append(json.loads(s.payload.to_bytes()))
-
-    def ready(_daemon):
-        sess = client_session(port)
-        sessions.append((sess, sess.declare_subscriber("ahrs/imu0/attitude", on_attitude)))
-        assert query_json(sess, "ahrs/imu0/status"), "the daemon did not answer"
-        time.sleep(0.3)
-        go.set()
-
-    try:
-        assert run(load_config(cfg_path), opener=opener, daemon_ready=ready) == ExitCode.OK
-    finally:
-        for sess, sub in sessions:
-            sub.undeclare()
-            sess.close()
-
+    got = [d for key, d in _run_daemon(cfg_path, port, "ahrs/imu0/attitude") if key == "ahrs/imu0/attitude"]
     zen = {_key(d["t_s"]): d for d in got}
     body = _replay_rows(body_csv)
     sensor = _replay_rows(sensor_csv)
@@ -293,3 +300,35 @@ def test_mounted_attitude_is_the_same_in_rerun_zenoh_and_ahrs_replay(tmp_path):
         q_b = -q_b if q_b[0] < 0.0 else q_b  # the published scalar part is >= 0
         np.testing.assert_allclose(q_b, d["quat_wxyz"], atol=1e-7)
         assert np.max(np.abs(q_s - q_b)) > 0.1
+
+
+def test_a_calibration_status_change_is_published_at_once(tmp_path):
+    """The pipeline's calibration event sends ``<p>/calibration`` without waiting for the
+    periodic publication (here every 30 s, never during the run). A loaded calibration
+    with learning off: COARSE for its first ~5 s, then GOOD, the revision unchanged."""
+    from calib.model import HardSoftIron
+    from calib.persistence import CalibrationRecord, save_calibration
+
+    rec_csv = tmp_path / "rec.csv"
+    assert record_cli.main(["sim://?rate=100&seed=5&scenario=tumble&realtime=0&duration=8&hard_iron=10,-5,3",
+                            "-o", str(rec_csv)]) == 0
+    state = tmp_path / "state"
+    state.mkdir()
+    save_calibration(state / "imu0.calibration.json",
+                     CalibrationRecord(HardSoftIron(np.eye(3), np.array([10.0, -5.0, 3.0])), source="test"))
+    port = free_port()
+    cfg_path = tmp_path / "ahrs.toml"
+    cfg_path.write_text(daemon_config_text(port, str(state), [
+        {"name": "imu0", "url": f"file://{rec_csv}?realtime=1&speed=4", "status_interval_s": 30.0,
+         "filter": {"online_calibration": False}}]))
+    msgs = _run_daemon(cfg_path, port, "ahrs/imu0/**")
+    att = [(i, d) for i, (k, d) in enumerate(msgs) if k == "ahrs/imu0/attitude"]
+    cal = [(i, d) for i, (k, d) in enumerate(msgs) if k == "ahrs/imu0/calibration"]
+    first_good = next(i for i, d in att if d["cal_status"] == CalStatus.GOOD)
+    assert all(d["cal_status"] == CalStatus.COARSE for i, d in att if i < first_good)
+    good = [i for i, d in cal if d["status"] == CalStatus.GOOD]
+    assert good, [d["status_name"] for _, d in cal]
+    # after the step that changed it, within the batch being read (at most 10 Hz)
+    n_between = sum(1 for i, _ in att if first_good <= i < good[0])
+    assert 0 < n_between <= 100, n_between
+    assert len({d["revision"] for _, d in cal}) == 1  # no new calibration: the status alone changed

@@ -249,6 +249,13 @@ def test_disturbance_latched_and_text_lines(recording):
     assert any(m.startswith("calibration none -> COARSE") for m in messages)
     assert any("-> GOOD" in m for m in messages)
     assert any(m.startswith("magnetic disturbance flagged") and lvl == "WARN" for _, m, lvl in texts)
+    # the pipeline's events, one line each at the step they happened (between two pose rows)
+    flagged = [t for t, m, _ in texts if m.startswith("magnetic disturbance flagged")]
+    cleared = [t for t, m, _ in texts if m == "magnetic disturbance cleared"]
+    assert flagged == [pytest.approx(t_dist)] and cleared == [pytest.approx(records[302][0].t_s)]
+    assert [m for m in messages if m.startswith("calibration")] == [
+        "calibration none -> COARSE (learning); coverage 0.00, residual 2.0 %",
+        "calibration COARSE (learning) -> GOOD (learning); coverage 0.50, residual 2.0 %"]
     assert ("sink test finished", "WARN") in [(m, lvl) for _, m, lvl in texts]
 
 
