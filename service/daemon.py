@@ -3,9 +3,10 @@
 :class:`Daemon` composes, per device, a driver and the filter (:class:`DeviceWorker`, one
 thread each), the Zenoh entities (:class:`DeviceChannel`, one publisher thread each), the
 calibration files (:class:`CalibrationStore`, written by one :class:`BackgroundSaver`) and
-optionally a Rerun sink. Both the Zenoh channel and the Rerun sink are
-:class:`service.output.Sink` s fed by the worker's one output pipeline. :func:`run` is the whole life of the daemon, callable from tests;
-:mod:`service.daemon_cli` only parses arguments and installs signal handlers.
+optionally a Rerun sink; the Zenoh channel and the Rerun sink are both
+:class:`service.output.Sink` s, fed by the worker's one output pipeline. :func:`run` is the
+whole life of the daemon, callable from tests; :mod:`service.daemon_cli` only parses
+arguments and installs signal handlers.
 
 Exit codes (:class:`ExitCode`):
 

@@ -50,6 +50,7 @@ from service.output import Mounting, OutputPipeline
 
 __all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
 
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
         raise _UsageError(message)

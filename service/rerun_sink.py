@@ -60,8 +60,8 @@ entity                                      content
 
 Cost: :meth:`RerunSink.write` runs at the full sensor rate. When nothing is due (and the
 record has no event) it does a dictionary look-up and one chained time comparison (well
-under a microsecond) and returns. Due
-rows are buffered in Python lists and sent every ``series_send_period_s`` as columns
+under a microsecond) and returns. Due rows are buffered in Python lists and sent every
+``series_send_period_s`` as columns
 (``RecordingStream.send_columns``, one call per entity), because one ``log`` call costs
 tens of microseconds and one column send of a hundred rows costs about the same; see
 ``tests/bench/bench_rerun_overhead.py`` for the measured figures. The mag clouds and
@@ -92,6 +92,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ahrs.quat import rotmat_to_quat
+from ahrs.types import AhrsOutput
 from calib.model import HardSoftIron
 from service.output import OutputRecord
 
@@ -347,7 +348,7 @@ class _Device:
         self.rows_s: list[list[float]] = []
         self.rows_v: list[np.ndarray] = []
         self.last_t: float | None = None
-        self.last_out = None  # the last initialised record's AhrsOutput (calibration for the mag view)
+        self.last_out: AhrsOutput | None = None  # the last filter output (its calibration: the mag view)
         self.last_expected: np.ndarray | None = None  # last expected-field direction sent
 
     def reset_schedule(self, t: float, send_period_s: float) -> None:
