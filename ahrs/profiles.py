@@ -9,20 +9,20 @@ given with it override the profile in turn::
 
 :data:`PROFILES` is the one table of profiles and their values. The single-field checks
 used by every boundary that builds settings from text (config file, ``--set``) are here as
-well: :func:`check_setting` (type and range of one field) and :func:`parse_setting`
-(``FIELD=VALUE`` text, typed from the field's type).
+well: :func:`check_setting` (type and range of one field, by the checks that
+``FilterSettings.__post_init__`` makes) and :func:`parse_setting` (``FIELD=VALUE`` text,
+typed from the field's type).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from ahrs.types import FilterSettings, Location
+from ahrs.types import FilterSettings
 
 __all__ = [
     "Profile",
@@ -51,13 +51,6 @@ for _f in dataclasses.fields(FilterSettings):
         _FIELDS[_f.name] = (_t, False)
 del _f, _t, _args
 
-# Ranges beyond the type: the strength of a field reference; zero allowed (switched off)
-# for walks, gains and the few fields whose comment says so; strictly positive otherwise.
-_RANGES: dict[str, tuple[float, float, bool]] = {"field_strength_uT": (1.0, 200.0, False),
-                                                "uncalibrated_inlier_share": (0.0, 1.0, True)}
-_ZERO_ALLOWED = ("gyro_scale_noise_sqrt_s", "mag_delay_s", "accel_lp_tau_s")
-
-
 def setting_fields() -> tuple[str, ...]:
     """The names of the :class:`FilterSettings` fields that can be set from text (all but
     ``location``, which is given as a location)."""
@@ -69,49 +62,13 @@ def _kind(t: type) -> str:
 
 
 def check_setting(name: str, value: Any) -> Any:
-    """Check one :class:`FilterSettings` field's value; returns it normalised (an int given
-    for a float field becomes a float). Raises ValueError naming the field."""
+    """Check one :class:`FilterSettings` field's value with the dataclass's own checks
+    (``FilterSettings.__post_init__``, the other fields at their defaults); returns it
+    normalised (an int given for a float field becomes a float). Raises ValueError naming
+    the field."""
     if name not in _FIELDS:
         raise ValueError(f"unknown filter setting {name!r} (known: {', '.join(sorted(_FIELDS))})")
-    t, optional = _FIELDS[name]
-    if value is None:
-        if optional:
-            return None
-        raise ValueError(f"{name}: must be {_kind(t)}, not None")
-    if t is Location:
-        if not isinstance(value, Location):
-            raise ValueError(f"{name}: must be a Location or None, got {type(value).__name__}")
-        return value
-    if t is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{name}: must be true or false, got {value!r}")
-        return value
-    if t not in (int, float):  # a field of another type: as the dataclass holds it
-        if isinstance(t, type) and not isinstance(value, t):
-            raise ValueError(f"{name}: must be {_kind(t)}, got {value!r}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{name}: must be {_kind(t)}, got {value!r}")
-    if t is int:
-        if isinstance(value, float):
-            if not value.is_integer():
-                raise ValueError(f"{name}: must be an integer, got {value!r}")
-            value = int(value)
-        if name == "accel_lp_order" and value not in (1, 2):
-            raise ValueError(f"{name}: must be 1 or 2, got {value!r}")
-        if value < 1:
-            raise ValueError(f"{name}: must be >= 1, got {value!r}")
-        return int(value)
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: must be finite, got {value!r}")
-    lo, hi, lo_open = _RANGES.get(name, (0.0, math.inf, not ("walk" in name or "gain" in name
-                                                             or name in _ZERO_ALLOWED)))
-    if v < lo or (lo_open and v <= lo):
-        raise ValueError(f"{name}: must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
-    if v > hi:
-        raise ValueError(f"{name}: must be <= {hi:g}, got {v:g}")
-    return v
+    return getattr(FilterSettings(**{name: value}), name)
 
 
 def parse_setting(text: str) -> tuple[str, Any]:
@@ -176,10 +133,10 @@ class Profile:
 
     def settings(self, **overrides: Any) -> FilterSettings:
         """The profile's settings with ``overrides`` (any FilterSettings field) on top."""
-        checked = dict(self.overrides)
-        for key, value in overrides.items():
-            checked[key] = check_setting(key, value)
-        return FilterSettings(**checked)
+        for key in overrides:
+            if key not in _FIELDS:
+                raise ValueError(f"unknown filter setting {key!r} (known: {', '.join(sorted(_FIELDS))})")
+        return FilterSettings(**{**self.overrides, **overrides})
 
 
 _PROFILE_LIST = (

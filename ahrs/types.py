@@ -8,13 +8,106 @@ from __future__ import annotations
 
 import datetime as _dt
 import enum
+import math
+import numbers
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ahrs.aiding.record import AID_SOURCES, AidSourceRecord
 
-__all__ = ["Location", "FilterSettings", "CalStatus", "CalibrationEstimate", "AhrsOutput"]
+__all__ = [
+    "Location",
+    "FilterSettings",
+    "CalStatus",
+    "CalibrationEstimate",
+    "AhrsOutput",
+    "SettingError",
+    "check_number",
+    "check_int",
+    "check_bool",
+    "check_choice",
+]
+
+
+# ---------------------------------------------------------------------------------------
+# Field checks for the settings dataclasses' ``__post_init__`` (here and in service.config)
+# ---------------------------------------------------------------------------------------
+class SettingError(ValueError):
+    """A settings field holds a bad value. ``field`` names it; ``str()`` is
+    ``"<field>: <message>"``; ``message`` is the part after the name."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        self.message = message
+        super().__init__(f"{field}: {message}")
+
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)  # frozen dataclasses: normalise in __post_init__
+
+
+def check_number(obj: Any, name: str, lo: float | None = None, hi: float | None = None, *,
+                 lo_open: bool = False, optional: bool = False) -> None:
+    """``obj.<name>`` must be a finite real number (not a bool) in ``[lo, hi]`` (``(lo, hi]``
+    with ``lo_open``), or None when ``optional``; it is stored as a float."""
+    v = getattr(obj, name)
+    if v is None:
+        if optional:
+            return
+        raise SettingError(name, "must be a number, not None")
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise SettingError(name, f"must be a number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise SettingError(name, f"must be finite, got {f!r}")
+    if lo is not None and (f < lo or (lo_open and f <= lo)):
+        raise SettingError(name, f"must be {'>' if lo_open else '>='} {lo:g}, got {f:g}")
+    if hi is not None and f > hi:
+        raise SettingError(name, f"must be <= {hi:g}, got {f:g}")
+    _set(obj, name, f)
+
+
+def check_int(obj: Any, name: str, lo: int | None = None, hi: int | None = None, *,
+              choices: tuple[int, ...] | None = None, optional: bool = False) -> None:
+    """``obj.<name>`` must be an integer (not a bool, not a float such as 1.5 or 2.0) in
+    ``[lo, hi]`` or among ``choices``, or None when ``optional``; stored as an int."""
+    v = getattr(obj, name)
+    if v is None:
+        if optional:
+            return
+        raise SettingError(name, "must be an integer, not None")
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise SettingError(name, f"must be an integer, got {v!r}")
+    i = int(v)
+    if choices is not None and i not in choices:
+        raise SettingError(name, f"must be {' or '.join(str(c) for c in choices)}, got {i}")
+    if lo is not None and i < lo:
+        raise SettingError(name, f"must be >= {lo}, got {i}")
+    if hi is not None and i > hi:
+        raise SettingError(name, f"must be <= {hi}, got {i}")
+    _set(obj, name, i)
+
+
+def check_bool(obj: Any, name: str, *, optional: bool = False) -> None:
+    """``obj.<name>`` must be True or False (not 0 or 1), or None when ``optional``."""
+    v = getattr(obj, name)
+    if v is None and optional:
+        return
+    if not isinstance(v, bool):
+        raise SettingError(name, f"must be true or false, got {v!r}")
+
+
+def check_choice(obj: Any, name: str, choices: tuple[str, ...], *, optional: bool = False) -> None:
+    """``obj.<name>`` must be one of the strings ``choices``, or None when ``optional``."""
+    v = getattr(obj, name)
+    if v is None and optional:
+        return
+    if not isinstance(v, str):
+        raise SettingError(name, f"must be a string, got {v!r}")
+    if v not in choices:
+        raise SettingError(name, f"must be one of {', '.join(choices)}; got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -27,12 +120,11 @@ class Location:
     date: _dt.date
 
     def __post_init__(self) -> None:
-        if not -90.0 <= self.lat_deg <= 90.0:
-            raise ValueError(f"latitude {self.lat_deg} deg outside [-90, 90]")
-        if not -180.0 <= self.lon_deg <= 360.0:
-            raise ValueError(f"longitude {self.lon_deg} deg outside [-180, 360]")
-        if not -10_000.0 <= self.alt_m <= 1_000_000.0:
-            raise ValueError(f"altitude {self.alt_m} m outside [-10 km, 1000 km]")
+        check_number(self, "lat_deg", -90.0, 90.0)
+        check_number(self, "lon_deg", -180.0, 360.0)
+        check_number(self, "alt_m", -10_000.0, 1_000_000.0)  # -10 km ... 1000 km
+        if isinstance(self.date, _dt.datetime) or not isinstance(self.date, _dt.date):
+            raise SettingError("date", f"must be a date, got {self.date!r}")
 
 
 class CalStatus(enum.IntEnum):
@@ -87,6 +179,32 @@ class FilterSettings:
     gravity_m_s2: float = 9.80665
     update_rate_hz: float = 100.0  # covariance prediction and accel/mag updates at most this often
     max_dt_s: float = 0.5  # larger steps are gaps: covariance grows, no integration across
+
+    def __post_init__(self) -> None:
+        """Type and range of every field; ValueError (:class:`SettingError`) naming it.
+        Zero is allowed where it switches something off: walks, the motion gain, the
+        rate-dependent noise, the accel low-pass (raw specific force) and the mag lag."""
+        for name in (
+            "gyro_noise_rad_s_sqrt_hz", "gyro_bias_init_sigma_rad_s", "accel_noise_m_s2", "accel_gate_nis",
+            "mag_noise_uT", "mag_delay_window_s", "mag_gate_nis", "mag_gate_timeout_s", "mag_disturbance_timeout_s",
+            "mag_strength_tolerance", "mag_strength_tolerance_min", "mag_dip_tolerance_deg",
+            "uncalibrated_hard_iron_sigma_uT", "loaded_hard_iron_sigma_uT", "rest_gyro_rad_s", "rest_accel_m_s2",
+            "rest_min_s", "gravity_m_s2", "update_rate_hz", "max_dt_s",
+        ):
+            check_number(self, name, 0.0, lo_open=True)
+        for name in (
+            "gyro_scale_noise_sqrt_s", "gyro_bias_walk_rad_s2_sqrt_hz", "accel_motion_gain", "accel_lp_tau_s",
+            "hard_iron_walk_uT_sqrt_s", "soft_iron_walk_per_sqrt_s", "field_dip_walk_deg_sqrt_s",
+        ):
+            check_number(self, name, 0.0)
+        check_number(self, "mag_delay_s", 0.0, optional=True)
+        check_number(self, "uncalibrated_inlier_share", 0.0, 1.0)
+        check_number(self, "field_strength_uT", 1.0, 200.0, optional=True)
+        check_int(self, "accel_lp_order", choices=(1, 2))
+        for name in ("gyro_point_sampled", "mag_tilt_coupling", "online_calibration"):
+            check_bool(self, name)
+        if self.location is not None and not isinstance(self.location, Location):
+            raise SettingError("location", f"must be a Location or None, got {type(self.location).__name__}")
 
 
 @dataclass(frozen=True)

@@ -17,17 +17,23 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import math
+import numbers
 import os
 import re
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Mapping
 
-from ahrs.profiles import DEFAULT_PROFILE, check_setting, get_profile, profile_settings, setting_fields
+import msgspec
+import tomli_w
+
+from ahrs.profiles import DEFAULT_PROFILE, get_profile, profile_settings, setting_fields
 from ahrs.quat import euler_deg_to_quat, quat_normalize
-from ahrs.types import FilterSettings, Location
+from ahrs.types import FilterSettings, Location, SettingError, check_bool, check_choice, check_int, check_number
 
 __all__ = [
     "ConfigError",
@@ -56,7 +62,6 @@ ENCODINGS = ("json", "binary")
 ZENOH_MODES = ("peer", "client", "router")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 _KEY_CHUNK_RE = re.compile(r"^[^*$?#/]+$")
-_FILTER_FIELDS = {f.name: f for f in dataclasses.fields(FilterSettings) if f.name in setting_fields()}
 
 
 class ConfigError(ValueError):
@@ -79,24 +84,57 @@ class ConfigError(ValueError):
 
 
 # ---------------------------------------------------------------------------------------
-# The dataclasses
+# The dataclasses: defaults, types and checks (``__post_init__``) in one place
 # ---------------------------------------------------------------------------------------
+# A field with this metadata is not a key of the file (derived, or set by the loader).
+_NOT_IN_FILE = MappingProxyType({"in_file": False})
+
+
 @dataclass(frozen=True)
 class MountingConfig:
     """How the sensor is mounted: the rotation from the sensor frame to the body frame.
 
     ``quat_wxyz`` rotates sensor vectors into the body: ``v_body = R(q) v_sensor``. Given
     as yaw/pitch/roll it is the sensor's orientation in the body frame (ZYX aerospace
-    sequence, as VectorNav's reference frame rotation). Applied to the filter's output (see
-    :mod:`service.device_worker`), so the magnetometer calibration stays in the sensor
-    frame, matching the device's registers and calibration files.
+    sequence, as VectorNav's reference frame rotation); angles not given are 0. Applied to
+    the filter's output (see :mod:`service.device_worker`), so the magnetometer calibration
+    stays in the sensor frame, matching the device's registers and calibration files.
     """
 
     quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-    given_as: str = "identity"  # "identity" | "euler" | "quat": only for printing
+    given_as: str = field(default="identity", metadata=_NOT_IN_FILE)  # "identity" | "euler" | "quat": for printing
     yaw_deg: float | None = None
     pitch_deg: float | None = None
     roll_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        check_choice(self, "given_as", ("identity", "euler", "quat"))
+        euler = any(getattr(self, k) is not None for k in ("yaw_deg", "pitch_deg", "roll_deg"))
+        if euler:
+            if self.given_as == "quat":
+                raise SettingError("quat_wxyz", "give the mounting either as quat_wxyz or as "
+                                                "yaw_deg/pitch_deg/roll_deg, not both")
+            for name, lim in (("yaw_deg", 360.0), ("pitch_deg", 90.0), ("roll_deg", 360.0)):
+                if getattr(self, name) is None:
+                    object.__setattr__(self, name, 0.0)
+                check_number(self, name, -lim, lim)
+            q = euler_deg_to_quat(self.yaw_deg, self.pitch_deg, self.roll_deg)
+            object.__setattr__(self, "quat_wxyz", tuple(float(x) for x in q))
+            object.__setattr__(self, "given_as", "euler")
+            return
+        q = self.quat_wxyz
+        try:
+            ok = len(q) == 4 and all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in q)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise SettingError("quat_wxyz", f"must be 4 numbers [w, x, y, z], got {q!r}")
+        n = math.sqrt(sum(float(x) ** 2 for x in q))
+        if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
+            raise SettingError("quat_wxyz", f"must be a unit quaternion (norm {n:.6g})")
+        object.__setattr__(self, "quat_wxyz", tuple(float(x) for x in quat_normalize([float(x) for x in q])))
+        if self.given_as == "identity" and not self.is_identity:
+            object.__setattr__(self, "given_as", "quat")
 
     @property
     def is_identity(self) -> bool:
@@ -111,7 +149,17 @@ class LocationConfig:
     lat_deg: float
     lon_deg: float
     alt_m: float = 0.0
-    date: _dt.date | None = None  # None: the day the daemon starts
+    date: _dt.date | None = None  # None: the day the daemon starts ("today" in the file)
+
+    def __post_init__(self) -> None:
+        if self.date is not None:
+            if isinstance(self.date, _dt.datetime) or not isinstance(self.date, _dt.date):
+                raise SettingError("date", f"must be \"today\" or a date YYYY-MM-DD, got {self.date!r}")
+            if not 2000 <= self.date.year <= 2100:
+                raise SettingError("date", f"year {self.date.year} outside the World Magnetic Model's reach")
+        loc = self.resolve(_dt.date(2026, 1, 1))  # ahrs.types.Location's checks of lat, lon, alt
+        for name in ("lat_deg", "lon_deg", "alt_m"):
+            object.__setattr__(self, name, getattr(loc, name))
 
     def resolve(self, today: _dt.date) -> Location:
         return Location(self.lat_deg, self.lon_deg, self.alt_m, self.date if self.date is not None else today)
@@ -119,25 +167,74 @@ class LocationConfig:
 
 @dataclass(frozen=True)
 class DeviceConfig:
-    """One device: where it is, what to publish, how to mount, tune and calibrate it."""
+    """One device: where it is, what to publish, how to mount, tune and calibrate it.
 
-    name: str
+    In the file, ``filter_profile`` and ``filter_overrides`` are the ``[devices.filter]``
+    table (``profile`` and any :class:`ahrs.types.FilterSettings` field but ``location``).
+    """
+
+    name: str  # in the file: default imu<N>, N the device's place in the list
     url: str
-    key_prefix: str
-    attitude_rate_hz: float | None = None  # None: every filter step
+    key_prefix: str | None = None  # None: "ahrs/<name>" (always set after construction)
+    attitude_rate_hz: float | None = None  # None: every filter step ("full" in the file)
     publish_imu: bool = False
     encoding: str = "json"
     calibration_file: Path | None = None  # None: <state_dir>/<name>.calibration.json
     mounting: MountingConfig = field(default_factory=MountingConfig)
     location: LocationConfig | None = None
-    filter_profile: str = DEFAULT_PROFILE  # a name in ahrs.profiles.PROFILES
-    filter_overrides: tuple[tuple[str, Any], ...] = ()  # explicit keys, over the profile's values
+    filter_profile: str = field(default=DEFAULT_PROFILE, metadata=_NOT_IN_FILE)  # a name in ahrs.profiles.PROFILES
+    # explicit keys, over the profile's values
+    filter_overrides: tuple[tuple[str, Any], ...] = field(default=(), metadata=_NOT_IN_FILE)
     save_interval_s: float = 60.0
     retry_delay_s: float = 1.0
     retry_max_delay_s: float = 30.0
     retry_max_attempts: int | None = None  # None: retry forever
     status_interval_s: float = 1.0
     rerun: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("name", "url", "encoding"):
+            if not isinstance(getattr(self, name), str):
+                raise SettingError(name, f"must be a string, got {getattr(self, name)!r}")
+        if not _NAME_RE.match(self.name):
+            raise SettingError("name", f"{self.name!r} is not a valid device name (letters, digits, _ . -; at most 64)")
+        if "://" not in self.url:
+            raise SettingError("url", f"{self.url!r} is not a device URL (scheme://...)")
+        if self.key_prefix is None:
+            object.__setattr__(self, "key_prefix", f"ahrs/{self.name}")
+        p = self.key_prefix
+        if not isinstance(p, str) or not p or p.startswith("/") or p.endswith("/") or "//" in p or not all(
+            _KEY_CHUNK_RE.match(c) for c in p.split("/")
+        ):
+            raise SettingError("key_prefix", f"{p!r} is not a Zenoh key prefix (no wildcards, no leading/trailing '/')")
+        check_number(self, "attitude_rate_hz", 0.0, 10_000.0, lo_open=True, optional=True)
+        check_bool(self, "publish_imu")
+        check_choice(self, "encoding", ENCODINGS)
+        if self.calibration_file is not None:
+            object.__setattr__(self, "calibration_file", Path(self.calibration_file))
+        if not isinstance(self.mounting, MountingConfig):
+            raise SettingError("mounting", f"must be a MountingConfig, got {type(self.mounting).__name__}")
+        if self.location is not None and not isinstance(self.location, LocationConfig):
+            raise SettingError("location", f"must be a LocationConfig or None, got {type(self.location).__name__}")
+        try:
+            get_profile(self.filter_profile)
+        except ValueError as e:
+            raise SettingError("filter_profile", str(e)) from None
+        object.__setattr__(self, "filter_overrides", tuple((str(k), v) for k, v in self.filter_overrides))
+        if "location" in dict(self.filter_overrides):
+            raise SettingError("filter_overrides", "the location is given as the device's location, not a filter key")
+        try:
+            profile_settings(self.filter_profile, **dict(self.filter_overrides))
+        except ValueError as e:
+            raise SettingError("filter_overrides", str(e)) from None
+        check_number(self, "save_interval_s", 1.0, 86_400.0)
+        check_number(self, "retry_delay_s", 0.05, 3600.0)
+        check_number(self, "retry_max_delay_s", 0.05, 3600.0)
+        if self.retry_max_delay_s < self.retry_delay_s:
+            raise SettingError("retry_max_delay_s", f"must be >= retry_delay_s ({self.retry_delay_s})")
+        check_int(self, "retry_max_attempts", 1, 10**9, optional=True)
+        check_number(self, "status_interval_s", 0.05, 3600.0)
+        check_bool(self, "rerun")
 
     def filter_settings(self, today: _dt.date) -> FilterSettings:
         """Defaults < the profile's values < the explicit filter keys; the location."""
@@ -156,12 +253,33 @@ class ZenohConfig:
     given explicitly here are laid over it; without one the defaults below apply."""
 
     mode: str | None = None  # default "peer"
-    listen: tuple[str, ...] | None = None  # default ["tcp/127.0.0.1:7447"]
+    listen: tuple[str, ...] | None = None  # default ["tcp/127.0.0.1:7447"]; a single string in the file is a list of one
     connect: tuple[str, ...] | None = None  # default []
     scouting: bool | None = None  # multicast scouting; default false
     config_file: Path | None = None
-    json5: tuple[tuple[str, str], ...] = ()  # key -> JSON5 value, inserted last
+    json5: tuple[tuple[str, str], ...] = ()  # key -> JSON5 value, inserted last (a table of strings in the file)
     queue_size: int = 512  # per-device publication queue (drop-oldest)
+
+    def __post_init__(self) -> None:
+        check_choice(self, "mode", ZENOH_MODES, optional=True)
+        for name in ("listen", "connect"):
+            eps = getattr(self, name)
+            if eps is None:
+                continue
+            if isinstance(eps, str) or not all(isinstance(ep, str) for ep in eps):
+                raise SettingError(name, f"must be a list of strings, got {eps!r}")
+            for ep in eps:
+                if "/" not in ep:
+                    raise SettingError(name, f"{ep!r} is not a Zenoh endpoint (proto/address:port)")
+            object.__setattr__(self, name, tuple(eps))
+        check_bool(self, "scouting", optional=True)
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", Path(self.config_file))
+        for k, v in self.json5:
+            if not isinstance(v, str):
+                raise SettingError("json5", f"{k}: must be a string holding a JSON5 value "
+                                            "(e.g. '[\"tls/...\"]', 'true', '\"text\"')")
+        check_int(self, "queue_size", 1, 1_000_000)
 
     def effective(self) -> dict[str, Any]:
         """The values that will be inserted into the zenoh config (None: left as the file has it)."""
@@ -182,24 +300,51 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class RerunConfig:
-    spec: str | None = None  # None: off; "save:FILE.rrd" | "connect:URL" | "spawn"
+    spec: str | None = None  # None: off ("off" in the file); "save:FILE.rrd" | "connect[:URL]" | "spawn[:PORT]"
     app_id: str = "ahrsd"
+
+    def __post_init__(self) -> None:
+        if self.spec is not None:
+            if not isinstance(self.spec, str):
+                raise SettingError("spec", f"must be a string, got {self.spec!r}")
+            s = self.spec.strip()
+            kind = s.partition(":")[0]
+            if s in ("", "off", "none"):
+                object.__setattr__(self, "spec", None)
+            elif kind in ("spawn", "connect") or (kind == "save" and len(s) > 5):
+                object.__setattr__(self, "spec", s)  # the details are checked by service.rerun_sink.parse_spec at start
+            else:
+                raise SettingError("spec", f"{self.spec!r} is not a Rerun spec "
+                                           "(off, save:FILE.rrd, connect[:URL], spawn[:PORT])")
+        if not isinstance(self.app_id, str) or not self.app_id:
+            raise SettingError("app_id", f"must be a non-empty string, got {self.app_id!r}")
 
 
 @dataclass(frozen=True)
 class CommandsConfig:
     enabled: bool = False
 
+    def __post_init__(self) -> None:
+        check_bool(self, "enabled")
+
 
 @dataclass(frozen=True)
 class DaemonConfig:
     devices: tuple[DeviceConfig, ...]
-    state_dir: Path
+    state_dir: Path  # in the file: default $STATE_DIRECTORY, $XDG_STATE_HOME/ahrsd, ~/.local/state/ahrsd
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
     commands: CommandsConfig = field(default_factory=CommandsConfig)
     log_level: str = "info"
-    source: str = "<embedded default>"
+    source: str = field(default="<embedded default>", metadata=_NOT_IN_FILE)
+
+    def __post_init__(self) -> None:
+        check_choice(self, "log_level", LOG_LEVELS)
+        object.__setattr__(self, "devices", tuple(self.devices))
+        object.__setattr__(self, "state_dir", Path(self.state_dir))
+        for name, cls in (("zenoh", ZenohConfig), ("rerun", RerunConfig), ("commands", CommandsConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise SettingError(name, f"must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
 
 
 def default_state_dir(env: Mapping[str, str] | None = None) -> Path:
@@ -320,91 +465,119 @@ def _fmt_path(path: tuple) -> str:
 
 
 # ---------------------------------------------------------------------------------------
-# Parsing
+# Decoding: the TOML document into the dataclasses (msgspec), errors to keys and lines
 # ---------------------------------------------------------------------------------------
 class _Ctx:
     def __init__(self, text: str | None, source: str):
         self.finder = _LineFinder(text)
         self.source = source
 
-    def error(self, path: tuple, message: str) -> ConfigError:
-        return ConfigError(message, key=_fmt_path(path), line=self.finder.find(path), source=self.source)
+    def error(self, path: tuple, message: str, line_of: tuple | None = None) -> ConfigError:
+        """``line_of``: the path whose line to name, when not ``path`` itself (a missing key:
+        its table's header)."""
+        return ConfigError(message, key=_fmt_path(path), line=self.finder.find(line_of or path), source=self.source)
 
 
-class _Table:
-    """A TOML table being consumed: every key must be taken, leftovers are unknown keys."""
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
 
-    def __init__(self, ctx: _Ctx, path: tuple, data: Any):
-        if not isinstance(data, dict):
-            raise ctx.error(path, f"must be a table, got {_tname(data)}")
-        self.ctx, self.path, self.data, self.taken = ctx, path, data, set()
 
-    def has(self, key: str) -> bool:
-        return key in self.data
+def _file_keys(cls: type) -> tuple[str, ...]:
+    """The keys a table of ``cls`` may hold in the file."""
+    keys = tuple(f.name for f in dataclasses.fields(cls) if f.metadata.get("in_file", True))
+    return keys + (("filter",) if cls is DeviceConfig else ())
 
-    def err(self, key: str, message: str) -> ConfigError:
-        return self.ctx.error(self.path + (key,), message)
 
-    def raw(self, key: str) -> Any:
-        self.taken.add(key)
-        return self.data.get(key)
+def _table_class(tp: Any) -> tuple[type | None, bool]:
+    """The dataclass a field's type holds, and whether it is an array of them."""
+    if dataclasses.is_dataclass(tp):
+        return tp, False
+    args = [a for a in typing.get_args(tp) if a is not type(None) and a is not Ellipsis]
+    if typing.get_origin(tp) is tuple and len(args) == 1 and dataclasses.is_dataclass(args[0]):
+        return args[0], True
+    if len(args) == 1 and dataclasses.is_dataclass(args[0]):  # X | None
+        return args[0], False
+    return None, False
 
-    def get(self, key: str, kind: str, default: Any = None, *, lo: float | None = None, hi: float | None = None,
-            lo_open: bool = False, choices: tuple[str, ...] | None = None) -> Any:
-        self.taken.add(key)
-        if key not in self.data:
-            return default
-        v = self.data[key]
-        if kind == "str":
-            if not isinstance(v, str):
-                raise self.err(key, f"must be a string, got {_tname(v)}")
-            if choices is not None and v not in choices:
-                raise self.err(key, f"must be one of {', '.join(choices)}; got {v!r}")
-            return v
-        if kind == "bool":
-            if not isinstance(v, bool):
-                raise self.err(key, f"must be true or false, got {_tname(v)}")
-            return v
-        if kind == "int":
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise self.err(key, f"must be an integer, got {_tname(v)}")
-        elif kind == "float":
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise self.err(key, f"must be a number, got {_tname(v)}")
-            v = float(v)
-            if not math.isfinite(v):
-                raise self.err(key, f"must be finite, got {v}")
-        else:  # pragma: no cover - programming error
-            raise TypeError(kind)
-        if lo is not None and (v < lo or (lo_open and v <= lo)):
-            raise self.err(key, f"must be {'>' if lo_open else '>='} {lo}; got {v}")
-        if hi is not None and v > hi:
-            raise self.err(key, f"must be <= {hi}; got {v}")
-        return v
 
-    def str_list(self, key: str, default: Any = None) -> tuple[str, ...] | None:
-        self.taken.add(key)
-        if key not in self.data:
-            return default
-        v = self.data[key]
-        if isinstance(v, str):
-            v = [v]
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-            raise self.err(key, f"must be a list of strings, got {_tname(v)}")
-        return tuple(v)
+def _check_keys(ctx: _Ctx, path: tuple, data: Any, cls: type) -> None:
+    """Unknown keys, from the dataclasses' fields (msgspec ignores them for dataclasses)."""
+    if not isinstance(data, dict):
+        return  # msgspec names the wrong type
+    known = _file_keys(cls)
+    for key in data:
+        if key not in known:
+            raise ctx.error(path + (key,), f"unknown key (known here: {', '.join(sorted(known))})")
+    hints = _hints(cls)
+    for key, value in data.items():
+        if key == "filter" and cls is DeviceConfig:
+            continue
+        sub, array = _table_class(hints[key])
+        if sub is None:
+            continue
+        if array and isinstance(value, list):
+            for i, item in enumerate(value):
+                _check_keys(ctx, path + (key, i), item, sub)
+        elif not array:
+            _check_keys(ctx, path + (key,), value, sub)
 
-    def sub(self, key: str) -> "_Table | None":
-        self.taken.add(key)
-        if key not in self.data:
-            return None
-        return _Table(self.ctx, self.path + (key,), self.data[key])
 
-    def finish(self) -> None:
-        extra = [k for k in self.data if k not in self.taken]
-        if extra:
-            k = extra[0]
-            known = ", ".join(sorted(self.taken))
-            raise self.err(k, f"unknown key (known here: {known})")
+def _dec_hook(tp: type, obj: Any) -> Any:
+    if tp is Path and isinstance(obj, str):
+        return Path(os.path.expanduser(obj))
+    raise TypeError(f"must be {'a path (a string)' if tp is Path else tp.__name__}, got {_tname(obj)}")
+
+
+_KIND = {"float": "a number", "int": "an integer", "bool": "true or false", "str": "a string", "array": "an array",
+         "object": "a table"}
+_EXPECTED_RE = re.compile(r"^Expected `([^`]+)`, got `([^`]+)`$")
+_MISSING_RE = re.compile(r"^Object missing required field `([^`]+)`$")
+_PATH_RE = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+# held fields whose errors are about another key of the file
+_FILE_PATH = {"filter_profile": ("filter", "profile"), "filter_overrides": ("filter",)}
+
+
+def _convert(ctx: _Ctx, path: tuple, data: Any, tp: Any) -> Any:
+    """``msgspec.convert`` with strict types (no bool for a number, no 1.5 or 2.0 for an
+    integer), the dataclasses' ``__post_init__`` checks, and errors as ConfigError naming
+    the key (its table path) and the line."""
+    try:
+        return msgspec.convert(data, tp, strict=True, dec_hook=_dec_hook)
+    except msgspec.ValidationError as e:
+        text, _, where = str(e).rpartition(" - at `")
+        if not _:
+            text, where = str(e), "$`"
+        sub: list = []
+        for m in _PATH_RE.finditer(where.rstrip("`")[1:]):
+            sub.append(m.group(1) if m.group(1) is not None else int(m.group(2)))
+        full = path + tuple(sub)
+        cause = e.__cause__
+        if isinstance(cause, SettingError):
+            return_path = full + _FILE_PATH.get(cause.field, (cause.field,))
+            if cause.field == "json5" and ":" in cause.message:  # "<key>: ..." of the passthrough table
+                k, _, msg = cause.message.partition(": ")
+                raise ctx.error(full + ("json5", k), msg) from None
+            raise ctx.error(return_path, cause.message) from None
+        if isinstance(cause, (TypeError, ValueError)):
+            raise ctx.error(full, str(cause)) from None
+        m = _MISSING_RE.match(text)
+        if m:
+            raise ctx.error(full + (m.group(1),), "is required", line_of=full) from None
+        m = _EXPECTED_RE.match(text)
+        if m:
+            want = [_KIND.get(k, k) for k in m.group(1).split(" | ") if k != "null"]
+            got = {"float": "a float", "int": "an integer", "str": "a string", "bool": "a boolean",
+                   "array": "an array", "object": "a table"}.get(m.group(2), m.group(2))
+            value: Any = data
+            try:
+                for k in sub:
+                    value = value[k]
+                shown = ("true" if value else "false") if isinstance(value, bool) else repr(value)
+                got = f"{shown} ({got})" if isinstance(value, (int, float, str)) else got
+            except (KeyError, IndexError, TypeError):
+                pass
+            raise ctx.error(full, f"must be {' or '.join(want)}, got {got}") from None
+        raise ctx.error(full, text) from None
 
 
 def _tname(v: Any) -> str:
@@ -412,180 +585,89 @@ def _tname(v: Any) -> str:
             float: "a float"}.get(type(v), type(v).__name__)
 
 
-def _parse_mounting(t: _Table | None) -> MountingConfig:
-    if t is None:
-        return MountingConfig()
-    euler_keys = [k for k in ("yaw_deg", "pitch_deg", "roll_deg") if t.has(k)]
-    if t.has("quat_wxyz") and euler_keys:
-        raise t.err("quat_wxyz", "give the mounting either as quat_wxyz or as yaw_deg/pitch_deg/roll_deg, not both")
-    if t.has("quat_wxyz"):
-        q = t.raw("quat_wxyz")
-        if not (isinstance(q, list) and len(q) == 4 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in q)):
-            raise t.err("quat_wxyz", "must be 4 numbers [w, x, y, z]")
-        n = math.sqrt(sum(float(x) ** 2 for x in q))
-        if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
-            raise t.err("quat_wxyz", f"must be a unit quaternion (norm {n:.6g})")
-        t.finish()
-        qn = quat_normalize([float(x) for x in q])
-        return MountingConfig(tuple(float(x) for x in qn), given_as="quat")
-    yaw = t.get("yaw_deg", "float", 0.0, lo=-360.0, hi=360.0)
-    pitch = t.get("pitch_deg", "float", 0.0, lo=-90.0, hi=90.0)
-    roll = t.get("roll_deg", "float", 0.0, lo=-360.0, hi=360.0)
-    t.finish()
-    if not euler_keys:
-        return MountingConfig()
-    q = euler_deg_to_quat(yaw, pitch, roll)
-    return MountingConfig(tuple(float(x) for x in q), given_as="euler", yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll)
-
-
-def _parse_location(t: _Table | None) -> LocationConfig | None:
-    if t is None:
-        return None
-    for k in ("lat_deg", "lon_deg"):
-        if not t.has(k):
-            raise t.ctx.error(t.path + (k,), "is required in a location table")
-    lat = t.get("lat_deg", "float", lo=-90.0, hi=90.0)
-    lon = t.get("lon_deg", "float", lo=-180.0, hi=360.0)
-    alt = t.get("alt_m", "float", 0.0, lo=-10_000.0, hi=1_000_000.0)
-    date: _dt.date | None = None
-    if t.has("date"):
-        raw = t.raw("date")
+# The forms the file has that the dataclasses do not hold as such, turned into held form
+# before decoding (and back by config_to_dict): "full", "today", "off" for None; a single
+# endpoint string; the json5 table; the mounting's form; the [devices.filter] table.
+def _file_device(ctx: _Ctx, path: tuple, d: Any, index: int) -> Any:
+    if not isinstance(d, dict):
+        return d  # msgspec names the wrong type
+    d = dict(d)
+    d.setdefault("name", f"imu{index}")
+    if d.get("attitude_rate_hz") == "full":
+        del d["attitude_rate_hz"]
+    m = d.get("mounting")
+    if isinstance(m, dict) and "quat_wxyz" in m:
+        d["mounting"] = {**m, "given_as": "quat"}
+    loc = d.get("location")
+    if isinstance(loc, dict) and "date" in loc:
+        loc = dict(loc)
+        raw = loc.pop("date")
         if isinstance(raw, _dt.datetime):
-            date = raw.date()
+            loc["date"] = raw.date()
         elif isinstance(raw, _dt.date):
-            date = raw
+            loc["date"] = raw
         elif isinstance(raw, str):
             if raw.strip().lower() != "today":
                 try:
-                    date = _dt.date.fromisoformat(raw.strip())
+                    loc["date"] = _dt.date.fromisoformat(raw.strip())
                 except ValueError:
-                    raise t.err("date", f"must be \"today\" or a date YYYY-MM-DD; got {raw!r}") from None
+                    raise ctx.error(path + ("location", "date"),
+                                    f"must be \"today\" or a date YYYY-MM-DD; got {raw!r}") from None
         else:
-            raise t.err("date", f"must be \"today\" or a date YYYY-MM-DD, got {_tname(raw)}")
-        if date is not None and not 2000 <= date.year <= 2100:
-            raise t.err("date", f"year {date.year} outside the World Magnetic Model's reach")
-    t.finish()
-    return LocationConfig(lat, lon, alt, date)
+            raise ctx.error(path + ("location", "date"), f"must be \"today\" or a date YYYY-MM-DD, got {_tname(raw)}")
+        d["location"] = loc
+    if "filter" in d:
+        d["filter_profile"], d["filter_overrides"] = _file_filter(ctx, path + ("filter",), d.pop("filter"))
+    return d
 
 
-def _parse_filter(t: _Table | None) -> tuple[str, tuple[tuple[str, Any], ...]]:
-    """``[devices.filter]``: ``profile`` (a name in :data:`ahrs.profiles.PROFILES`) and any
-    FilterSettings field, typed from the field and range-checked by
-    :func:`ahrs.profiles.check_setting`."""
-    if t is None:
-        return DEFAULT_PROFILE, ()
-    profile = t.get("profile", "str", DEFAULT_PROFILE)
-    try:
-        get_profile(profile)
-    except ValueError as e:
-        raise t.err("profile", str(e)) from None
-    out = []
-    defaults = FilterSettings()
-    for key in list(t.data):
-        if key == "profile":
-            continue
-        if key not in _FILTER_FIELDS:
-            raise t.err(key, f"unknown filter setting (known: profile, {', '.join(sorted(_FILTER_FIELDS))})")
-        default = getattr(defaults, key)
-        if isinstance(default, bool):
-            v = t.get(key, "bool")
-        elif isinstance(default, int):
-            v = t.get(key, "int")
-        else:
-            v = t.get(key, "float")
-        try:
-            v = check_setting(key, v)
-        except ValueError as e:
-            raise t.err(key, str(e).removeprefix(f"{key}: ")) from None
-        out.append((key, v))
-    t.finish()
-    try:
-        profile_settings(profile, **dict(out))
-    except (TypeError, ValueError) as e:  # the dataclass's own checks, if any
-        raise t.ctx.error(t.path, str(e)) from None
-    return profile, tuple(out)
+def _file_filter(ctx: _Ctx, path: tuple, t: Any) -> tuple[str, list[list[Any]]]:
+    """``[devices.filter]``: ``profile`` and FilterSettings fields, each typed and checked by
+    FilterSettings itself (msgspec, then ``__post_init__``)."""
+    if not isinstance(t, dict):
+        raise ctx.error(path, f"must be a table, got {_tname(t)}")
+    t = dict(t)
+    profile = t.pop("profile", DEFAULT_PROFILE)
+    if not isinstance(profile, str):
+        raise ctx.error(path + ("profile",), f"must be a string, got {_tname(profile)}")
+    known = setting_fields()
+    for key in t:
+        if key not in known:
+            raise ctx.error(path + (key,), f"unknown filter setting (known: profile, {', '.join(sorted(known))})")
+    checked = _convert(ctx, path, t, FilterSettings)
+    return profile, [[k, getattr(checked, k)] for k in t]
 
 
-def _parse_device(t: _Table, index: int) -> DeviceConfig:
-    name = t.get("name", "str", f"imu{index}")
-    if not _NAME_RE.match(name):
-        raise t.err("name", f"{name!r} is not a valid device name (letters, digits, _ . -; at most 64)")
-    url = t.get("url", "str", None)
-    if url is None:
-        raise t.ctx.error(t.path + ("url",), "is required for every device")
-    if "://" not in url:
-        raise t.err("url", f"{url!r} is not a device URL (scheme://...)")
-    prefix = t.get("key_prefix", "str", f"ahrs/{name}")
-    if not prefix or prefix.startswith("/") or prefix.endswith("/") or "//" in prefix or not all(
-        _KEY_CHUNK_RE.match(c) for c in prefix.split("/")
-    ):
-        raise t.err("key_prefix", f"{prefix!r} is not a Zenoh key prefix (no wildcards, no leading/trailing '/')")
-    rate = None
-    if t.has("attitude_rate_hz"):
-        raw = t.data["attitude_rate_hz"]
-        if raw == "full":
-            t.taken.add("attitude_rate_hz")
-        else:
-            rate = t.get("attitude_rate_hz", "float", lo=0.0, lo_open=True, hi=10_000.0)
-    publish_imu = t.get("publish_imu", "bool", False)
-    encoding = t.get("encoding", "str", "json", choices=ENCODINGS)
-    cal_file = t.get("calibration_file", "str", None)
-    mounting = _parse_mounting(t.sub("mounting"))
-    location = _parse_location(t.sub("location"))
-    profile, overrides = _parse_filter(t.sub("filter"))
-    save_interval = t.get("save_interval_s", "float", 60.0, lo=1.0, hi=86_400.0)
-    retry_delay = t.get("retry_delay_s", "float", 1.0, lo=0.05, hi=3600.0)
-    retry_max_delay = t.get("retry_max_delay_s", "float", 30.0, lo=0.05, hi=3600.0)
-    retry_max = t.get("retry_max_attempts", "int", None, lo=1, hi=10**9)
-    status_interval = t.get("status_interval_s", "float", 1.0, lo=0.05, hi=3600.0)
-    rerun = t.get("rerun", "bool", True)
-    t.finish()
-    if retry_max_delay < retry_delay:
-        raise t.err("retry_max_delay_s", f"must be >= retry_delay_s ({retry_delay})")
-    return DeviceConfig(
-        name=name, url=url, key_prefix=prefix, attitude_rate_hz=rate, publish_imu=publish_imu, encoding=encoding,
-        calibration_file=Path(os.path.expanduser(cal_file)) if cal_file else None, mounting=mounting,
-        location=location, filter_profile=profile, filter_overrides=overrides, save_interval_s=save_interval, retry_delay_s=retry_delay,
-        retry_max_delay_s=retry_max_delay, retry_max_attempts=retry_max, status_interval_s=status_interval, rerun=rerun,
-    )
-
-
-def _parse_zenoh(t: _Table | None) -> ZenohConfig:
-    if t is None:
-        return ZenohConfig()
-    mode = t.get("mode", "str", None, choices=ZENOH_MODES)
-    listen = t.str_list("listen")
-    connect = t.str_list("connect")
-    scouting = t.get("scouting", "bool", None)
-    cfg_file = t.get("config_file", "str", None)
-    queue = t.get("queue_size", "int", 512, lo=1, hi=1_000_000)
-    j5 = t.sub("json5")
-    pairs: list[tuple[str, str]] = []
-    if j5 is not None:
-        for k in list(j5.data):
-            v = j5.raw(k)
+def _file_zenoh(ctx: _Ctx, path: tuple, z: Any) -> Any:
+    if not isinstance(z, dict):
+        return z
+    z = dict(z)
+    for key in ("listen", "connect"):
+        if isinstance(z.get(key), str):
+            z[key] = [z[key]]
+    if "json5" in z:
+        j5 = z["json5"]
+        if not isinstance(j5, dict):
+            raise ctx.error(path + ("json5",), f"must be a table of strings, got {_tname(j5)}")
+        for k, v in j5.items():
             if not isinstance(v, str):
-                raise j5.err(k, "must be a string holding a JSON5 value (e.g. '[\"tls/...\"]', 'true', '\"text\"')")
-            pairs.append((k, v))
-        j5.finish()
-    t.finish()
-    for key, eps in (("listen", listen), ("connect", connect)):
-        for ep in eps or ():
-            if "/" not in ep:
-                raise t.err(key, f"{ep!r} is not a Zenoh endpoint (proto/address:port)")
-    return ZenohConfig(mode=mode, listen=listen, connect=connect, scouting=scouting,
-                       config_file=Path(os.path.expanduser(cfg_file)) if cfg_file else None,
-                       json5=tuple(pairs), queue_size=queue)
+                raise ctx.error(path + ("json5", k), "must be a string holding a JSON5 value "
+                                                     "(e.g. '[\"tls/...\"]', 'true', '\"text\"')")
+        z["json5"] = [[k, v] for k, v in j5.items()]
+    return z
 
 
-def _check_rerun_spec(spec: str) -> str | None:
-    s = spec.strip()
-    if s in ("", "off", "none"):
-        return None
-    kind = s.partition(":")[0]
-    if kind in ("spawn", "connect") or (kind == "save" and len(s) > 5):
-        return s  # the details are checked by service.rerun_sink.parse_spec at start
-    raise ValueError(f"{spec!r} is not a Rerun spec (off, save:FILE.rrd, connect[:URL], spawn[:PORT])")
+def _decode_devices(ctx: _Ctx, raw: Any) -> tuple[DeviceConfig, ...]:
+    if not isinstance(raw, list):
+        raise ctx.error(("devices",), "must be an array of tables ([[devices]])")
+    for i, d in enumerate(raw):
+        if not isinstance(d, dict):
+            raise ctx.error(("devices", i), f"must be a table, got {_tname(d)}")
+        _check_keys(ctx, ("devices", i), d, DeviceConfig)
+    held = [_file_device(ctx, ("devices", i), d, i) for i, d in enumerate(raw)]
+    devices = _convert(ctx, ("devices",), held, tuple[DeviceConfig, ...])
+    _check_unique(ctx, devices)
+    return devices
 
 
 def parse_config(data: Mapping[str, Any], *, text: str | None = None, source: str = "<config>",
@@ -596,47 +678,28 @@ def parse_config(data: Mapping[str, Any], *, text: str | None = None, source: st
     simulated device when the document declares none (the embedded default only).
     """
     ctx = _Ctx(text, source)
-    top = _Table(ctx, (), dict(data))
-    log_level = top.get("log_level", "str", "info", choices=LOG_LEVELS)
-    state_dir_raw = top.get("state_dir", "str", None)
-    state_dir = Path(os.path.expanduser(state_dir_raw)) if state_dir_raw else default_state_dir(env)
-    zen = _parse_zenoh(top.sub("zenoh"))
-    rr = top.sub("rerun")
-    rerun = RerunConfig()
-    if rr is not None:
-        spec = rr.get("spec", "str", None)
-        app_id = rr.get("app_id", "str", "ahrsd")
-        rr.finish()
-        try:
-            spec = _check_rerun_spec(spec) if spec is not None else None
-        except ValueError as e:
-            raise rr.err("spec", str(e)) from None
-        rerun = RerunConfig(spec, app_id)
-    cm = top.sub("commands")
-    commands = CommandsConfig()
-    if cm is not None:
-        commands = CommandsConfig(enabled=cm.get("enabled", "bool", False))
-        cm.finish()
-    devices: list[DeviceConfig] = []
-    raw_devices = top.raw("devices")
+    doc = dict(data)
+    raw_devices = doc.pop("devices", None)
+    _check_keys(ctx, (), doc, DaemonConfig)
     if raw_devices is not None:
-        if not isinstance(raw_devices, list):
-            raise ctx.error(("devices",), "must be an array of tables ([[devices]])")
-        for i, d in enumerate(raw_devices):
-            devices.append(_parse_device(_Table(ctx, ("devices", i), d), i))
-    top.finish()
+        devices = _decode_devices(ctx, raw_devices)
+    else:
+        devices = ()
     if not devices:
-        if default_devices:
-            devices = [DeviceConfig(name="imu0", url=DEFAULT_DEVICE_URL, key_prefix="ahrs/imu0")]
-        else:
+        if not default_devices:
             raise ConfigError("no device configured: add a [[devices]] table with a url, or pass --device URL",
                               key="devices", source=source)
-    _check_unique(ctx, devices)
-    return DaemonConfig(devices=tuple(devices), state_dir=state_dir, zenoh=zen, rerun=rerun, commands=commands,
-                        log_level=log_level, source=source)
+        devices = (DeviceConfig(name="imu0", url=DEFAULT_DEVICE_URL),)
+    if "zenoh" in doc:
+        doc["zenoh"] = _file_zenoh(ctx, ("zenoh",), doc["zenoh"])
+    if "state_dir" not in doc or doc["state_dir"] == "":
+        doc["state_dir"] = str(default_state_dir(env))
+    doc["devices"] = []
+    cfg = _convert(ctx, (), doc, DaemonConfig)
+    return dataclasses.replace(cfg, devices=devices, source=source)
 
 
-def _check_unique(ctx: _Ctx, devices: list[DeviceConfig]) -> None:
+def _check_unique(ctx: _Ctx, devices: tuple[DeviceConfig, ...]) -> None:
     seen: dict[str, int] = {}
     prefixes: dict[str, int] = {}
     for i, d in enumerate(devices):
@@ -677,6 +740,14 @@ def _split_device_arg(arg: str) -> tuple[str | None, str]:
     return None, arg
 
 
+def _replace(obj: Any, flag: str, **changes: Any) -> Any:
+    """``dataclasses.replace`` with the type's checks; an error names the command-line flag."""
+    try:
+        return dataclasses.replace(obj, **changes)
+    except SettingError as e:
+        raise ConfigError(e.message, key=flag) from None
+
+
 def apply_overrides(cfg: DaemonConfig, *, devices: list[str] | None = None, state_dir: str | None = None,
                     zenoh_listen: list[str] | None = None, zenoh_connect: list[str] | None = None,
                     rerun: str | None = None, log_level: str | None = None,
@@ -684,39 +755,24 @@ def apply_overrides(cfg: DaemonConfig, *, devices: list[str] | None = None, stat
     """Command-line overrides. ``devices`` (``URL`` or ``NAME=URL``) replaces the device list."""
     changes: dict[str, Any] = {}
     if devices:
-        devs = []
-        for i, arg in enumerate(devices):
+        tables = []
+        for arg in devices:
             name, url = _split_device_arg(arg)
-            table = {"url": url}
-            if name:
-                table["name"] = name
-            ctx = _Ctx(None, "--device")
-            devs.append(_parse_device(_Table(ctx, ("devices", i), table), i))
-        _check_unique(_Ctx(None, "--device"), devs)
-        changes["devices"] = tuple(devs)
+            tables.append({"url": url, **({"name": name} if name else {})})
+        changes["devices"] = _decode_devices(_Ctx(None, "--device"), tables)
     if state_dir is not None:
         changes["state_dir"] = Path(os.path.expanduser(state_dir))
-    if zenoh_listen is not None or zenoh_connect is not None:
-        zc = cfg.zenoh
-        if zenoh_listen is not None:
-            for ep in zenoh_listen:
-                if "/" not in ep:
-                    raise ConfigError(f"{ep!r} is not a Zenoh endpoint (proto/address:port)", key="--zenoh-listen")
-            zc = dataclasses.replace(zc, listen=tuple(zenoh_listen))
-        if zenoh_connect is not None:
-            for ep in zenoh_connect:
-                if "/" not in ep:
-                    raise ConfigError(f"{ep!r} is not a Zenoh endpoint (proto/address:port)", key="--zenoh-connect")
-            zc = dataclasses.replace(zc, connect=tuple(zenoh_connect))
+    zc = cfg.zenoh
+    if zenoh_listen is not None:
+        zc = _replace(zc, "--zenoh-listen", listen=tuple(zenoh_listen))
+    if zenoh_connect is not None:
+        zc = _replace(zc, "--zenoh-connect", connect=tuple(zenoh_connect))
+    if zc is not cfg.zenoh:
         changes["zenoh"] = zc
     if rerun is not None:
-        try:
-            changes["rerun"] = dataclasses.replace(cfg.rerun, spec=_check_rerun_spec(rerun))
-        except ValueError as e:
-            raise ConfigError(str(e), key="--rerun") from None
+        changes["rerun"] = _replace(cfg.rerun, "--rerun", spec=rerun)
     if log_level is not None:
-        if log_level.lower() not in LOG_LEVELS:
-            raise ConfigError(f"must be one of {', '.join(LOG_LEVELS)}; got {log_level!r}", key="--log-level")
+        _replace(cfg, "--log-level", log_level=log_level.lower())
         changes["log_level"] = log_level.lower()
     if commands_enabled is not None:
         changes["commands"] = CommandsConfig(enabled=commands_enabled)
@@ -773,57 +829,12 @@ def device_to_dict(d: DeviceConfig, state_dir: Path) -> dict[str, Any]:
         loc = d.location
         dev["location"] = {"lat_deg": loc.lat_deg, "lon_deg": loc.lon_deg, "alt_m": loc.alt_m,
                            "date": loc.date.isoformat() if loc.date is not None else "today"}
-    dev["filter"] = {"profile": d.filter_profile, **dict(d.filter_overrides)}
+    # an override of None (possible from Python only) has no TOML form: printed as absent
+    dev["filter"] = {"profile": d.filter_profile, **{k: v for k, v in d.filter_overrides if v is not None}}
     return dev
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot print {type(v).__name__} as TOML")
-
-
-def _toml_key(k: str) -> str:
-    return k if re.match(r"^[A-Za-z0-9_-]+$", k) else _toml_value(k)
-
-
 def config_to_toml(cfg: DaemonConfig) -> str:
-    """The effective configuration as TOML that :func:`load_config` reads back."""
-    d = config_to_dict(cfg)
-    lines = [f"# effective ahrsd configuration (from {cfg.source})"]
-
-    def table(header: str | None, data: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in data.items() if isinstance(v, dict)}
-        if header is not None:
-            lines.append("")
-            lines.append(header)
-        for k, v in scalars.items():
-            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        for k, v in subs.items():
-            name = header.strip("[]") if header else ""
-            table(f"[{name + '.' if name else ''}{_toml_key(k)}]", v)
-
-    devices = d.pop("devices")
-    table(None, d)
-    for dev in devices:
-        scalars = {k: v for k, v in dev.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in dev.items() if isinstance(v, dict)}
-        lines.append("")
-        lines.append("[[devices]]")
-        for k, v in scalars.items():
-            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        for k, v in subs.items():
-            lines.append("")
-            lines.append(f"[devices.{k}]")
-            for kk, vv in v.items():
-                lines.append(f"{_toml_key(kk)} = {_toml_value(vv)}")
-    return "\n".join(lines) + "\n"
+    """The effective configuration as TOML (written by tomli-w) that :func:`load_config`
+    reads back into the same settings."""
+    return f"# effective ahrsd configuration (from {cfg.source})\n" + tomli_w.dumps(config_to_dict(cfg))

@@ -62,11 +62,14 @@ def test_a_profile_is_frozen_and_checked_when_made():
 
 def test_single_field_checks_and_text_parsing():
     assert "location" not in setting_fields() and "mag_noise_uT" in setting_fields()
-    assert check_setting("accel_lp_order", 2.0) == 2 and type(check_setting("accel_lp_order", 2.0)) is int
-    assert check_setting("mag_delay_s", 0) == 0.0 and check_setting("gyro_bias_walk_rad_s2_sqrt_hz", 0.0) == 0.0
+    assert check_setting("accel_lp_order", 1) == 1 and type(check_setting("accel_lp_order", 1)) is int
+    assert check_setting("mag_delay_s", 0) == 0.0 and type(check_setting("mag_delay_s", 0)) is float
+    assert check_setting("gyro_bias_walk_rad_s2_sqrt_hz", 0.0) == 0.0
     assert check_setting("field_strength_uT", None) is None
     for name, value, words in [("field_strength_uT", 500.0, "<= 200"), ("mag_gate_nis", float("nan"), "finite"),
-                               ("mag_noise_uT", None, "not None"), ("mag_noise_uT", True, "a number")]:
+                               ("mag_noise_uT", None, "not None"), ("mag_noise_uT", True, "a number"),
+                               ("accel_lp_order", 1.5, "an integer"), ("accel_lp_order", 2.0, "an integer"),
+                               ("accel_lp_order", True, "an integer"), ("online_calibration", 1, "true or false")]:
         with pytest.raises(ValueError, match=words):
             check_setting(name, value)
     assert parse_setting("mag_tilt_coupling=False") == ("mag_tilt_coupling", False)
@@ -78,3 +81,33 @@ def test_single_field_checks_and_text_parsing():
                         ("update_rate_hz=fast", "a number")]:
         with pytest.raises(ValueError, match=words):
             parse_setting(text)
+
+
+def test_check_setting_is_the_dataclass_check():
+    """check_setting (config file, --set) and FilterSettings(...) reject the same values with
+    the same message: the check is FilterSettings.__post_init__."""
+    for name, value in [("mag_noise_uT", 0.0), ("accel_lp_order", 3), ("mag_delay_s", -0.01),
+                        ("uncalibrated_inlier_share", 1.5), ("update_rate_hz", "fast")]:
+        with pytest.raises(ValueError) as direct:
+            FilterSettings(**{name: value})
+        with pytest.raises(ValueError) as checked:
+            check_setting(name, value)
+        assert str(direct.value) == str(checked.value) and str(direct.value).startswith(f"{name}: ")
+
+
+def test_zero_is_accepted_where_it_switches_something_off():
+    s = FilterSettings(mag_delay_s=0.0, gyro_scale_noise_sqrt_s=0.0, accel_lp_tau_s=0, accel_motion_gain=0.0,
+                       hard_iron_walk_uT_sqrt_s=0.0)
+    assert s.mag_delay_s == 0.0 and s.gyro_scale_noise_sqrt_s == 0.0
+    assert s.accel_lp_tau_s == 0.0 and type(s.accel_lp_tau_s) is float
+    assert parse_setting("mag_delay_s=0") == ("mag_delay_s", 0.0)
+    assert parse_setting("gyro_scale_noise_sqrt_s=0.0") == ("gyro_scale_noise_sqrt_s", 0.0)
+    assert parse_setting("accel_lp_tau_s=0") == ("accel_lp_tau_s", 0.0)
+
+
+def test_every_field_is_checked_by_the_dataclass():
+    """A value of the wrong type in any field is an error naming that field (no field is
+    left to the filter to find out)."""
+    for f in dataclasses.fields(FilterSettings):
+        with pytest.raises(ValueError, match=f"^{f.name}: "):
+            FilterSettings(**{f.name: "x"})
