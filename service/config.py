@@ -416,6 +416,8 @@ class _LineFinder:
         table = tuple(table)
         best = None
         for sec_path, a, b in self.sections:
+            if sec_path == tuple(path) and a > 1:  # a table with a header of its own: the header's line
+                return a - 1
             n = len(sec_path)
             if sec_path == table[:n] or (isinstance(last, int) and sec_path == tuple(path)):
                 if best is None or len(sec_path) >= len(best[0]):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import textwrap
 import tomllib
@@ -271,3 +272,97 @@ def test_filter_table_errors_name_the_key_and_the_line(tmp_path, old, new, key, 
         load_config(p)
     assert str(ei.value).startswith(f"{p}:{line}: key 'devices[0].filter.{key}'"), str(ei.value)
     assert words in str(ei.value)
+
+
+def test_zero_is_accepted_where_it_means_off_or_default(tmp_path):
+    text = PROFILED.replace("mag_delay_s = 0", "mag_delay_s = 0.0\ngyro_scale_noise_sqrt_s = 0.0\naccel_lp_tau_s = 0")
+    (dev,) = load_config(_write(tmp_path, text)).devices
+    s = dev.filter_settings(dt.date(2026, 1, 1))
+    assert s.mag_delay_s == 0.0 and s.gyro_scale_noise_sqrt_s == 0.0 and s.accel_lp_tau_s == 0.0
+    assert type(s.accel_lp_tau_s) is float  # an integer given for a float field is held as a float
+
+
+@pytest.mark.parametrize(
+    "table, line, key, words",
+    [
+        # integers are integers: not 1.5, not 2.0, not true
+        ("[devices.filter]\naccel_lp_order = 1.5", 5, "devices[0].filter.accel_lp_order", "must be an integer, got 1.5"),
+        ("[devices.filter]\naccel_lp_order = 2.0", 5, "devices[0].filter.accel_lp_order", "must be an integer, got 2.0"),
+        ("[devices.filter]\naccel_lp_order = true", 5, "devices[0].filter.accel_lp_order", "must be an integer, got true"),
+        ("retry_max_attempts = 2.5", 4, "devices[0].retry_max_attempts", "must be an integer"),
+        ("[zenoh]\nqueue_size = 10.0", 5, "zenoh.queue_size", "must be an integer"),
+        # booleans are not numbers, numbers are not booleans
+        ("[devices.filter]\nmag_noise_uT = true", 5, "devices[0].filter.mag_noise_uT", "must be a number, got true"),
+        ("save_interval_s = false", 4, "devices[0].save_interval_s", "must be a number, got false"),
+        ("[devices.mounting]\nyaw_deg = true", 5, "devices[0].mounting.yaw_deg", "must be a number"),
+        ("[devices.filter]\nonline_calibration = 1", 5, "devices[0].filter.online_calibration", "must be true or false, got 1"),
+        ("publish_imu = 0", 4, "devices[0].publish_imu", "must be true or false"),
+        # unknown keys, at every level, naming the key
+        ("[devices.filter]\nmag_noise = 3", 5, "devices[0].filter.mag_noise", "unknown filter setting"),
+        ("[devices.filter]\nlocation = 3", 5, "devices[0].filter.location", "unknown filter setting"),
+        ("sample_rate = 3", 4, "devices[0].sample_rate", "unknown key"),
+        ("filter_profile = 'vehicle'", 4, "devices[0].filter_profile", "unknown key"),
+        ("[devices.mounting]\ngiven_as = 'quat'", 5, "devices[0].mounting.given_as", "unknown key"),
+        ("[devices.location]\nlat_deg = 1\nlon_deg = 2\nheight_m = 3", 7, "devices[0].location.height_m", "unknown key"),
+        ("[zenoh]\nmodus = 'peer'", 5, "zenoh.modus", "unknown key"),
+        # required keys: the line of their table
+        ("[devices.location]\nlat_deg = 1", 4, "devices[0].location.lon_deg", "is required"),
+    ],
+)
+def test_types_and_unknown_keys_are_errors_naming_the_key_and_the_line(tmp_path, table, line, key, words):
+    text = f'log_level = "info"\n[[devices]]\nurl = "sim://"\n{table}\n'
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert ei.value.key == key and ei.value.line == line, (str(ei.value), text)
+    assert str(ei.value).startswith(f"{p}:{line}: key '{key}': ") and words in str(ei.value), str(ei.value)
+
+
+def test_top_level_unknown_and_held_only_keys_are_rejected(tmp_path):
+    for text, key, line in [('source = "x"\n[[devices]]\nurl = "sim://"\n', "source", 1),
+                            ('logging = "info"\n[[devices]]\nurl = "sim://"\n', "logging", 1),
+                            ('[rerun]\nspec = "off"\nid = "x"\n[[devices]]\nurl = "sim://"\n', "rerun.id", 3)]:
+        p = _write(tmp_path, text)
+        with pytest.raises(ConfigError, match="unknown key") as ei:
+            load_config(p)
+        assert ei.value.key == key and ei.value.line == line
+
+
+def test_print_config_parses_back_into_the_same_settings(tmp_path, capsys):
+    from service.daemon_cli import main
+
+    for text in (GOOD, PROFILED.replace("mag_delay_s = 0", "mag_delay_s = 0.0\naccel_lp_tau_s = 0")):
+        p = _write(tmp_path, text)
+        assert main(["--config", str(p), "--print-config"]) == 0
+        printed = capsys.readouterr().out
+        cfg, again = load_config(p), parse_config(tomllib.loads(printed), text=printed, source=str(p))
+        assert again.log_level == cfg.log_level and again.state_dir == cfg.state_dir
+        assert again.zenoh.effective() == cfg.zenoh.effective() and again.zenoh.json5 == cfg.zenoh.json5  # printed as in effect
+        assert again.rerun == cfg.rerun and again.commands == cfg.commands
+        assert len(again.devices) == len(cfg.devices)
+        for a, b in zip(again.devices, cfg.devices):
+            # the calibration file is printed resolved; everything else is held as it was
+            assert dataclasses.replace(a, calibration_file=None) == dataclasses.replace(b, calibration_file=None)
+            assert a.calibration_path(again.state_dir) == b.calibration_path(cfg.state_dir)
+            assert a.filter_settings(dt.date(2026, 5, 1)) == b.filter_settings(dt.date(2026, 5, 1))
+        assert config_to_toml(again).splitlines()[1:] == printed.splitlines()[1:]
+
+
+def test_the_config_dataclasses_check_themselves():
+    """The checks are on the types: built from Python they reject what the file may not hold."""
+    from service.config import DeviceConfig, MountingConfig, RerunConfig, ZenohConfig
+
+    assert DeviceConfig(name="a", url="sim://").key_prefix == "ahrs/a"
+    assert RerunConfig(spec="off").spec is None
+    assert MountingConfig(yaw_deg=90.0).given_as == "euler"
+    for make, words in [(lambda: DeviceConfig(name="a", url="sim://", save_interval_s=0.5), "save_interval_s: must be >= 1"),
+                        (lambda: DeviceConfig(name="a", url="sim://", filter_overrides=(("mag_noise_uT", 0.0),)),
+                         "filter_overrides: mag_noise_uT: must be > 0"),
+                        (lambda: DeviceConfig(name="a", url="sim://", retry_delay_s=5.0, retry_max_delay_s=2.0),
+                         "retry_max_delay_s: must be >= retry_delay_s"),
+                        (lambda: ZenohConfig(listen=("localhost",)), "listen: 'localhost' is not a Zenoh endpoint"),
+                        (lambda: ZenohConfig(queue_size=True), "queue_size: must be an integer"),
+                        (lambda: MountingConfig(pitch_deg=91.0), "pitch_deg: must be <= 90"),
+                        (lambda: RerunConfig(spec="bogus:1"), "spec: 'bogus:1' is not a Rerun spec")]:
+        with pytest.raises(ValueError, match=words):
+            make()
