@@ -4,6 +4,15 @@ Everything is checked up front (:func:`parse_config`): an unknown key, a wrong t
 out-of-range value raises :class:`ConfigError`, whose message names the key and the line of
 the file it sits on, and the daemon exits with code 2 before anything is opened.
 
+The schema is the dataclasses below (and :class:`ahrs.types.FilterSettings` for the
+``[devices.filter]`` table): their fields are the keys, their defaults the defaults, their
+``__post_init__`` the range checks (ValueError naming the field, :class:`SettingError`).
+``msgspec.convert`` decodes the document into them with strict types; a field with
+``metadata={"in_file": False}`` is held but not read from the file. The few forms the file
+has that the dataclasses do not hold as such ("full", "today", "off" for None, the
+``json5`` table, the ``[devices.filter]`` table) are turned into held form first
+(``_file_*``) and back by :func:`config_to_dict`.
+
 Layering (as zenoh-python's examples do): the embedded default (``service/default.toml``)
 or the user's file, then command-line overrides (:func:`apply_overrides`).
 :func:`config_to_toml` prints the effective configuration back as TOML
