@@ -366,3 +366,51 @@ def test_the_config_dataclasses_check_themselves():
                         (lambda: RerunConfig(spec="bogus:1"), "spec: 'bogus:1' is not a Rerun spec")]:
         with pytest.raises(ValueError, match=words):
             make()
+
+
+def _filter_values():
+    """Valid values of some FilterSettings fields, as a TOML table would hold them."""
+    from hypothesis import strategies as st
+
+    from ahrs.types import FilterSettings
+
+    d = FilterSettings()
+    per_field = {}
+    for f in dataclasses.fields(FilterSettings):
+        v = getattr(d, f.name)
+        if f.name in ("location", "mag_delay_s", "field_strength_uT", "uncalibrated_inlier_share"):
+            continue
+        if isinstance(v, bool):
+            per_field[f.name] = st.booleans()
+        elif isinstance(v, int):
+            per_field[f.name] = st.sampled_from([1, 2])
+        else:
+            per_field[f.name] = st.floats(0.5, 2.0).map(lambda k, v=v: v * k) | st.integers(1, 5)
+    per_field["mag_delay_s"] = st.floats(0.0, 0.05) | st.just(0)
+    per_field["field_strength_uT"] = st.floats(20.0, 70.0)
+    per_field["uncalibrated_inlier_share"] = st.floats(0.0, 1.0)
+    return st.fixed_dictionaries({}, optional=per_field)
+
+
+def test_any_valid_filter_table_reads_and_prints_back_to_the_same_settings():
+    """A [devices.filter] table written by tomli-w gives FilterSettings(**table); printed
+    again (--print-config) and read back it gives the same settings."""
+    import tomli_w
+    from hypothesis import given, settings
+
+    from ahrs.types import FilterSettings
+
+    @settings(max_examples=60, deadline=None)
+    @given(_filter_values())
+    def check(table):
+        text = tomli_w.dumps({"devices": [{"url": "sim://", "filter": table}]})
+        cfg = parse_config(tomllib.loads(text), text=text)
+        s = cfg.devices[0].filter_settings(dt.date(2026, 1, 1))
+        assert s == FilterSettings(**table)
+        for k, v in table.items():
+            assert type(getattr(s, k)) is (float if type(v) is int and k != "accel_lp_order" else type(v))
+        printed = config_to_toml(cfg)
+        again = parse_config(tomllib.loads(printed), text=printed)
+        assert again.devices[0].filter_settings(dt.date(2026, 1, 1)) == s
+
+    check()
