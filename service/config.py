@@ -555,20 +555,16 @@ def _convert(ctx: _Ctx, path: tuple, data: Any, tp: Any) -> Any:
     try:
         return msgspec.convert(data, tp, strict=True, dec_hook=_dec_hook)
     except msgspec.ValidationError as e:
-        text, _, where = str(e).rpartition(" - at `")
-        if not _:
+        text, at, where = str(e).rpartition(" - at `")  # "<message> - at `$.devices[0].url`"
+        if not at:  # the document itself
             text, where = str(e), "$`"
         sub: list = []
         for m in _PATH_RE.finditer(where.rstrip("`")[1:]):
             sub.append(m.group(1) if m.group(1) is not None else int(m.group(2)))
         full = path + tuple(sub)
         cause = e.__cause__
-        if isinstance(cause, SettingError):
-            return_path = full + _FILE_PATH.get(cause.field, (cause.field,))
-            if cause.field == "json5" and ":" in cause.message:  # "<key>: ..." of the passthrough table
-                k, _, msg = cause.message.partition(": ")
-                raise ctx.error(full + ("json5", k), msg) from None
-            raise ctx.error(return_path, cause.message) from None
+        if isinstance(cause, SettingError):  # a __post_init__ check: the field it names
+            raise ctx.error(full + _FILE_PATH.get(cause.field, (cause.field,)), cause.message) from None
         if isinstance(cause, (TypeError, ValueError)):
             raise ctx.error(full, str(cause)) from None
         m = _MISSING_RE.match(text)
