@@ -73,7 +73,7 @@ def open_device(url: str) -> Device:
 
 
 def _open_sim(url: str, p: dict[str, object]) -> Device:
-    from ahrs.sim import SimSettings
+    from drivers.sim import SimSettings
     from drivers.sim_device import SimDevice
 
     kw: dict[str, object] = {}

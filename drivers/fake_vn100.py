@@ -2,7 +2,7 @@
 
 It streams real protocol bytes (ASCII sentences with correct checksums and/or binary
 packets from :func:`drivers.vn100_binary.encode_packet`) of a simulated IMU
-(:mod:`ahrs.sim`) in real time into a pty, and answers commands like a device: read /
+(:mod:`drivers.sim`) in real time into a pty, and answers commands like a device: read /
 write registers 1, 3, 4, 5, 6, 7, 23, 44, 47 (read-only), 75, ``$VNWNV`` (save to
 "flash"), ``$VNRFS`` (factory settings), ``$VNRST`` (reset), ``$VNASY`` (pause/resume),
 with ``$VNERR`` for bad checksums, unknown commands, registers and values.
@@ -33,7 +33,7 @@ import tty
 import numpy as np
 
 from ahrs.quat import quat_to_euler_deg
-from ahrs.sim import SimChunk, SimSettings, Simulator
+from drivers.sim import SimChunk, SimSettings, Simulator
 from calib.model import HardSoftIron
 from drivers.checksum import append_checksum
 from drivers.vn100_ascii import (
@@ -73,7 +73,7 @@ class FakeVn100:
         binary: start with binary output 1 on (``imu`` layout) and ASCII output off;
             else ASCII ``$VNIMU`` on.
         rate_hz: initial output rate, Hz (ASCII: a register 7 value; binary: 800 / divisor).
-        scenario: :mod:`ahrs.sim` scenario.
+        scenario: :mod:`drivers.sim` scenario.
         seed: simulator seed.
         hard_iron_uT: simulated hard iron (None: the simulator's default).
         soft_iron_C: simulated soft-iron matrix C (None: default).

@@ -1,4 +1,4 @@
-"""``sim://``: the IMU simulator of :mod:`ahrs.sim` as a device (the embedded default).
+"""``sim://``: the IMU simulator of :mod:`drivers.sim` as a device (the embedded default).
 
 Samples are generated in chunks on the caller's thread inside ``read()``.  With
 ``realtime=True`` sample ``i`` is released at ``start + i / rate_hz`` host time (a
@@ -9,7 +9,7 @@ simulator did not sample (``mag_rate_hz`` below ``rate_hz``) have ``mag_uT = Non
 
 URL examples (parsed by :mod:`drivers.url`, opened by :func:`drivers.open_device`):
 ``sim://?scenario=fast_tumble&realism=1`` (real-sensor errors of
-:meth:`ahrs.sim.SimSettings.with_realism`: the magnetometer then comes at half the rate,
+:meth:`drivers.sim.SimSettings.with_realism`: the magnetometer then comes at half the rate,
 10 ms late), ``sim://?scenario=clip_magnet``, ``sim://?scenario=carried_past_magnet``.
 """
 
@@ -19,7 +19,7 @@ import math
 import threading
 import time
 
-from ahrs.sim import SimChunk, SimSettings, Simulator
+from drivers.sim import SimChunk, SimSettings, Simulator
 from drivers.base import (
     BASE_COUNTERS,
     DEFAULT_LIMITS,

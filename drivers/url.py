@@ -147,7 +147,7 @@ def _vn_binary_rate(v: str) -> int:
 
 
 def _scenario(v: str) -> str:
-    from ahrs.sim import SCENARIOS
+    from drivers.sim import SCENARIOS
 
     return _choice(tuple(SCENARIOS))(v)  # type: ignore[return-value]
 

@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from ahrs.sim import SCENARIOS
+from drivers.sim import SCENARIOS
 from drivers.fake_vn100 import FakeVn100
 from drivers.vn100_ascii import ASCII_RATES_HZ
 

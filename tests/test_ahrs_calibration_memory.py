@@ -14,7 +14,7 @@ import pytest
 from ahrs.calibrator import MagCalibrator
 from ahrs.filter import AhrsFilter
 from ahrs.quat import quat_to_euler_deg
-from ahrs.sim import SimSettings, simulate
+from drivers.sim import SimSettings, simulate
 from ahrs.types import CalStatus, FilterSettings
 from calib.bank import StoredCalibration
 from calib.model import HardSoftIron

@@ -10,7 +10,7 @@ import pytest
 
 from ahrs.filter import AhrsFilter
 from ahrs.quat import quat_mul
-from ahrs.sim import SimSettings, simulate
+from drivers.sim import SimSettings, simulate
 from ahrs.types import CalStatus, FilterSettings, Location
 from calib.model import HardSoftIron
 

@@ -11,7 +11,7 @@ import pytest
 from ahrs.aiding import AID_SOURCES, AidSourceRecord, RejectReason
 from ahrs.filter import AhrsFilter
 from ahrs.quat import quat_mul
-from ahrs.sim import SimSettings, simulate
+from drivers.sim import SimSettings, simulate
 from ahrs.types import FilterSettings
 
 G = 9.80665

@@ -48,12 +48,30 @@ def test_estimation_core_and_calib_have_no_io_and_no_clock():
 
 def test_drivers_know_no_filter_or_service():
     out = []
-    for path in sorted((ROOT / "drivers").glob("*.py")):
+    files = sorted((ROOT / "drivers").rglob("*.py"))  # subpackages too (drivers/sim)
+    assert ROOT / "drivers" / "sim" / "simulator.py" in files
+    for path in files:
         for line, kind, name in _imports_and_calls(path):
             if kind == "import" and (name.startswith("ahrs.filter") or name.startswith("ahrs.calibrator")
                                      or name.split(".")[0] == "service"):
-                out.append(f"drivers/{path.name}:{line} imports {name}")
+                out.append(f"{path.relative_to(ROOT)}:{line} imports {name}")
     assert out == []
+
+
+def test_the_estimation_core_does_not_hold_or_import_the_simulator():
+    # the simulator is a source of samples (drivers/sim/), not part of the estimation core
+    assert not (ROOT / "ahrs" / "sim.py").exists() and not (ROOT / "ahrs" / "sim").exists()
+    back = [f"{p.relative_to(ROOT)}:{line} imports {name}" for p in sorted((ROOT / "ahrs").rglob("*.py"))
+            for line, kind, name in _imports_and_calls(p)
+            if kind == "import" and (name.startswith("drivers.sim") or name.startswith("ahrs.sim"))]
+    assert back == []
+    code = (
+        "import sys, importlib, pkgutil, ahrs, ahrs.aiding;"
+        "[importlib.import_module(m.name) for p in (ahrs, ahrs.aiding) for m in pkgutil.iter_modules(p.__path__, p.__name__ + '.')];"
+        "print(','.join(m for m in sys.modules if m.startswith('drivers') or m == 'ahrs.sim'))"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == ""
 
 
 def test_the_wall_covers_the_aiding_sources():
@@ -68,7 +86,7 @@ def test_the_wall_covers_the_aiding_sources():
 
 def test_importing_the_core_loads_no_io_module():
     code = (
-        "import sys, ahrs.filter, ahrs.sim, calib.fit, calib.persistence, calib.temperature, calib.linear;"
+        "import sys, ahrs.filter, ahrs.calibrator, calib.fit, calib.persistence, calib.temperature, calib.linear;"
         "bad=[m for m in ('serial','zenoh','rerun','drivers','service') if m in sys.modules];"
         "print(','.join(bad))"
     )

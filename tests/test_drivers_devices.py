@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ahrs.sim import SimSettings, Simulator
+from drivers.sim import SimSettings, Simulator
 from drivers import DeviceClosed, open_device
 from drivers.base import ParseError, Timeline
 from drivers.csv_serial import CsvLineParser

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ahrs.sim import SimSettings, Simulator
+from drivers.sim import SimSettings, Simulator
 from drivers.fake_vn100 import FakeVn100
 from drivers.recording import read_recording
 from service.record_cli import main, record

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ahrs.profiles import PROFILES
-from ahrs.sim import SimSettings, simulate
+from drivers.sim import SimSettings, simulate
 from ahrs.types import FilterSettings
 from calib.model import HardSoftIron
 from calib.persistence import CalibrationRecord, load_calibration, save_calibration

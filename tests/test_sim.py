@@ -1,4 +1,4 @@
-"""Tests of the IMU simulator (ahrs/sim.py) against its own ground truth."""
+"""Tests of the IMU simulator (drivers/sim/) against its own ground truth."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ahrs.quat import quat_conj, quat_from_rotvec, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat, quat_to_rotvec
-from ahrs.sim import PHASES, SCENARIOS, SimChunk, SimSettings, Simulator, simulate
+from drivers.sim import PHASES, SCENARIOS, SimChunk, SimSettings, Simulator, simulate
 from calib.model import HardSoftIron
 
 G = 9.80665

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, _ROOT)
     import numpy as np
 
-    from ahrs.sim import SimSettings, simulate
+    from drivers.sim import SimSettings, simulate
 
     ch = simulate(SimSettings(scenario="mixed", seed=1), args.samples / 200.0 + 1.0)
     print(header(f"Instructions per filter step (cachegrind, mixed scenario, 200 Hz, {args.samples} samples)"))

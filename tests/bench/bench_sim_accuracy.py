@@ -6,10 +6,10 @@ and soft iron (relative Frobenius error of C) with the truth; then compare the h
 RMSE over the rest of the run with VQF 2.x (9D, defaults) fed *perfectly calibrated*
 magnetometer data (the truth applied), the target being within 1.2x of VQF.
 
-``--realism`` runs the same scenarios with :meth:`ahrs.sim.SimSettings.with_realism`
+``--realism`` runs the same scenarios with :meth:`drivers.sim.SimSettings.with_realism`
 applied (scale/misalignment errors, bias instability, a 10 ms late magnetometer at half
 the rate, quantisation, a room field varying with position, light vibration; ``--taps``
-adds taps).  ``--scenarios`` takes any of :data:`ahrs.sim.SCENARIOS`, e.g. the newer
+adds taps).  ``--scenarios`` takes any of :data:`drivers.sim.SCENARIOS`, e.g. the newer
 ``fast_tumble,clip_magnet,carried_past_magnet``.
 
 Run:  python tests/bench/bench_sim_accuracy.py [--duration 300] [--learn 60] [--seeds 1,2,3]
@@ -34,7 +34,7 @@ from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E40
 
 from ahrs.filter import AhrsFilter  # noqa: E402
 from ahrs.quat import rotmat_to_quat  # noqa: E402
-from ahrs.sim import SCENARIOS, SimSettings, simulate  # noqa: E402
+from drivers.sim import SCENARIOS, SimSettings, simulate  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 
 # VQF's 9D world frame is ENU (checked: a NWU guess gives a 90 deg heading error)

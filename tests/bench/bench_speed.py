@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
 from metrics import header  # noqa: E402
 
 from ahrs.filter import AhrsFilter  # noqa: E402
-from ahrs.sim import SimSettings, simulate  # noqa: E402
+from drivers.sim import SimSettings, simulate  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -38,7 +38,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 
 from ahrs.filter import AhrsFilter  # noqa: E402
-from ahrs.sim import SimSettings, simulate  # noqa: E402
+from drivers.sim import SimSettings, simulate  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
 from drivers.recording import RecordingReader, RecordingWriter  # noqa: E402
