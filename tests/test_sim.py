@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -583,6 +584,25 @@ def test_realism_is_chunking_independent_and_deterministic(scenario):
     again = Simulator(s).generate(n)
     np.testing.assert_array_equal(again.mag_uT, one.mag_uT)
     np.testing.assert_array_equal(again.gyro_rad_s, one.gyro_rad_s)
+
+
+@pytest.mark.parametrize("scenario", ["mixed", "carried_past_magnet"])
+def test_sensor_errors_and_disturbances_leave_the_motion_and_the_first_noise_draws_alone(scenario):
+    # the parts of drivers/sim draw from separate generators: switching every realism option
+    # on changes the readings but not the true motion, nor (at the same magnetometer rate)
+    # the first generator's draws
+    base = SimSettings(scenario=scenario, rate_hz=50.0, seed=6, mag_rate_hz=25.0)
+    plain, real = simulate(base, 140.0), simulate(base.with_realism(taps=True), 140.0)
+    for f in ("quat_true", "gyro_true_rad_s", "temp_C", "hard_iron_true_uT", "phase", "t_s"):
+        np.testing.assert_array_equal(getattr(real, f), getattr(plain, f), err_msg=f)
+    assert not np.array_equal(real.gyro_rad_s, plain.gyro_rad_s) and real.tap_true.any()
+    # without the realism terms that draw random numbers, the walk part of the bias is the same
+    quiet = dataclasses.replace(base.with_realism(taps=False), gyro_bias_instability_rad_s=0.0, vibration_m_s2=0.0,
+                                room_field_variation=0.0, room_field_direction_deg=0.0)
+    q = simulate(quiet, 140.0)
+    np.testing.assert_array_equal(q.gyro_bias_true, plain.gyro_bias_true)
+    np.testing.assert_array_equal(q.accel_true_m_s2, plain.accel_true_m_s2)
+    assert not np.array_equal(q.gyro_rad_s, plain.gyro_rad_s)  # scale, misalignment, quantisation
 
 
 @pytest.mark.parametrize(

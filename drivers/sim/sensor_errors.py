@@ -1,0 +1,237 @@
+"""The simulator's sensor errors: how true motion and field become readings.
+
+* Gyro: ``omega_true + b_g(T) + noise`` with ``b_g(T) = b_g0 + k_T (T - 25) + walk``; the
+  walk is a rate random walk of density ``q`` (rad/s^2/sqrt(Hz)), step std
+  ``q * sqrt(dt)`` (IEEE Std 952-1997, Annex C).
+* Magnetometer (VectorNav hard/soft-iron model ``M = C (H - b)`` inverted, see
+  :mod:`calib.model`): ``H = C^-1 (R^T m_world + d_body) + b(T) + noise`` with
+  ``b(T) = b0 + k_b (T - 25) (+ a sensor-fixed magnet)`` (the fields are in
+  :mod:`drivers.sim.disturbances`).  The ``strong_iron`` scenario replaces ``b0`` and
+  ``C``.  With ``mag_rate_hz`` below ``rate_hz`` only every ``round(rate_hz /
+  mag_rate_hz)``-th sample has a reading (NaN rows otherwise).
+* Temperature: ``T = temp_start_C + ramp t`` (``temp_ramp``: 0.05 C/s unless set).
+* White noise per sample: ``density * sqrt(rate_hz)`` (for the magnetometer, the rate
+  of its own samples ``rate_hz / decimation``).  Zero densities switch noise off
+  (:meth:`SimSettings.without_noise`).
+
+Realism terms (each off by default; :meth:`SimSettings.with_realism` switches all on):
+
+* Scale factor and misalignment (gyro and accelerometer alike): the reading is
+  ``K x + ...`` with ``K = diag(1 + e) A^-1``, ``e`` the scale errors and ``A`` the
+  unit-diagonal misalignment matrix, so that the VectorNav / Tedaldi model of
+  :class:`calib.linear.LinearSensorModel`, ``corrected = A diag(1/s) (reading - bias)``
+  with ``s = 1 + e``, undoes it exactly (truth: ``SimChunk.gyro_response_true``).
+* Bias instability: a first-order Gauss-Markov term added to ``b_g``,
+  ``b_k = phi b_(k-1) + sigma sqrt(1 - phi^2) w_k``, ``phi = exp(-dt / tau)``, started in
+  its stationary distribution (std ``sigma``).  Its Allan variance is
+  ``(2 sigma^2 tau / T) (1 - tau / (2 T) (3 - 4 exp(-T/tau) + exp(-2T/tau)))``
+  (correlated noise, IEEE Std 952-1997 Annex C; El-Sheimy, Hou, Niu, IEEE Trans.
+  Instrum. Meas. 57(1), 2008), whose square root peaks at ``0.618 sigma`` at
+  ``T = 1.89 tau``: the "bias instability" floor.
+* Magnetometer delay ``d``: ``H(t) = C^-1 R(t - d)^T (m_world(p(t - d)) + dist(t - d)) +
+  b(t) + noise``; ``R(t - d)`` is the slerp of the true attitude between the two samples
+  around ``t - d`` (before t = 0: the initial attitude; error below 1e-5 rad at 200 Hz).
+  The hard iron, the noise and the ``SimChunk`` truth are those at t.  Works with any
+  ``mag_rate_hz``.
+* Quantisation: ``reading = lsb * round(reading / lsb)`` (after clipping, for the gyro at
+  ``+-gyro_range_rad_s`` per axis).
+
+Random numbers are drawn per block of :data:`NOISE_BLOCK` samples from a generator
+seeded by ``(seed, block)`` (:class:`Noise`), so they do not depend on how generation is
+chunked.  The realism terms draw theirs from a second per-block generator, so the first
+one's draws (and everything with the options off) are unchanged bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ahrs.quat import euler_deg_to_quat, quat_to_rotmat
+from calib.linear import OFFDIAG_INDEX
+from drivers.sim._quat_arrays import CONJ, qexp, qlog, qmul, qnormalize
+
+if TYPE_CHECKING:
+    from drivers.sim.settings import SimSettings
+
+__all__ = ["NOISE_BLOCK", "Noise", "SensorErrors", "response"]
+
+_STRONG_HARD_IRON_UT = (250.0, -120.0, 80.0)
+_STRONG_SOFT_AXES = (1.2, 1.0, 0.8)  # eigenvalues of C (axis ratio 1.5)
+_STRONG_SOFT_FRAME_DEG = (30.0, 20.0, -15.0)  # eigenvector frame of C as yaw, pitch, roll
+_TEMP_RAMP_DEFAULT_C_PER_S = 0.05
+_GM_MAX_DECAY = 50.0  # AR(1) evaluated in runs over which the decay is at most e^50
+NOISE_BLOCK = 1024
+_N_STREAMS = 15  # gyro 0-2, accel 3-5, mag 6-8, bias walk 9-11, vibration 12-14
+_N_STREAMS_REALISM = 9  # second generator: gyro bias instability 0-2, vibration accel 3-5, gyro 6-8
+
+
+def response(scale_error, misalignment) -> np.ndarray:
+    """``diag(1 + e) A^-1``: the inverse of :class:`calib.linear.LinearSensorModel`'s
+    correction ``A diag(1/s)`` with unit-diagonal ``A`` (off-diagonals in OFFDIAG_INDEX order)."""
+    A = np.eye(3)
+    for (r, c), a in zip(OFFDIAG_INDEX, misalignment):
+        A[r, c] = a
+    return (1.0 + np.asarray(scale_error, dtype=float))[:, None] * np.linalg.inv(A)
+
+
+def quantise(x: np.ndarray, lsb: float) -> np.ndarray:
+    """``x`` rounded to multiples of ``lsb`` (0: unchanged; NaN stays NaN)."""
+    return x if lsb == 0.0 else lsb * np.round(x / lsb)
+
+
+def _ar1(y_prev: np.ndarray, phi: float, u: np.ndarray) -> np.ndarray:
+    """``y_k = phi y_(k-1) + u_k`` over the rows of u (N, 3) from ``y_prev`` (3,), vectorised as
+    ``y_j = phi^(j+1) (y_prev + sum_(i<=j) phi^-(i+1) u_i)`` in runs short enough that
+    ``phi^-run`` stays below e^50."""
+    run = max(1, int(_GM_MAX_DECAY / max(-math.log(phi), 1e-300)))
+    out = np.empty_like(u)
+    y = y_prev
+    for a in range(0, u.shape[0], run):
+        part = u[a : a + run]
+        pk = phi ** np.arange(1, part.shape[0] + 1)[:, None]
+        out[a : a + part.shape[0]] = pk * (y + np.cumsum(part / pk, axis=0))
+        y = out[a + part.shape[0] - 1]
+    return out
+
+
+class Noise:
+    """Standard normal draws per sample, independent of chunking: the main streams (gyro
+    0-2, accel 3-5, mag 6-8, bias walk 9-11, drive vibration 12-14) and the realism streams
+    (gyro bias instability 0-2, vibration accel 3-5, gyro 6-8) from a second generator."""
+
+    def __init__(self, seed: int):
+        self._seed = seed
+        self._cache: dict[int, tuple[int, np.ndarray]] = {}
+
+    def draws(self, i0: int, n: int, realism: bool = False) -> np.ndarray:
+        """Standard normal draws (n, streams) for samples i0..i0+n-1."""
+        streams, tag = (_N_STREAMS_REALISM, 0xB10D) if realism else (_N_STREAMS, 0xB10C)
+        out = np.empty((n, streams))
+        b0, b1 = i0 // NOISE_BLOCK, (i0 + n - 1) // NOISE_BLOCK
+        for b in range(b0, b1 + 1):
+            cached = self._cache.get(tag)
+            if cached is not None and cached[0] == b:
+                z = cached[1]
+            else:
+                z = np.random.default_rng([self._seed, tag, b]).standard_normal((NOISE_BLOCK, streams))
+                self._cache[tag] = (b, z)
+            lo, hi = max(i0, b * NOISE_BLOCK), min(i0 + n, (b + 1) * NOISE_BLOCK)
+            out[lo - i0 : hi - i0] = z[lo - b * NOISE_BLOCK : hi - b * NOISE_BLOCK]
+        return out
+
+
+class SensorErrors:
+    """The errors of the gyro, accelerometer and magnetometer of one simulation (stateful:
+    the bias walk, the Gauss-Markov bias and the attitude history of the magnetometer
+    delay continue from block to block)."""
+
+    def __init__(self, settings: "SimSettings"):
+        s, r = settings, float(settings.rate_hz)
+        self._s = s
+        self._rate = r
+        #: magnetometer decimation (1: a reading in every sample)
+        self.dec = s.mag_decimation
+        if s.scenario == "strong_iron":
+            Q = quat_to_rotmat(euler_deg_to_quat(*_STRONG_SOFT_FRAME_DEG))
+            C = Q @ np.diag(_STRONG_SOFT_AXES) @ Q.T
+            #: soft iron C of ``M = C (H - b)``
+            self.C = 0.5 * (C + C.T)
+            self._b0 = np.array(_STRONG_HARD_IRON_UT)
+        else:
+            self.C = np.array(s.soft_iron_C, dtype=float)
+            self._b0 = np.array(s.hard_iron_uT)
+        self._Cinv = np.linalg.inv(self.C)
+        self._ramp_C_per_s = float(s.temp_ramp_C_per_s)
+        if s.scenario == "temp_ramp" and self._ramp_C_per_s == 0.0:
+            self._ramp_C_per_s = _TEMP_RAMP_DEFAULT_C_PER_S
+        sr = math.sqrt(r)
+        self._sig_gyro = s.gyro_noise_rad_s_sqrt_hz * sr
+        self._sig_acc = s.accel_noise_m_s2_sqrt_hz * sr
+        self._sig_mag = s.mag_noise_uT_sqrt_hz * math.sqrt(r / self.dec)
+        self._sig_walk = s.gyro_bias_walk_rad_s2_sqrt_hz / sr
+        self._walk = np.zeros(3)
+        # realism
+        #: scale-factor and misalignment responses K
+        self.K_gyro = s.gyro_response
+        self.K_acc = s.accel_response
+        self._scaled_gyro = any(s.gyro_scale_error) or any(s.gyro_misalignment_rad)
+        self._scaled_acc = any(s.accel_scale_error) or any(s.accel_misalignment_rad)
+        # first-order Gauss-Markov bias: b_k = phi b_(k-1) + sigma sqrt(1 - phi^2) w_k
+        self._gm_sigma = float(s.gyro_bias_instability_rad_s)
+        self._gm_phi = math.exp(-1.0 / (r * s.gyro_bias_corr_time_s))
+        self._gm = np.zeros(3)
+        self._delay = float(s.mag_delay_s) * r  # in samples
+        self._q_hist = np.zeros((0, 4))  # the last sample attitudes before the block (mag delay)
+
+    @property
+    def uses_realism_noise(self) -> bool:
+        """The Gauss-Markov bias draws from the realism streams."""
+        return self._gm_sigma > 0.0
+
+    @property
+    def mag_delayed(self) -> bool:
+        return self._delay > 0.0
+
+    def temperature(self, t: np.ndarray) -> np.ndarray:
+        """Temperature (n,), deg C, at times t."""
+        return self._s.temp_start_C + self._ramp_C_per_s * t
+
+    def gyro_bias(self, i0: int, dT: np.ndarray, z: np.ndarray, zr: np.ndarray | None) -> np.ndarray:
+        """True gyro bias (n, 3) of samples i0.. at temperatures 25 C + dT (n, 1): the
+        temperature model, the random walk (draws z) and the Gauss-Markov term (draws zr)."""
+        s = self._s
+        walk = self._walk + np.cumsum(self._sig_walk * z[:, 9:12], axis=0)
+        self._walk = walk[-1].copy()
+        bias = np.array(s.gyro_bias_rad_s) + np.array(s.gyro_bias_tempco_rad_s_per_C) * dT + walk
+        if self._gm_sigma > 0.0:
+            u = self._gm_sigma * math.sqrt(1.0 - self._gm_phi**2) * zr[:, 0:3]
+            if i0 == 0:
+                u[0] = self._gm_sigma * zr[0, 0:3]  # start in the stationary distribution
+            gm = _ar1(self._gm, self._gm_phi, u)
+            self._gm = gm[-1].copy()
+            bias = bias + gm
+        return bias
+
+    def gyro(self, omega: np.ndarray, bias: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Gyro reading before vibration, taps, clipping and quantisation: ``K omega + bias + noise``."""
+        return (omega @ self.K_gyro.T if self._scaled_gyro else omega) + bias + self._sig_gyro * z[:, 0:3]
+
+    def accel(self, f_true: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Accelerometer reading before quantisation: ``K f + noise``."""
+        return (f_true @ self.K_acc.T if self._scaled_acc else f_true) + self._sig_acc * z[:, 3:6]
+
+    def hard_iron(self, dT: np.ndarray) -> np.ndarray:
+        """Hard iron b (n, 3) at temperatures 25 C + dT (n, 1), without sensor-fixed magnets."""
+        return self._b0 + np.array(self._s.hard_iron_tempco_uT_per_C) * dT
+
+    def mag(self, field_body: np.ndarray, hard: np.ndarray, z: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Magnetometer reading before quantisation, ``C^-1 field + b + noise``, NaN rows
+        where the magnetometer does not sample."""
+        mag = field_body @ self._Cinv.T + hard + self._sig_mag * z[:, 6:9]
+        if self.dec > 1:
+            mag[idx % self.dec != 0] = np.nan
+        return mag
+
+    def delayed_attitude(self, idx: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Attitude at t - mag_delay_s for samples idx (attitudes q), by slerp between the
+        bracketing samples (before t = 0: the initial attitude)."""
+        d = self._delay
+        Q = np.concatenate([self._q_hist, q])
+        base = int(idx[0]) - self._q_hist.shape[0]
+        u = np.maximum(idx - d, 0.0)
+        j = np.floor(u).astype(np.int64)
+        frac = u - j
+        qa, qb = Q[j - base], Q[np.minimum(j + 1, idx) - base]
+        rel = qlog(qmul(qa * CONJ, qb))
+        self._q_hist = Q[-(math.ceil(d) + 1) :].copy()
+        return qnormalize(qmul(qa, qexp(frac[:, None] * rel)))
+
+    def digitise(self, gyro: np.ndarray, accel: np.ndarray, mag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The gyro clipped to its range, then all three quantised."""
+        s = self._s
+        if s.gyro_range_rad_s is not None:
+            gyro = np.clip(gyro, -s.gyro_range_rad_s, s.gyro_range_rad_s)
+        return quantise(gyro, s.gyro_lsb_rad_s), quantise(accel, s.accel_lsb_m_s2), quantise(mag, s.mag_lsb_uT)
