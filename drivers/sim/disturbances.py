@@ -42,7 +42,7 @@ from drivers.sim.trajectory import Path, Program, smoother
 if TYPE_CHECKING:
     from drivers.sim.settings import SimSettings
 
-__all__ = ["DISTURBED_THRESHOLD_UT", "earth_field_world", "RoomField", "Magnets", "Vibration", "Taps", "dipole_field"]
+__all__ = ["DISTURBED_THRESHOLD_UT", "earth_field_world", "room_field_on", "RoomField", "Magnets", "Vibration", "Taps", "dipole_field"]
 
 #: an external field above this (uT) at the sensor counts as disturbed
 DISTURBED_THRESHOLD_UT = 2.0
@@ -65,6 +65,11 @@ def earth_field_world(settings: "SimSettings") -> np.ndarray:
     return F * np.array([math.cos(dip) * math.cos(dec), math.cos(dip) * math.sin(dec), math.sin(dip)])
 
 
+def room_field_on(settings: "SimSettings") -> bool:
+    """The room varies the field (``room_field_variation`` or ``room_field_direction_deg`` set)."""
+    return settings.room_field_variation > 0.0 or settings.room_field_direction_deg > 0.0
+
+
 def dipole_field(m: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Field (N, 3) of a point dipole ``m`` at the offsets ``r`` (N, 3) from it (Jackson eq. 5.56,
     ``(3 (m.r^) r^ - m) / |r|^3``, the constant in m)."""
@@ -83,7 +88,7 @@ class RoomField:
         self._s = settings
         self._m_world = m_world
         #: the room varies the field (else the Earth field everywhere)
-        self.active = settings.room_field_variation > 0.0 or settings.room_field_direction_deg > 0.0
+        self.active = room_field_on(settings)
         if not self.active:
             return
         kv = rng.standard_normal((3, 3, 3))  # field, term, axis

@@ -29,7 +29,7 @@ import numpy as np
 
 from calib.model import HardSoftIron
 from drivers.sim._quat_arrays import rotmats, to_body
-from drivers.sim.disturbances import DISTURBED_THRESHOLD_UT, Magnets, RoomField, Taps, Vibration, earth_field_world
+from drivers.sim.disturbances import DISTURBED_THRESHOLD_UT, Magnets, RoomField, Taps, Vibration, earth_field_world, room_field_on
 from drivers.sim.sensor_errors import Noise, SensorErrors
 from drivers.sim.settings import SimSettings, finite
 from drivers.sim.trajectory import PHASE_CODE, PHASES, PROGRAMS, SCENARIOS, Path, Trajectory
@@ -121,7 +121,6 @@ class Simulator:
         s = settings
         self.settings = s
         prog = PROGRAMS[s.scenario]
-        self._prog = prog
         self._rate = float(s.rate_hz)
         self._traj = Trajectory(prog, s.seed, self._rate, s.gravity_m_s2, s.drive_vibration_m_s2)
         self._sub = self._traj.sub
@@ -131,8 +130,7 @@ class Simulator:
         # one generator, drawn from in this order: vibration phases, path, carried dipole, room field
         rng = np.random.default_rng([s.seed, 5001])
         self._vibration = Vibration(s, rng)
-        room_on = s.room_field_variation > 0.0 or s.room_field_direction_deg > 0.0
-        self._path = Path(prog, rng, active=room_on or prog.carried)
+        self._path = Path(prog, rng, active=room_field_on(s) or prog.carried)
         self._magnets = Magnets(prog, s.seed, self._rate, rng, self._path)
         self._room = RoomField(s, self._m_world, rng, self._path)
         self._taps = Taps(s)
