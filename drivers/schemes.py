@@ -126,7 +126,7 @@ register_serial_protocol(
 
 # -- the simulator --------------------------------------------------------------------------
 def _scenarios() -> tuple:
-    from ahrs.sim import SCENARIOS
+    from drivers.sim import SCENARIOS
 
     return tuple(SCENARIOS)
 
@@ -141,7 +141,7 @@ def _sim_default(field: str):  # noqa: ANN202
     """The simulator's own default of a SimSettings field (written once, there)."""
 
     def get() -> object:
-        from ahrs.sim import SimSettings
+        from drivers.sim import SimSettings
 
         return getattr(SimSettings(), field)
 
@@ -149,7 +149,7 @@ def _sim_default(field: str):  # noqa: ANN202
 
 
 def _open_sim(spec: DeviceSpec) -> Device:
-    from ahrs.sim import SimSettings
+    from drivers.sim import SimSettings
     from drivers.sim_device import SimDevice
 
     p = spec.params
