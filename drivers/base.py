@@ -177,8 +177,8 @@ class SanityLimits:
 DEFAULT_LIMITS = SanityLimits()
 
 
-def _norm2(v: np.ndarray) -> float:
-    return float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+def _finite3(v: np.ndarray) -> bool:
+    return math.isfinite(float(v[0])) and math.isfinite(float(v[1])) and math.isfinite(float(v[2]))
 
 
 def check_values(s: Sample, limits: SanityLimits = DEFAULT_LIMITS) -> None:
@@ -194,11 +194,11 @@ def check_values(s: Sample, limits: SanityLimits = DEFAULT_LIMITS) -> None:
     for v, lim, what, unit in checks:
         if v is None:
             continue
-        n2 = _norm2(v)
-        if not math.isfinite(n2):
+        if not _finite3(v):
             raise ParseError("nonfinite", f"{what} {v.tolist()}")
-        if n2 > lim * lim:
-            raise ParseError("absurd", f"|{what}| = {math.sqrt(n2):.4g} {unit} > {lim:g}")
+        n = math.hypot(float(v[0]), float(v[1]), float(v[2]))  # no overflow for values near 1e308
+        if n > lim:
+            raise ParseError("absurd", f"|{what}| = {n:.4g} {unit} > {lim:g}")
     for x, what in ((s.temp_C, "temperature"), (s.pressure_kPa, "pressure")):
         if x is not None and not math.isfinite(x):
             raise ParseError("nonfinite", f"{what} {x}")

@@ -142,7 +142,7 @@ class Vn100Protocol(Protocol):
         if self.binary:
             self._decoder = BinaryDecoder(on_text=self._on_text_line, counters=ctx.counters, drops=ctx.drops)
         else:
-            self._framer = LineFramer(MAX_SENTENCE_BYTES, ctx.counters)
+            self._framer = LineFramer(MAX_SENTENCE_BYTES, ctx.counters, start=b"$")
 
     # -- stream --------------------------------------------------------------------------
     def on_connect(self) -> None:

@@ -97,6 +97,10 @@ VN_ERRORS: dict[int, str] = {
     255: "error buffer overflow",
 }
 
+# No field of a VN-100 data sentence (deg, Gauss, m/s^2, rad/s, deg C, kPa) comes within
+# orders of magnitude of this; beyond it a reading is absurd before any unit conversion
+# (which could overflow a finite value to inf).
+_MAX_ABS_FIELD = 1e9
 _PRINTABLE = bytes(range(0x20, 0x7F))
 _HEX = b"0123456789abcdefABCDEF"
 
@@ -215,8 +219,13 @@ def _data_sample(header: bytes, fields: list[bytes], n: int, t_s: float, limits:
         v = [float(f) for f in fields[1:]]
     except ValueError:
         raise ParseError("malformed", "a field is not a number") from None
-    if not math.isfinite(math.fsum(v)):
+    # each field on its own: a sum of finite fields near 1e308 overflows (and math.fsum
+    # raises OverflowError, inf - inf ValueError), which is not a parse error
+    if not all(map(math.isfinite, v)):
         raise ParseError("nonfinite", "NaN or infinite field")
+    big = max(map(abs, v))
+    if big > _MAX_ABS_FIELD:
+        raise ParseError("absurd", f"a field of {big:.4g}: no VN-100 output comes near it")
     quat = None
     if header == b"VNYMR":
         quat = euler_deg_to_quat(v[0], v[1], v[2])

@@ -14,6 +14,7 @@ from ahrs.quat import quat_to_euler_deg
 from drivers.checksum import append_checksum, crc16, crc16_bytewise, xor8
 from drivers.sample import Sample
 from drivers.vn100_ascii import (
+    MAX_SENTENCE_BYTES,
     ParseError,
     VnResponse,
     cmd_read_register,
@@ -173,6 +174,15 @@ def test_commands_carry_valid_checksums():
         (append_checksum("VNIMU,1,2,3,4,5,6,7,8,9,10,"), "malformed"),
         (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,0,0,nan,25,100"), "nonfinite"),
         (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,0,0,inf,25,100"), "nonfinite"),
+        # finite fields whose sum overflows, and inf - inf: a parse error, never an
+        # OverflowError/ValueError out of the parser (issue 10, item 2)
+        (append_checksum("VNIMU,+1e308,+1e308,0.4,0,0,-9.8,0,0,0,25,100"), "absurd"),
+        (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,+1e308,+1e308,+1e308,25,100"), "absurd"),
+        (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,0,0,0,25,+1e308"), "absurd"),  # pressure
+        (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,0,0,0,25,+1e8"), None),  # odd but within every limit
+        (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,inf,-inf,0,25,100"), "nonfinite"),
+        (append_checksum("VNYMR,+1e308,-1e308,0,0.2,0,0.4,0,0,-9.8,0,0,0"), "absurd"),  # a yaw of 1e308
+        (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,0,0,0,+1e308,100"), "absurd"),  # temperature
         (append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,60,0,0,25,100"), "absurd"),  # |gyro| > 50 rad/s
         (append_checksum("VNIMU,0.2,0,0.4,0,0,-250,0,0,0,25,100"), "absurd"),  # |accel| > 200 m/s^2
         (append_checksum("VNIMU,25,0,0.4,0,0,-9.8,0,0,0,25,100"), "absurd"),  # 2500 uT
@@ -181,6 +191,9 @@ def test_commands_carry_valid_checksums():
     ],
 )
 def test_bad_lines_raise_parse_error_with_reason(line, reason):
+    if reason is None:  # accepted: finite and within the limits where limits apply
+        assert isinstance(parse_sentence(line), Sample)
+        return
     with pytest.raises(ParseError) as e:
         parse_sentence(line)
     assert e.value.reason == reason
@@ -211,3 +224,68 @@ def test_fuzz_sentence_like_text(chars, with_checksum):
             assert np.all(np.isfinite(v))
         assert np.linalg.norm(r.gyro_rad_s) <= 50 and np.linalg.norm(r.mag_uT) <= 2000
         assert math.isfinite(r.temp_C)
+
+
+def _framer(start):
+    from drivers.base import Counters
+    from drivers.framing import LineFramer
+
+    c = Counters(("drops_overlong",))  # the one counter a framer uses
+    return LineFramer(MAX_SENTENCE_BYTES, c, start=start), c
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64, 4096])
+def test_junk_without_a_line_end_does_not_swallow_the_next_sentence(chunk):
+    """Noise longer than a sentence, with no LF, followed at once by a valid sentence: the
+    framer cuts the noise back to the sentence's '$' (issue 10, item 2: it used to
+    discard up to the next LF, losing the sentence)."""
+    good = OFFICIAL + b"\r\n"
+    stream = b"#" * 300 + good + b"\x01" * 1000 + good + good + b"garbage" * 100 + good
+    fr, c = _framer(b"$")
+    lines = []
+    for i in range(0, len(stream), chunk):
+        lines += fr.feed(stream[i:i + chunk])
+    kept = [ln[ln.rfind(b"$"):] for ln in lines if b"$" in ln]
+    assert kept.count(OFFICIAL) == 4
+    assert c.get("drops_overlong") >= 1
+    # without a start byte (CSV), an overlong line is still dropped whole up to its LF
+    fr, c = _framer(None)
+    lines = []
+    for i in range(0, len(stream), chunk):
+        lines += fr.feed(stream[i:i + chunk])
+    assert sum(ln.endswith(OFFICIAL) for ln in lines) < 4 and c.get("drops_overlong") >= 1
+
+
+def test_the_framer_buffer_stays_bounded_under_endless_noise():
+    fr, c = _framer(b"$")
+    for _ in range(1000):
+        assert fr.feed(b"$" + b"x" * 100) == []
+        assert len(fr._buf) <= MAX_SENTENCE_BYTES
+    assert c.get("drops_overlong") > 0
+
+
+def test_one_overflowing_sentence_loses_none_of_the_good_ones_read_with_it():
+    """Through a real vn100:loop:// device: a valid-checksum $VNIMU with +1e308 (or inf)
+    among good sentences in one write is one counted drop; the good ones all arrive and
+    nothing is an internal error (issue 10, item 2). Junk without a line end before a
+    sentence costs no sentence either."""
+    import time
+
+    from drivers import open_device
+
+    good = format_vnimu([20, -5, 40], [0, 0, -9.8], [0.01, 0, 0], 25.0, 101.3)
+    bad = [append_checksum("VNIMU,+1e308,+1e308,0.4,0,0,-9.8,0,0,0,25,100"),
+           append_checksum("VNIMU,0.2,0,0.4,0,0,-9.8,inf,-inf,0,25,100")]
+    dev = open_device("vn100:loop://")
+    try:
+        dev.send(good * 10 + bad[0] + good * 10 + bad[1] + good * 10 + b"#" * 600 + good)
+        got = []
+        end = time.monotonic() + 5.0
+        while len(got) < 31 and time.monotonic() < end:
+            got += dev.read(0.1)
+        st = dev.stats
+    finally:
+        dev.close()
+    assert len(got) == 31 and all(s.source == "VNIMU" for s in got)
+    assert st["drops_absurd"] == 1 and st["drops_nonfinite"] == 1
+    assert st["internal_errors"] == 0
