@@ -60,6 +60,7 @@ __all__ = [
     "READABLE_SCHEMA_VERSIONS",
     "UNITS",
     "CalibrationFileError",
+    "CalibrationFileUnreadable",
     "CalibrationRecord",
     "save_calibration",
     "load_calibration",
@@ -76,6 +77,11 @@ UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
 
 class CalibrationFileError(ValueError):
     """A calibration file or payload that cannot be read or written; names the file."""
+
+
+class CalibrationFileUnreadable(CalibrationFileError):
+    """The file exists but the system would not let us read it (permissions, a directory
+    in its place, an I/O error): not evidence that its content is bad."""
 
 
 @dataclass(frozen=True)
@@ -345,7 +351,7 @@ def load_calibration(path: str | os.PathLike) -> CalibrationRecord:
         with open(name, "rb") as f:
             raw = f.read()
     except OSError as e:
-        raise CalibrationFileError(f"{name}: cannot read calibration: {e.strerror or e}") from None
+        raise CalibrationFileUnreadable(f"{name}: cannot read calibration: {e.strerror or e}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -6,7 +6,10 @@ the device's ``calibration_file``):
 * :meth:`CalibrationStore.load`: the file, else ``<file>.bak``, else None. A file that
   cannot be read as a calibration is moved aside to ``<file>.corrupt-<UTC timestamp>``
   (with a warning), so the next save does not overwrite the evidence and the service goes
-  on from the last good one.
+  on from the last good one. A file the system will not let us read (permissions, a
+  directory in its place, an I/O error) is not corrupt: it is left where it is, the
+  backup is tried, and saves are refused while it stays unreadable, so a good
+  calibration behind a permission error is never replaced.
 * :meth:`CalibrationStore.save`: the current file becomes ``<file>.bak`` (hard link, or a
   copy where links are not possible, so the file never disappears), then
   :func:`calib.persistence.save_calibration` writes the new one atomically (temp file,
@@ -32,7 +35,13 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
+from calib.persistence import (
+    CalibrationFileError,
+    CalibrationFileUnreadable,
+    CalibrationRecord,
+    load_calibration,
+    save_calibration,
+)
 
 __all__ = ["CalibrationStore", "BackgroundSaver", "utc_now_iso"]
 
@@ -58,6 +67,7 @@ class CalibrationStore:
         self.saves = 0
         self.save_errors = 0
         self.loaded_from: Path | None = None
+        self.unreadable: str | None = None  # why the main file could not be read at load, or None
 
     # -- loading --------------------------------------------------------------------------
     def _move_aside(self, p: Path, why: str) -> None:
@@ -80,6 +90,13 @@ class CalibrationStore:
                     continue
                 try:
                     rec = load_calibration(p)
+                except CalibrationFileUnreadable as e:
+                    # not corrupt: leave it, and do not overwrite it later
+                    if p == self.path:
+                        self.unreadable = str(e)
+                    log.error("calibration file %s cannot be read (%s): left in place; saves are refused "
+                              "until it can be read", p, e)
+                    continue
                 except CalibrationFileError as e:
                     self._move_aside(p, str(e))
                     continue
@@ -111,9 +128,25 @@ class CalibrationStore:
         except OSError as e:
             log.warning("could not keep a backup of %s: %s", self.path, e)
 
+    def _still_unreadable(self) -> bool:
+        try:
+            with open(self.path, "rb") as f:
+                f.read(1)
+        except FileNotFoundError:
+            return False  # gone (moved away by the user): a save may write a new one
+        except OSError:
+            return True
+        return False
+
     def save(self, record: CalibrationRecord) -> None:
         """Write ``record`` (previous file kept as ``.bak``); raises CalibrationFileError."""
         with self._lock:
+            if self.unreadable is not None:
+                if self._still_unreadable():
+                    self.save_errors += 1
+                    raise CalibrationFileError(f"{self.path}: not saved: the existing file could not be read "
+                                               f"({self.unreadable}); fix it or move it away")
+                self.unreadable = None
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:

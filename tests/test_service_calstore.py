@@ -98,6 +98,58 @@ def test_corrupt_file_is_moved_aside_and_the_backup_used(tmp_path, caplog):
     assert any("moved aside" in r.message for r in caplog.records)
 
 
+def test_an_unreadable_file_is_not_corrupt_left_in_place_and_never_overwritten(tmp_path, caplog):
+    """Issue 10, item 4: an OSError on read (here a directory where the file should be,
+    which even root cannot read as a file) is not corruption: nothing is renamed
+    .corrupt-*, the backup is used, and saves are refused while the file stays
+    unreadable, so whatever is behind the error survives."""
+    import os
+
+    import pytest
+
+    from calib.persistence import CalibrationFileError
+
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    store.save(_rec(1.0))
+    store.save(_rec(2.0))  # .bak holds 1.0
+    os.replace(store.path, tmp_path / "kept.json")
+    store.path.mkdir()  # unreadable as a file
+    (store.path / "evidence").write_text("x")
+    store = CalibrationStore(store.path)
+    rec = store.load()
+    assert rec is not None and rec.calibration.b_uT[0] == 1.0  # the backup
+    assert store.unreadable is not None and "cannot read" in store.unreadable
+    assert not list(tmp_path.glob("*.corrupt-*"))
+    with pytest.raises(CalibrationFileError, match="not saved"):
+        store.save(_rec(3.0))
+    assert (store.path / "evidence").read_text() == "x" and store.save_errors == 1
+    # once the user has fixed it (moved the obstacle away), saving works again
+    (store.path / "evidence").unlink()
+    store.path.rmdir()
+    store.save(_rec(3.0))
+    assert load_calibration(store.path).calibration.b_uT[0] == 3.0 and store.unreadable is None
+
+
+def test_a_permission_error_is_not_corruption(tmp_path):
+    import os
+
+    import pytest
+
+    if os.geteuid() == 0:
+        pytest.skip("root reads files whatever their mode; the directory case above covers OSError as root")
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    store.save(_rec(1.0))
+    good = store.path.read_bytes()
+    store.path.chmod(0)
+    try:
+        store = CalibrationStore(store.path)
+        store.load()
+        assert store.unreadable is not None and not list(tmp_path.glob("*.corrupt-*"))
+    finally:
+        store.path.chmod(0o644)
+    assert store.path.read_bytes() == good
+
+
 def test_both_corrupt_means_defaults(tmp_path):
     p = tmp_path / "c.json"
     p.write_text("not json")
