@@ -61,6 +61,8 @@ __all__ = [
     "UNITS",
     "CalibrationFileError",
     "CalibrationFileUnreadable",
+    "PLAUSIBLE_FIELD_UT",
+    "check_usable",
     "CalibrationRecord",
     "save_calibration",
     "load_calibration",
@@ -73,6 +75,11 @@ SCHEMA_VERSION = 2
 #: The schema versions read (1: no bank).
 READABLE_SCHEMA_VERSIONS = (1, 2)
 UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
+
+
+#: Field strengths a calibration for heading can hold, uT (Earth's field is 30-60 uT; the
+#: margins admit a sensor's own scale error and odd places, not a unit-normalised fit).
+PLAUSIBLE_FIELD_UT = (5.0, 200.0)
 
 
 class CalibrationFileError(ValueError):
@@ -342,6 +349,20 @@ def save_calibration(path: str | os.PathLike, record: CalibrationRecord) -> None
             f.write(text)
     except OSError as e:
         raise CalibrationFileError(f"{path}: cannot write calibration: {e.strerror or e}") from None
+
+
+def check_usable(record: CalibrationRecord, name: str) -> CalibrationRecord:
+    """Raise :class:`CalibrationFileError` naming ``name`` when a valid file cannot serve
+    for heading: its field strength is not an Earth field in uT (a fit written with
+    ``--normalize unit`` or ``field=250``, or of readings in other units). Returns the
+    record."""
+    lo, hi = PLAUSIBLE_FIELD_UT
+    f = record.field_uT
+    if f is not None and not lo <= f <= hi:
+        raise CalibrationFileError(
+            f"{name}: field strength {f:.4g} uT is not an Earth field ({lo:g}-{hi:g} uT): not a calibration "
+            f"in uT for heading (written with --normalize unit or field=..., or from readings in other units?)")
+    return record
 
 
 def load_calibration(path: str | os.PathLike) -> CalibrationRecord:

@@ -22,7 +22,7 @@ import numpy as np
 
 from calib.atomicfile import atomic_text_writer
 from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
-from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
+from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from calib.quality import Quality, quality_report
 from drivers.recording import RecordingError, read_recording
 
@@ -181,6 +181,9 @@ def _cmd_fit(args) -> int:
     if args.model == "sphere" and args.normalize is not None:
         raise _UsageError("--normalize does not apply to --model sphere (C = I)")
     normalize = parse_normalize(args.normalize) if args.normalize is not None else _DEFAULT_NORMALIZE.get(args.model)
+    if args.strict and normalize == "unit":
+        raise _UsageError("--normalize unit gives a calibration of unit field strength, which --strict (and ahrsd) "
+                          "cannot accept: use minor-axis or field with --strict")
     H, temp = _read_mag(args.input)
     try:
         if args.model == "sphere":
@@ -194,6 +197,8 @@ def _cmd_fit(args) -> int:
         return EXIT_FIT
     q = quality_report(res.calibration, H)
     ok, why = fit_acceptable(res, FitLimits())
+    if ok and q.status == 0:
+        ok, why = False, "its quality status is 0 (unusable; see the quality table)"
     rec = CalibrationRecord(
         calibration=res.calibration,
         quality=q,
@@ -213,6 +218,10 @@ def _cmd_fit(args) -> int:
     if not ok and args.strict:
         print(f"ahrs-calib: fit refused (--strict): {why}; {args.output} not written", file=sys.stderr)
         return EXIT_FIT
+    try:
+        check_usable(rec, args.output)
+    except CalibrationFileError as e:
+        print(f"ahrs-calib: warning: ahrsd and ahrs-replay will refuse this file: {e}", file=sys.stderr)
     save_calibration(args.output, rec)
     print(f"saved {args.output}", file=out)
     return EXIT_OK

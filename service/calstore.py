@@ -4,7 +4,9 @@ One :class:`CalibrationStore` per device file (``<state_dir>/<device>.calibratio
 the device's ``calibration_file``):
 
 * :meth:`CalibrationStore.load`: the file, else ``<file>.bak``, else None. A file that
-  cannot be read as a calibration is moved aside to ``<file>.corrupt-<UTC timestamp>``
+  cannot be read as a calibration, or holds one the daemon cannot use for heading
+  (:func:`calib.persistence.check_usable`: a field strength that is no Earth field), is
+  moved aside to ``<file>.corrupt-<UTC timestamp>``
   (with a warning), so the next save does not overwrite the evidence and the service goes
   on from the last good one. A file the system will not let us read (permissions, a
   directory in its place, an I/O error) is not corrupt: it is left where it is, the
@@ -39,6 +41,7 @@ from calib.persistence import (
     CalibrationFileError,
     CalibrationFileUnreadable,
     CalibrationRecord,
+    check_usable,
     load_calibration,
     save_calibration,
 )
@@ -89,7 +92,7 @@ class CalibrationStore:
                 if not p.exists():
                     continue
                 try:
-                    rec = load_calibration(p)
+                    rec = check_usable(load_calibration(p), str(p))
                 except CalibrationFileUnreadable as e:
                     # not corrupt: leave it, and do not overwrite it later
                     if p == self.path:

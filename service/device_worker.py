@@ -43,7 +43,7 @@ import numpy as np
 from ahrs.filter import AhrsFilter
 from ahrs.types import AhrsOutput, CalStatus
 from calib.model import HardSoftIron
-from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration
+from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration
 from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
 from service.config import DeviceConfig
 from service.output import EventKind, Mounting, OutputPipeline, Sink
@@ -211,7 +211,8 @@ class DeviceWorker:
             if not isinstance(path, str) or not path:
                 return refuse("load needs a calibration file path: parameter path=FILE or payload {\"path\": FILE}")
             try:
-                args = dict(args, _record=load_calibration(path))  # file I/O here, not on the device thread
+                # file I/O here, not on the device thread
+                args = dict(args, _record=check_usable(load_calibration(path), path))
             except CalibrationFileError as e:
                 return refuse(str(e))
         self._cmds.put((name, args, query))

@@ -42,7 +42,7 @@ from ahrs.filter import AhrsFilter
 from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting, profile_settings
 from ahrs.types import FilterSettings, Location
 from calib.atomicfile import atomic_text_writer
-from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration, save_calibration
+from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
 from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
@@ -204,7 +204,7 @@ def replay(args: argparse.Namespace) -> int:
     start = None
     if setup.calibration_in:
         try:
-            start = load_calibration(setup.calibration_in)
+            start = check_usable(load_calibration(setup.calibration_in), setup.calibration_in)
         except CalibrationFileError as e:
             print(f"ahrs-replay: {e}", file=sys.stderr)
             return 3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -112,8 +113,70 @@ def test_fit_degenerate_data_exit_3(tmp_path, capsys):
 
 def test_fit_strict_refuses_outside_limits(recording, tmp_path, capsys):
     out = tmp_path / "cal.json"
-    assert main(["fit", str(recording), "--model", "ellipsoid", "--normalize", "unit", "-o", str(out), "--strict"]) == 3
+    assert main(["fit", str(recording), "--model", "ellipsoid", "--normalize", "field=250", "-o", str(out),
+                 "--strict"]) == 3
     assert "REFUSED" in capsys.readouterr().out
+    assert not out.exists()
+    # unit normalisation can never pass --strict: said at once, as a usage error
+    assert main(["fit", str(recording), "--model", "ellipsoid", "--normalize", "unit", "-o", str(out), "--strict"]) == 2
+    _one_line_error(capsys, "--normalize unit", "--strict")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("normalize", ["unit", "field=250"])
+def test_a_fit_the_daemon_cannot_use_warns_and_never_stops_the_daemon(recording, tmp_path, capsys, normalize):
+    """Issue 10, item 1: a unit-normalised (or 250 uT) fit saved as a device's calibration
+    file used to stop ahrsd at start-up (exit 2, file not named). Now ahrs-calib warns,
+    ahrsd starts, names the file and moves it aside, and ahrs-replay refuses it with a
+    one-line error."""
+    from service import daemon_cli, replay_cli
+    from service.testing import free_port
+
+    state = tmp_path / "state"
+    state.mkdir()
+    cal = state / "imu0.calibration.json"
+    assert main(["fit", str(recording), "--model", "ellipsoid", "--normalize", normalize, "-o", str(cal)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: ahrsd and ahrs-replay will refuse this file" in err and "not an Earth field" in err
+    good = cal.read_bytes()
+
+    out_csv = tmp_path / "out.csv"
+    assert replay_cli.main([str(recording), "-o", str(out_csv), "--calibration-in", str(cal)]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert str(cal) in last and "not an Earth field" in last
+
+    root = logging.getLogger()
+    level, handlers = root.level, list(root.handlers)
+    try:
+        rc = daemon_cli.main(["--device", "sim://?rate=100&realtime=1", "--state-dir", str(state), "--zenoh-listen",
+                              f"tcp/127.0.0.1:{free_port()}", "--duration", "0.5", "--log-level", "error"])
+    finally:  # main() sets up the process's logging; leave it as the other tests expect
+        root.setLevel(level)
+        root.handlers[:] = handlers
+    assert rc == 0
+    aside = list(state.glob("imu0.calibration.json.corrupt-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == good  # kept, byte for byte
+
+
+def test_strict_refuses_a_fit_whose_quality_status_is_0(tmp_path, capsys):
+    """--strict used to save a fit whose own quality table said status 0 (here: a small cap
+    of directions, which the acceptance limits alone let through)."""
+    from calib.fit import FitLimits, fit_acceptable, fit_sphere
+    from calib.quality import quality_report
+
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(6000, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    H = 50.0 * u[u[:, 2] > 0.93] + B_TRUE
+    res = fit_sphere(H)
+    assert fit_acceptable(res, FitLimits())[0] and quality_report(res.calibration, H).status == 0  # the premise
+    p = tmp_path / "cap.csv"
+    _write_recording(p, H, every_third_without_mag=False)
+    out = tmp_path / "cal.json"
+    assert main(["fit", str(p), "--model", "sphere", "-o", str(out), "--strict"]) == 3
+    assert "REFUSED: its quality status is 0" in capsys.readouterr().out
     assert not out.exists()
 
 
