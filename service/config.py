@@ -40,9 +40,11 @@ from typing import Any, Mapping
 import msgspec
 import tomli_w
 
+from ahrs.field import wmm_reference
 from ahrs.profiles import DEFAULT_PROFILE, get_profile, profile_settings, setting_fields
 from ahrs.quat import euler_deg_to_quat, quat_normalize
 from ahrs.types import FilterSettings, Location, SettingError, check_bool, check_choice, check_int, check_number
+from drivers.url import DeviceUrlError, parse_device_url
 
 __all__ = [
     "ConfigError",
@@ -164,11 +166,15 @@ class LocationConfig:
         if self.date is not None:
             if isinstance(self.date, _dt.datetime) or not isinstance(self.date, _dt.date):
                 raise SettingError("date", f"must be \"today\" or a date YYYY-MM-DD, got {self.date!r}")
-            if not 2000 <= self.date.year <= 2100:
-                raise SettingError("date", f"year {self.date.year} outside the World Magnetic Model's reach")
         loc = self.resolve(_dt.date(2026, 1, 1))  # ahrs.types.Location's checks of lat, lon, alt
         for name in ("lat_deg", "lon_deg", "alt_m"):
             object.__setattr__(self, name, getattr(loc, name))
+        if self.date is not None:
+            # the model itself says which dates it covers (WMM-2025: 2024-11-13 to 2030-01-01)
+            try:
+                wmm_reference(loc)
+            except ValueError as e:
+                raise SettingError("date", f"{self.date.isoformat()}: outside the World Magnetic Model ({e})") from None
 
     def resolve(self, today: _dt.date) -> Location:
         return Location(self.lat_deg, self.lon_deg, self.alt_m, self.date if self.date is not None else today)
@@ -209,6 +215,10 @@ class DeviceConfig:
             raise SettingError("name", f"{self.name!r} is not a valid device name (letters, digits, _ . -; at most 64)")
         if "://" not in self.url:
             raise SettingError("url", f"{self.url!r} is not a device URL (scheme://...)")
+        try:  # the scheme, its parameters and their values, as the device would open it
+            parse_device_url(self.url)
+        except DeviceUrlError as e:
+            raise SettingError("url", str(e)) from None
         if self.key_prefix is None:
             object.__setattr__(self, "key_prefix", f"ahrs/{self.name}")
         p = self.key_prefix

@@ -414,3 +414,47 @@ def test_any_valid_filter_table_reads_and_prints_back_to_the_same_settings():
         assert again.devices[0].filter_settings(dt.date(2026, 1, 1)) == s
 
     check()
+
+
+@pytest.mark.parametrize(
+    "url,words",
+    [
+        ("vn200:///dev/ttyUSB0", "unknown device scheme 'vn200'"),
+        ("sim://?rat=200", "unknown parameter 'rat'"),
+        ("vn100:///dev/ttyUSB0?baud=12345", "bad baud='12345'"),
+        ("vn100:///dev/ttyUSB0?rate=33", "bad rate='33'"),
+        ("sim://?rate=-200", "bad rate='-200'"),
+        ("sim://?scenario=flying", "bad scenario='flying'"),
+        ("sim://?hard_iron=1,2", "bad hard_iron='1,2'"),
+    ],
+)
+def test_device_urls_are_checked_with_the_config(tmp_path, url, words):
+    """Issue 10, item 3: a typo'd device URL is a configuration error (exit 2, key and
+    line) at load and --print-config, not a start-up failure that systemd restarts
+    forever."""
+    p = _write(tmp_path, f'[[devices]]\nname = "front"\nurl = "{url}"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert ei.value.key.endswith("url")
+    assert ei.value.line == 3 and words in str(ei.value)
+
+
+def test_a_device_url_on_the_command_line_is_checked_too(tmp_path, capsys):
+    from service import daemon_cli
+
+    assert daemon_cli.main(["--print-config", "--device", "sim://?rat=200", "--state-dir", str(tmp_path)]) == 2
+    assert "unknown parameter 'rat'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("date,ok", [("2001-01-01", False), ("2024-06-01", False), ("2031-01-01", False),
+                                     ("2026-12-16", True), ("today", True)])
+def test_a_location_date_outside_the_world_magnetic_model_is_refused(tmp_path, date, ok):
+    text = (f'[[devices]]\nurl = "sim://"\n[devices.location]\nlat_deg = 48.1\nlon_deg = 11.6\n'
+            f'date = {date if date != "today" else chr(34) + "today" + chr(34)}\n')
+    p = _write(tmp_path, text)
+    if ok:
+        assert load_config(p).devices[0].location is not None
+        return
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert ei.value.line == 6 and "outside the World Magnetic Model" in str(ei.value)
