@@ -3,7 +3,16 @@
 Header row naming columns ``t,gx,gy,gz,ax,ay,az,mx,my,mz`` and optionally ``temp``
 (units: s, rad/s, m/s^2, uT, deg C). Column order is free; unknown columns are ignored.
 An empty cell means "not sampled"; a sensor is present in a row only when all three of its
-cells are present. NaN or infinite cells also count as "not sampled" and are counted.
+cells are present. NaN or infinite cells also count as "not sampled" and are counted, and
+with ``limits`` given (``ahrs-replay`` and ``ahrs-calib`` give the drivers'
+:data:`drivers.base.DEFAULT_LIMITS`: |gyro| > 50 rad/s, |accel| > 200 m/s^2, |mag| > 2000
+uT) so does a sensor whose reading is absurd, so a replay applies the screen a live device
+does (counted in ``absurd_triples``).
+
+Malformed input is a :class:`RecordingError` naming the file and line, never another
+exception: bytes that are not UTF-8, a line longer than :data:`MAX_LINE_CHARS` (read no
+further than that), a stray quote, a duplicate column, a header with no complete sensor
+triple. A UTF-8 byte-order mark is accepted.
 """
 
 from __future__ import annotations
@@ -13,10 +22,11 @@ import io
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Iterator, TextIO
+from typing import BinaryIO, Iterator, TextIO
 
 import numpy as np
 
+from drivers.base import DEFAULT_LIMITS, SanityLimits
 from drivers.sample import Sample
 
 __all__ = [
@@ -29,6 +39,8 @@ __all__ = [
 ]
 
 RECORDING_COLUMNS = ("t", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz", "temp")
+#: A recording line is about 200 characters; one longer than this is refused unread.
+MAX_LINE_CHARS = 64 * 1024
 _TRIPLES = {"gyro_rad_s": ("gx", "gy", "gz"), "accel_m_s2": ("ax", "ay", "az"), "mag_uT": ("mx", "my", "mz")}
 
 
@@ -41,6 +53,7 @@ class RecordingStats:
     rows: int = 0
     nonfinite_cells: int = 0  # NaN/inf cells treated as "not sampled"
     partial_triples: int = 0  # a sensor with only some of its 3 cells present
+    absurd_triples: int = 0  # a sensor beyond the drivers' sanity limits, treated as not sampled
 
 
 @dataclass
@@ -51,24 +64,71 @@ class RecordingReader:
     sensors ``None``), so that output rows can match input rows one to one.
     """
 
-    stream: TextIO
+    stream: TextIO | BinaryIO  # binary (``rb``) gives exact line numbers for bytes that are not UTF-8
     name: str = "<stream>"
     stats: RecordingStats = field(default_factory=RecordingStats)
+    limits: SanityLimits | None = None  # None: no screen (the file device drops whole samples itself)
+
+    def _lines(self) -> Iterator[str]:
+        """The stream's lines, each read no further than :data:`MAX_LINE_CHARS`; counts
+        them (``self._line``) for messages, which csv's own count gets wrong on a stray
+        quote."""
+        readline = getattr(self.stream, "readline", None)
+        if readline is None:  # a plain iterator of lines (no read limit possible)
+            it = iter(self.stream)
+            readline = lambda _limit: next(it, "")  # noqa: E731
+        while True:
+            try:
+                line = readline(MAX_LINE_CHARS + 1)
+            except UnicodeDecodeError as e:
+                raise RecordingError(f"{self.name}:{self._line + 1}: not UTF-8 text ({e.reason})") from None
+            if not line:
+                return
+            self._line += 1
+            if isinstance(line, bytes):  # a binary stream: decoded line by line, so errors name their line
+                try:
+                    line = line.decode("utf-8")
+                except UnicodeDecodeError as e:
+                    if len(line) > MAX_LINE_CHARS and e.start >= len(line) - 4:
+                        line = line[:e.start].decode("utf-8")  # a character cut by the read limit
+                    else:
+                        raise RecordingError(f"{self.name}:{self._line}: not UTF-8 text ({e.reason} at byte "
+                                             f"{e.start + 1} of the line)") from None
+            if len(line) > MAX_LINE_CHARS and not line.endswith("\n"):  # (bytes: a UTF-8 line is as long or longer)
+                raise RecordingError(f"{self.name}:{self._line}: line longer than {MAX_LINE_CHARS} characters")
+            yield line
 
     def __iter__(self) -> Iterator[Sample]:
-        reader = csv.reader(self.stream)
+        self._line = 0
+        reader = csv.reader(self._lines())
+        try:
+            yield from self._rows(reader)
+        except csv.Error as e:
+            raise RecordingError(f"{self.name}:{self._line}: malformed CSV: {e}") from None
+
+    def _rows(self, reader) -> Iterator[Sample]:
         try:
             header = next(reader)
         except StopIteration:
             raise RecordingError(f"{self.name}: empty file, expected a header row") from None
-        cols = {name.strip(): i for i, name in enumerate(header)}
+        if header:
+            header[0] = header[0].lstrip("\ufeff")  # a UTF-8 byte-order mark
+        cols: dict[str, int] = {}
+        for i, name in enumerate(header):
+            key = name.strip()
+            if key in cols and key in RECORDING_COLUMNS:
+                raise RecordingError(f"{self.name}:1: column {key!r} appears twice in the header")
+            cols.setdefault(key, i)
         if "t" not in cols:
             raise RecordingError(f"{self.name}:1: header has no 't' column (got {header!r})")
-        missing = [c for c in RECORDING_COLUMNS[1:10] if c not in cols]
-        if len(missing) == 9:
-            raise RecordingError(f"{self.name}:1: header names no sensor columns ({header!r})")
+        if not any(all(n in cols for n in names) for names in _TRIPLES.values()):
+            raise RecordingError(f"{self.name}:1: header names no complete sensor triple "
+                                 f"(gx,gy,gz / ax,ay,az / mx,my,mz; got {header!r})")
+        lim = self.limits
+        limits = None if lim is None else {"gyro_rad_s": lim.max_gyro_rad_s, "accel_m_s2": lim.max_accel_m_s2,
+                                           "mag_uT": lim.max_mag_uT}
         for row in reader:
-            line = reader.line_num
+            line = self._line
             if not row or all(not c.strip() for c in row):
                 continue
             if len(row) > len(header):
@@ -81,10 +141,15 @@ class RecordingReader:
                 cells = [self._cell(row, cols, n, line) for n in names]
                 present = [c is not None for c in cells]
                 if all(present):
-                    values[attr] = np.array(cells, dtype=float)
+                    if limits is not None and math.hypot(*cells) > limits[attr]:  # type: ignore[arg-type]
+                        self.stats.absurd_triples += 1
+                    else:
+                        values[attr] = np.array(cells, dtype=float)
                 elif any(present):
                     self.stats.partial_triples += 1
             temp = self._cell(row, cols, "temp", line)
+            if temp is not None and lim is not None and not lim.min_temp_C <= temp <= lim.max_temp_C:
+                temp = None
             self.stats.rows += 1
             yield Sample(t_s=t, temp_C=temp, device_time=True, source="file", **values)
 
@@ -98,17 +163,18 @@ class RecordingReader:
         try:
             v = float(text)
         except ValueError:
-            raise RecordingError(f"{self.name}:{line}: column {name!r}: not a number: {text!r}") from None
+            raise RecordingError(f"{self.name}:{line}: column {name!r}: not a number: {text[:40]!r}") from None
         if not math.isfinite(v):
             self.stats.nonfinite_cells += 1
             return None
         return v
 
 
-def read_recording(path: str | os.PathLike) -> Iterator[Sample]:
-    """Convenience generator over a recording file's samples."""
-    with open(path, newline="", encoding="utf-8") as f:
-        yield from RecordingReader(f, name=str(path))
+def read_recording(path: str | os.PathLike, limits: SanityLimits | None = DEFAULT_LIMITS) -> Iterator[Sample]:
+    """Convenience generator over a recording file's samples (absurd readings screened by
+    ``limits``, as a live device's)."""
+    with open(path, "rb") as f:
+        yield from RecordingReader(f, name=str(path), limits=limits)
 
 
 def _fmt(v: float | None) -> str:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import os
 import sys
 from datetime import datetime, timezone
 
@@ -177,7 +178,19 @@ def _read_mag(path: str) -> tuple[np.ndarray, float | None]:
     return np.array(mags), (float(np.mean(temps)) if temps else None)
 
 
+def _not_an_input(out: str, *inputs: str) -> None:
+    """Refuse an output path that is one of the inputs: it would be overwritten."""
+    for inp in inputs:
+        try:
+            same = os.path.samefile(out, inp)
+        except OSError:
+            same = os.path.realpath(out) == os.path.realpath(inp)
+        if same:
+            raise _UsageError(f"-o {out}: is the input file {inp}; it would be overwritten")
+
+
 def _cmd_fit(args) -> int:
+    _not_an_input(args.output, args.input)
     if args.model == "sphere" and args.normalize is not None:
         raise _UsageError("--normalize does not apply to --model sphere (C = I)")
     normalize = parse_normalize(args.normalize) if args.normalize is not None else _DEFAULT_NORMALIZE.get(args.model)
@@ -246,6 +259,7 @@ def _finite_cell(text: str) -> float | None:
 
 
 def _cmd_apply(args) -> int:
+    _not_an_input(args.output, args.input, args.calfile)
     rec = load_calibration(args.calfile)
     # First pass: validate the whole recording with the shared reader (errors name file:line).
     _read_all(args.input)

@@ -62,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up after S seconds (default: 5 for --query, none otherwise)")
     args = p.parse_args(argv)
+    try:  # checked before any session: a bad expression is a usage error (exit 2)
+        args.key = str(zenoh.KeyExpr.autocanonize(args.key))
+    except Exception as e:  # zenoh.ZError
+        print(f"ahrs-echo: {args.key!r} is not a Zenoh key expression: {e}", file=sys.stderr)
+        return 2
     endpoints = args.connect or ["tcp/127.0.0.1:7447"]
     try:
         session = zenoh.open(client_config(endpoints))

@@ -38,11 +38,13 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
+from ahrs.field import wmm_reference
 from ahrs.filter import AhrsFilter
 from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting, profile_settings
 from ahrs.types import FilterSettings, Location
 from calib.atomicfile import atomic_text_writer
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
+from drivers.base import DEFAULT_LIMITS
 from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
 from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
@@ -112,9 +114,39 @@ def _parse_location(text: str, date: str | None) -> Location:
     if date is None:
         raise _UsageError("--location needs --date YYYY-MM-DD (the WMM depends on it)")
     try:
-        return Location(lat, lon, alt, _parse_date(date))
+        return _covered(Location(lat, lon, alt, _parse_date(date)))
     except ValueError as e:
         raise _UsageError(f"--location: {e}") from None
+
+
+def _covered(loc: Location) -> Location:
+    """``loc``, if the World Magnetic Model covers its date (the model says which dates)."""
+    try:
+        wmm_reference(loc)
+    except ValueError as e:
+        raise _UsageError(f"--date {loc.date.isoformat()}: outside the World Magnetic Model ({e})") from None
+    return loc
+
+
+def _same_file(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_paths(args: argparse.Namespace) -> None:
+    """Refuse, before anything is written, an output that would overwrite the input (or
+    the other output) and an output whose directory does not exist."""
+    outs = [("-o", args.output)] + ([("--calibration-out", args.calibration_out)] if args.calibration_out else [])
+    for flag, path in outs:
+        if _same_file(path, args.input):
+            raise _UsageError(f"{flag} {path}: is the input file; it would be overwritten")
+        d = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(d):
+            raise _UsageError(f"{flag} {path}: directory {d} does not exist")
+    if args.calibration_out and _same_file(args.calibration_out, args.output):
+        raise _UsageError(f"--calibration-out {args.calibration_out}: is the -o output file")
 
 
 def _parse_date(date: str) -> dt.date:
@@ -170,7 +202,7 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
     elif device is not None and device.location is not None:
         loc = device.location
         day = _parse_date(args.date) if args.date is not None else (loc.date or today or dt.date.today())
-        location = Location(loc.lat_deg, loc.lon_deg, loc.alt_m, day)
+        location = _covered(Location(loc.lat_deg, loc.lon_deg, loc.alt_m, day))
     elif args.date is not None:
         raise _UsageError("--date needs --location (or a location in the config's device)")
     else:
@@ -194,6 +226,7 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
 
 def replay(args: argparse.Namespace) -> int:
     """Run one replay from parsed arguments (errors as exceptions; :func:`main` maps them)."""
+    check_paths(args)
     setup = resolve_setup(args)
     print(f"ahrs-replay: {setup.describe()}", file=sys.stderr)
     mounting = Mounting()
@@ -212,9 +245,9 @@ def replay(args: argparse.Namespace) -> int:
     if start is not None:
         f.load_calibration(start.calibration, field_uT=start.field_uT, bank=start.bank)
     pipeline = OutputPipeline(setup.device.name if setup.device is not None else "replay", mounting)
-    with open(args.input, newline="", encoding="utf-8") as fin, \
+    with open(args.input, "rb") as fin, \
             atomic_text_writer(args.output, newline="") as fout:
-        reader = RecordingReader(fin, name=args.input)
+        reader = RecordingReader(fin, name=args.input, limits=DEFAULT_LIMITS)
         sink = ReplayCsvWriter(fout)
         for s in reader:
             out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
@@ -224,7 +257,8 @@ def replay(args: argparse.Namespace) -> int:
     st = reader.stats
     est = f.calibration_estimate()
     print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "
-          f"{st.nonfinite_cells}; partial sensor triples: {st.partial_triples}; filter: {f.stats}", file=sys.stderr)
+          f"{st.nonfinite_cells}; partial sensor triples: {st.partial_triples}; absurd readings treated as not "
+          f"sampled: {st.absurd_triples}; filter: {f.stats}", file=sys.stderr)
     print(f"ahrs-replay: calibration status {est.status.name} ({est.learning}: {est.status_reason}), b = "
           f"{[round(float(x), 3) for x in est.b_uT]} uT, field {est.field_uT} uT, magnetometer lag "
           f"{1000.0 * f.mag_delay_s:.1f} ms, {len(f.calibration_bank)} stored calibration(s)", file=sys.stderr)

@@ -334,3 +334,15 @@ def test_apply_malformed_recording_exit_2_and_no_output(recording, tmp_path, cap
     _one_line_error(capsys, "rec.csv:", "cells")
     assert not out.exists()
     json.loads(cal.read_text())  # the calibration file is untouched
+
+
+def test_fit_and_apply_never_overwrite_their_input(recording, tmp_path, capsys):
+    before = recording.read_bytes()
+    assert main(["fit", str(recording), "--model", "ellipsoid", "-o", str(recording)]) == 2
+    _one_line_error(capsys, "is the input file")
+    cal = tmp_path / "cal.json"
+    assert main(["fit", str(recording), "--model", "ellipsoid", "-o", str(cal)]) == 0
+    capsys.readouterr()
+    assert main(["apply", str(cal), str(recording), "-o", str(recording)]) == 2
+    _one_line_error(capsys, "is the input file")
+    assert recording.read_bytes() == before

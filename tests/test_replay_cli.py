@@ -256,3 +256,88 @@ def test_bad_config_exits_2_naming_the_line(recording, config, tmp_path, capsys)
     assert "invalid TOML" in capsys.readouterr().err
     assert main([str(rec), "-o", str(out), "--config", str(tmp_path / "none.toml")]) == 2
     assert "cannot read config file" in capsys.readouterr().err
+
+
+# -- bad input gets exit 2 and one line naming file:line, never a traceback (issue 10) --
+_HEADER = "t,gx,gy,gz,ax,ay,az,mx,my,mz,temp\n"
+_ROW = "{t},0.01,0,0,0,0,-9.81,20,0,45,25\n"
+
+
+def _rows(n: int, t0: float = 0.0) -> str:
+    return "".join(_ROW.format(t=t0 + 0.01 * i) for i in range(n))
+
+
+def _expect_exit_2(tmp_path, capsys, data: bytes, *words, name: str = "in.csv"):
+    inp = tmp_path / name
+    inp.write_bytes(data)
+    out = tmp_path / "out.csv"
+    assert main([str(inp), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    for w in words:
+        assert w in last, last
+    assert not out.exists()
+    return last
+
+
+def test_bytes_that_are_not_utf8_name_the_line(tmp_path, capsys):
+    data = (_HEADER + _rows(5)).encode() + "0.05,0.01,0,0,0,0,-9.81,20,0,45,25\xb0\n".encode("latin-1")
+    _expect_exit_2(tmp_path, capsys, data, "in.csv:7", "not UTF-8")
+    _expect_exit_2(tmp_path, capsys, bytes(range(256)) * 4, "in.csv:1")  # binary junk: its header is refused
+    _expect_exit_2(tmp_path, capsys, b"\xff\xfe" + bytes(range(256)) * 4, "in.csv:1", "not UTF-8")
+
+
+def test_a_huge_cell_or_line_is_refused_unread(tmp_path, capsys):
+    _expect_exit_2(tmp_path, capsys, (_HEADER + _rows(3) + "0.03," + "1" * 200_000 + "\n").encode(),
+                   "in.csv:5", "longer than")
+    # a 20 MB line without a line end: refused after 64 KiB, not read into memory whole
+    _expect_exit_2(tmp_path, capsys, (_HEADER + _rows(3)).encode() + b"9" * 20_000_000, "in.csv:5", "longer than")
+
+
+def test_a_stray_quote_duplicate_column_or_no_sensor_triple(tmp_path, capsys):
+    _expect_exit_2(tmp_path, capsys, (_HEADER + _rows(3) + '0.03,"0.01,0,0,0,0,-9.81,20,0,45,25\n' + _rows(3, 0.04)).encode(),
+                   "in.csv")
+    _expect_exit_2(tmp_path, capsys, ("t,gx,gy,gz,ax,ay,az,mx,my,mz,t\n" + "0,0,0,0,0,0,-9.81,20,0,45,5\n").encode(),
+                   "in.csv:1", "'t' appears twice")
+    _expect_exit_2(tmp_path, capsys, ("t,gx,gy,ax,ay,mx,my\n" + "0,0,0,0,0,20,0\n").encode(),
+                   "in.csv:1", "no complete sensor triple")
+
+
+def test_a_utf8_byte_order_mark_is_accepted(tmp_path, capsys):
+    inp = tmp_path / "bom.csv"
+    inp.write_bytes(b"\xef\xbb\xbf" + (_HEADER + _rows(50)).encode())
+    out = tmp_path / "out.csv"
+    assert main([str(inp), "-o", str(out)]) == 0
+    assert len(out.read_text().splitlines()) == 51
+
+
+def test_absurd_readings_are_screened_as_a_live_device_screens_them(tmp_path, capsys):
+    """Every sensor at 1e30 (or a gyro of 1e6 rad/s) used to give exit 0 and invented
+    attitudes, or a LinAlgError: the replay applies the drivers' sanity limits."""
+    inp = tmp_path / "in.csv"
+    bad = "".join(f"{1 + 0.01 * i},1e30,1e30,1e30,1e30,1e30,1e30,1e30,1e30,1e30,25\n" for i in range(20))
+    huge = "".join(f"{2 + 0.01 * i},1e6,0,0,0,0,-9.81,20,0,45,25\n" for i in range(20))
+    inp.write_text(_HEADER + _rows(100) + bad + huge + _rows(100, 3.0))
+    out = tmp_path / "out.csv"
+    assert main([str(inp), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "absurd readings treated as not sampled: 80" in err
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 240
+    for r in rows:
+        assert all(math.isfinite(float(r[k])) for k in ("qw", "qx", "qy", "qz"))
+
+
+def test_outputs_are_checked_before_anything_is_written(tmp_path, capsys):
+    inp = tmp_path / "in.csv"
+    inp.write_text(_HEADER + _rows(50))
+    before = inp.read_bytes()
+    assert main([str(inp), "-o", str(inp)]) == 2
+    assert "is the input file" in capsys.readouterr().err and inp.read_bytes() == before
+    out = tmp_path / "out.csv"
+    assert main([str(inp), "-o", str(out), "--calibration-out", str(tmp_path / "missing" / "cal.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err and not out.exists()
+    assert main([str(inp), "-o", str(out), "--location", "48.1,11.6,500", "--date", "1990-01-01"]) == 2
+    err = capsys.readouterr().err
+    assert "outside the World Magnetic Model" in err and "Traceback" not in err and not out.exists()

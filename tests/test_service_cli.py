@@ -181,3 +181,11 @@ def test_print_config_shows_the_filter_profile(tmp_path, capsys):
     assert daemon_cli.main(["--print-config", "--config", str(p)]) == 2
     err = capsys.readouterr().err
     assert f"{p}:5: key 'devices[0].filter.profile': unknown profile 'pocket' (accepted: default, vehicle)" in err
+
+
+@pytest.mark.parametrize("key", ["ahrs/**/a**", "ahrs/*x", "a//b"])
+def test_echo_refuses_a_bad_key_expression_with_exit_2(key, capsys):
+    """Issue 10, item 5: used to end in a zenoh.ZError traceback."""
+    assert echo_cli.main([key, "--count", "1", "--timeout", "0.2", "--connect", f"tcp/127.0.0.1:{free_port()}"]) == 2
+    err = capsys.readouterr().err
+    assert "is not a Zenoh key expression" in err and "Traceback" not in err
