@@ -119,6 +119,9 @@ class FakeVn100:
             self._tmpdir = tempfile.mkdtemp(prefix="fake-vn100-")
             link_path = os.path.join(self._tmpdir, "ttyVN100")
         self.port_path = os.path.abspath(link_path)
+        if os.path.lexists(self.port_path) and not os.path.islink(self.port_path):
+            # the link replaces whatever is at the path, and is removed on close: never a user's file
+            raise FileExistsError(f"{self.port_path} exists and is not a symlink; the fake VN-100 will not replace it")
         layout = BINARY_OUTPUTS["imu"]
         self._factory: dict[int, list[str]] = {
             1: ["VN-100T-FAKE"],
@@ -217,7 +220,7 @@ class FakeVn100:
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         tmp = self.port_path + ".new"
-        if os.path.lexists(tmp):
+        if os.path.islink(tmp):
             os.unlink(tmp)
         os.symlink(os.ttyname(slave), tmp)
         os.replace(tmp, self.port_path)
@@ -232,7 +235,7 @@ class FakeVn100:
                 except OSError:
                     pass
         self._master = self._slave = None
-        if os.path.lexists(self.port_path):
+        if os.path.islink(self.port_path):  # ours; anything else is left alone
             os.unlink(self.port_path)
 
     # -- main loop -----------------------------------------------------------------------

@@ -85,9 +85,26 @@ class CalibrationStore:
         except OSError as e:
             log.warning("calibration file %s is unusable (%s) and could not be moved aside: %s", p, why, e)
 
+    def _remove_stale_temp_files(self) -> None:
+        """Temp files a killed save left behind (``.<file>.*.tmp``, ``<file>.bak.tmp``):
+        never a calibration anyone reads, so they go (at load, before any save runs)."""
+        d = self.path.parent
+        if not d.is_dir():
+            return
+        for p in (*d.glob(f".{self.path.name}.*.tmp"), *d.glob(f".{self.bak.name}.*.tmp"),
+                  self.bak.with_name(self.bak.name + ".tmp")):
+            try:
+                if p.is_file():
+                    p.unlink()
+                    log.info("removed %s, left by an interrupted save", p)
+            except OSError as e:
+                log.warning("could not remove %s, left by an interrupted save: %s", p, e)
+
     def load(self) -> CalibrationRecord | None:
-        """The saved calibration, the backup when the file is missing or corrupt, or None."""
+        """The saved calibration, the backup when the file is missing or corrupt, or None
+        (temp files of interrupted saves are removed first)."""
         with self._lock:
+            self._remove_stale_temp_files()
             for p in (self.path, self.bak):
                 if not p.exists():
                     continue

@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         fake = FakeVn100(binary=args.binary, rate_hz=args.rate, scenario=args.scenario, seed=args.seed,
                          hard_iron_uT=args.hard_iron, ascii_output=args.ascii_output, link_path=args.link,
                          speed=args.speed)
-    except ValueError as e:
+    except (ValueError, FileExistsError) as e:
         print(f"ahrs-sim-device: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()

@@ -223,3 +223,26 @@ def test_sim_device_cli_prints_the_path_and_stops_on_sigterm(tmp_path):
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(5)
     assert rc == 0 and not os.path.lexists(link)
+
+
+def test_the_fake_never_replaces_or_deletes_a_users_file(tmp_path, capsys):
+    """Issue 10, item 7: `ahrs-sim-device --link EXISTING_FILE` replaced the file with a
+    symlink and deleted it on exit."""
+    from service import sim_device_cli
+
+    precious = tmp_path / "notes.txt"
+    precious.write_text("mine")
+    with pytest.raises(FileExistsError):
+        FakeVn100(link_path=str(precious))
+    assert sim_device_cli.main(["--link", str(precious)]) == 2
+    assert "is not a symlink" in capsys.readouterr().err
+    assert precious.read_text() == "mine"
+    # a link path that is free (or an old link of ours) is used and removed on close
+    link = tmp_path / "ttyFAKE"
+    fake = FakeVn100(link_path=str(link))
+    fake.start()
+    try:
+        assert link.is_symlink()
+    finally:
+        fake.stop()
+    assert not os.path.lexists(link)

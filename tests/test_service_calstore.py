@@ -200,3 +200,21 @@ def test_kill_9_during_saves_never_leaves_a_torn_file(tmp_path):
         rec = CalibrationStore(path).load()
         assert rec is not None
         assert not [p for p in tmp_path.iterdir() if ".corrupt-" in p.name]
+
+
+def test_temp_files_of_killed_saves_are_cleaned_up_at_load(tmp_path):
+    """Issue 10, item 7: temp files a kill -9 left (`.imu0.calibration.json.*.tmp`,
+    `.bak.tmp`) were never removed. Other files in the directory are left alone."""
+    store = CalibrationStore(tmp_path / "imu0.calibration.json")
+    store.save(_rec(1.0))
+    stale = [tmp_path / ".imu0.calibration.json.abc123.tmp", tmp_path / "imu0.calibration.json.bak.tmp",
+             tmp_path / ".imu0.calibration.json.bak.x9.tmp"]
+    for p in stale:
+        p.write_text("{half")
+    other = [tmp_path / ".imu1.calibration.json.abc.tmp", tmp_path / "notes.tmp"]
+    for p in other:
+        p.write_text("keep")
+    rec = CalibrationStore(store.path).load()
+    assert rec is not None and rec.calibration.b_uT[0] == 1.0
+    assert not any(p.exists() for p in stale)
+    assert all(p.read_text() == "keep" for p in other)
