@@ -66,6 +66,7 @@ __all__ = [
     "CalibrationRecord",
     "save_calibration",
     "load_calibration",
+    "loads_calibration",
     "record_to_dict",
     "record_from_dict",
 ]
@@ -192,7 +193,11 @@ def _stored_to_dict(e: StoredCalibration) -> dict:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A JSON number that converts to a float (an integer of 400 digits does not: float()
+    would raise OverflowError)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    return not isinstance(v, int) or -1e300 < v < 1e300
 
 
 def _numbers(v: Any, shape: tuple[int, ...], key: str, name: str) -> np.ndarray:
@@ -373,6 +378,12 @@ def load_calibration(path: str | os.PathLike) -> CalibrationRecord:
             raw = f.read()
     except OSError as e:
         raise CalibrationFileUnreadable(f"{name}: cannot read calibration: {e.strerror or e}") from None
+    return loads_calibration(raw, name)
+
+
+def loads_calibration(raw: bytes, name: str = "<bytes>") -> CalibrationRecord:
+    """A calibration file's bytes to a validated record; raises :class:`CalibrationFileError`
+    naming ``name`` (the only exception malformed content can raise)."""
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -59,6 +59,7 @@ __all__ = [
     "DEFAULT_ZENOH_LISTEN",
     "default_state_dir",
     "load_config",
+    "loads_config",
     "load_default_config",
     "parse_config",
     "apply_overrides",
@@ -735,12 +736,18 @@ def load_config(path: str | os.PathLike, env: Mapping[str, str] | None = None) -
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"cannot read config file: {e}", source=str(p)) from None
+    return loads_config(text, source=str(p), env=env)
+
+
+def loads_config(text: str, source: str = "<config>", env: Mapping[str, str] | None = None) -> DaemonConfig:
+    """A config file's text to a validated :class:`DaemonConfig`; raises
+    :class:`ConfigError` (the only exception malformed content can raise)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         m = re.search(r"line (\d+)", str(e))
-        raise ConfigError(f"invalid TOML: {e}", line=int(m.group(1)) if m else None, source=str(p)) from None
-    return parse_config(data, text=text, source=str(p), env=env)
+        raise ConfigError(f"invalid TOML: {e}", line=int(m.group(1)) if m else None, source=source) from None
+    return parse_config(data, text=text, source=source, env=env)
 
 
 def load_default_config(env: Mapping[str, str] | None = None) -> DaemonConfig:

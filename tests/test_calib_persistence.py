@@ -392,3 +392,19 @@ def test_stored_calibration_validation():
         _stored(calibration=HardSoftIron(np.diag([1.0, 0.0, 1.0]), np.zeros(3)))
     with pytest.raises(Exception):  # frozen
         s.source = "other"  # type: ignore[misc]
+
+
+def test_a_huge_integer_in_a_calibration_file_is_a_clear_error(tmp_path):
+    """Found by tests/bench/bench_fuzz.py: a 400-digit integer where a number belongs
+    raised OverflowError out of the loader."""
+    import json as _json
+
+    from calib.persistence import CalibrationFileError, loads_calibration
+
+    good = _good_dict()
+    loads_calibration(_json.dumps(good).encode(), "good.json")  # the seed itself loads
+    for key in ("b", "field_uT"):
+        d = dict(good)
+        d[key] = [10 ** 400, 0, 0] if key == "b" else 10 ** 400
+        with pytest.raises(CalibrationFileError):
+            loads_calibration(_json.dumps(d).encode(), "huge.json")
