@@ -1,7 +1,7 @@
 """``file://``: replay a recording (the format of :mod:`drivers.recording`).
 
 As fast as possible by default; ``realtime=True`` releases each sample when the host
-clock has advanced by its time since the first sample (divided by ``speed``).  A
+clock (or the clock given) has advanced by its time since the first sample (divided by ``speed``).  A
 malformed row is dropped and counted (``drops_malformed``), not fatal; a bad header is
 an open error.  At the end of the file ``read()`` returns what is left, then raises
 :class:`~drivers.base.DeviceClosed`.
@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import logging
 import threading
-import time
 from typing import Iterator, TextIO
 
 from drivers.base import (
@@ -29,6 +28,7 @@ from drivers.base import (
     check_values,
     count_flags,
 )
+from drivers.flow import REAL_CLOCK, Clock
 from drivers.recording import RecordingError, RecordingReader
 from drivers.sample import Sample
 
@@ -59,14 +59,20 @@ class _Lines:
 
 
 class FileDevice(Device):
-    """Replay of a recording file."""
+    """Replay of a recording file.
 
-    def __init__(self, url: str, path: str, realtime: bool = False, speed: float = 1.0) -> None:
+    ``clock``: what ``realtime=True`` paces on (default: the host's monotonic clock; a
+    :class:`~drivers.flow.VirtualClock` in tests).
+    """
+
+    def __init__(self, url: str, path: str, realtime: bool = False, speed: float = 1.0,
+                 clock: Clock = REAL_CLOCK) -> None:
         self.url = url
         self.name = "file"
         self.path = path
         self._realtime = realtime
         self._speed = speed
+        self._clock = clock
         self._counters = Counters((*BASE_COUNTERS, "rows", "nonfinite_cells", "partial_triples"))
         self._timeline = Timeline()
         self._drops = Drops(self._counters, RateLimitedLog(log), "file")
@@ -118,7 +124,8 @@ class FileDevice(Device):
             return s
 
     def read(self, timeout_s: float) -> list[Sample]:
-        deadline = time.monotonic() + max(0.0, timeout_s)
+        clock = self._clock
+        deadline = clock.now() + max(0.0, timeout_s)
         out: list[Sample] = []
         while True:
             if self._closed:
@@ -131,17 +138,17 @@ class FileDevice(Device):
                 return out
             if self._next is None:
                 raise DeviceClosed(f"end of file {self.path!r}")
-            now = time.monotonic()
+            now = clock.now()
             if now >= deadline:
                 return out
-            self._wake.wait(min(wait, deadline - now))
+            clock.wait(self._wake, min(wait, deadline - now))
 
     def _collect(self, out: list[Sample]) -> float:
         """Move due samples into ``out``; return the wait until the next one is due."""
         while self._next is not None and len(out) < _MAX_PER_READ:
             s = self._next
             if self._realtime:
-                now = time.monotonic()
+                now = self._clock.now()
                 if self._t0 is None:
                     self._t0 = (s.t_s, now)
                 due = self._t0[1] + (s.t_s - self._t0[0]) / self._speed

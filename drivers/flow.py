@@ -4,6 +4,9 @@
   when full the oldest items are dropped (and reported), never the producer blocked.
 * :class:`Backoff`: the delay between attempts to reopen something lost, doubling from a
   first delay up to a cap, back to the first delay after a success.
+* :class:`Clock`: the time a paced source (``sim://``, ``file://?realtime=1``) runs on:
+  :data:`REAL_CLOCK` (``time.monotonic()`` and real waits) for users, a
+  :class:`VirtualClock` in tests (waits advance it at once: no wall time, deterministic).
 """
 
 from __future__ import annotations
@@ -12,9 +15,9 @@ import collections
 import math
 import threading
 import time
-from typing import Callable, Generic, Iterable, TypeVar
+from typing import Callable, Generic, Iterable, Protocol, TypeVar
 
-__all__ = ["DropOldestQueue", "QueueClosed", "Backoff"]
+__all__ = ["DropOldestQueue", "QueueClosed", "Backoff", "Clock", "RealClock", "REAL_CLOCK", "VirtualClock"]
 
 T = TypeVar("T")
 
@@ -175,3 +178,72 @@ class Backoff:
 
     def reset(self) -> None:
         self._delay = self.first_s
+
+
+class Clock(Protocol):
+    """What a paced source needs of time: a monotonic ``now()`` (s) and an interruptible wait."""
+
+    def now(self) -> float:
+        """Monotonic time, s."""
+        ...
+
+    def wait(self, event: threading.Event, timeout_s: float) -> bool:
+        """Wait until ``event`` is set or ``timeout_s`` has passed on this clock; True if set."""
+        ...
+
+
+class RealClock:
+    """The host's clock: ``time.monotonic()``, and ``event.wait`` for the waits."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def wait(self, event: threading.Event, timeout_s: float) -> bool:
+        return event.wait(max(0.0, timeout_s))
+
+    def __repr__(self) -> str:
+        return "RealClock()"
+
+
+REAL_CLOCK = RealClock()
+
+
+class VirtualClock:
+    """A clock for tests: ``wait`` returns at once, having advanced the time by the timeout.
+
+    A source paced on it runs as fast as it is read, with exactly the timing it would have
+    on the host's clock (no scheduling noise).  Each wait advances by at least ``tick_s``
+    so that a zero wait (a due time just past by float rounding) cannot spin forever.
+    ``advance`` moves it on by hand (a consumer that is late).  Thread-safe; an event
+    already set ends the wait without advancing.  ``waited_s`` totals the waits.
+    """
+
+    def __init__(self, start_s: float = 1000.0, tick_s: float = 1e-9) -> None:
+        self._now = float(start_s)
+        self._tick = float(tick_s)
+        self._lock = threading.Lock()
+        self.waits = 0
+        self.waited_s = 0.0
+
+    def now(self) -> float:
+        with self._lock:
+            return self._now
+
+    def advance(self, dt_s: float) -> None:
+        if not dt_s >= 0.0:
+            raise ValueError(f"a clock does not go back: dt_s={dt_s!r}")
+        with self._lock:
+            self._now += dt_s
+
+    def wait(self, event: threading.Event, timeout_s: float) -> bool:
+        if event.is_set():
+            return True
+        dt = max(float(timeout_s), self._tick)
+        with self._lock:
+            self._now += dt
+            self.waits += 1
+            self.waited_s += dt
+        return event.is_set()
+
+    def __repr__(self) -> str:
+        return f"VirtualClock(now={self.now()!r})"

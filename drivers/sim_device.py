@@ -1,7 +1,8 @@
 """``sim://``: the IMU simulator of :mod:`drivers.sim` as a device (the embedded default).
 
 Samples are generated in chunks on the caller's thread inside ``read()``.  With
-``realtime=True`` sample ``i`` is released at ``start + i / rate_hz`` host time (a
+``realtime=True`` sample ``i`` is released at ``start + i / rate_hz`` host time (on the
+device's clock: the host's monotonic clock unless another is given) (a
 consumer that falls behind receives the backlog in the next reads, as from a device's
 buffer); with ``realtime=False`` every ``read()`` returns the next chunk at once.  Time
 stamps are the simulator's (device time, starting at 0 s).  Magnetometer rows the
@@ -17,8 +18,8 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
+from drivers.flow import REAL_CLOCK, Clock
 from drivers.sim import SimChunk, SimSettings, Simulator
 from drivers.base import (
     BASE_COUNTERS,
@@ -47,10 +48,12 @@ class SimDevice(Device):
         realtime: pace samples at their rate in host time.
         duration_s: end of data after this simulated time (None: forever).
         chunk: samples per ``read()`` when not real time.
+        clock: the clock real time is paced on (default: the host's monotonic clock; a
+            :class:`~drivers.flow.VirtualClock` in tests).
     """
 
     def __init__(self, url: str, settings: SimSettings, realtime: bool = True,
-                 duration_s: float | None = None, chunk: int = 200) -> None:
+                 duration_s: float | None = None, chunk: int = 200, clock: Clock = REAL_CLOCK) -> None:
         self.url = url
         self.name = "sim"
         self.settings = settings
@@ -63,14 +66,16 @@ class SimDevice(Device):
         self._timeline = Timeline(self._rate)
         self._wake = threading.Event()
         self._closed = False
-        self._start = time.monotonic()
+        self._clock = clock
+        self._start = clock.now()
 
     @property
     def n_generated(self) -> int:
         return self._sim.n_generated
 
     def read(self, timeout_s: float) -> list[Sample]:
-        deadline = time.monotonic() + max(0.0, timeout_s)
+        clock = self._clock
+        deadline = clock.now() + max(0.0, timeout_s)
         while True:
             if self._closed:
                 raise DeviceClosed("device is closed")
@@ -80,7 +85,7 @@ class SimDevice(Device):
             if not self._realtime:
                 n = self._chunk
                 break
-            now = time.monotonic()
+            now = clock.now()
             due = math.floor((now - self._start) * self._rate) + 1 - i
             if due > 0:
                 n = min(due, _MAX_PER_READ)
@@ -88,7 +93,7 @@ class SimDevice(Device):
             wait = min(deadline, self._start + i / self._rate) - now
             if wait <= 0 and now >= deadline:
                 return []
-            self._wake.wait(max(wait, 0.0))
+            clock.wait(self._wake, max(wait, 0.0))
         if self._end is not None:
             n = min(n, self._end - i)
         return self._to_samples(self._sim.generate(n))

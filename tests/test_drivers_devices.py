@@ -4,6 +4,7 @@ time stamping and flags, close() promptness."""
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import socket
 import threading
@@ -19,9 +20,12 @@ from drivers.sim import SimSettings, Simulator
 from drivers import DeviceClosed, open_device
 from drivers.base import ParseError, Timeline
 from drivers.csv_serial import CsvLineParser
+from drivers.file_device import FileDevice
+from drivers.flow import VirtualClock
 from drivers.checksum import append_checksum
 from drivers.recording import RecordingWriter
 from drivers.sample import Sample
+from drivers.sim_device import SimDevice
 from drivers.vn100_ascii import format_vnimu
 from service.testing import wait_until
 
@@ -133,16 +137,17 @@ def test_csv_serial_columns_from_a_header_and_host_time():
         dev = open_device(f"csv+serial://{path}")
         try:
             os.write(master, b"1,2,3,0,0,-9.8\n")  # before any header: dropped, counted
-            os.write(master, b"ax,ay,az,gx,gy,gz\n0.5,0,-9.8,0.1,0.2,0.3\n0.4,0,-9.8,0.1,0.2,0.3\n")
             t0 = time.monotonic()
+            os.write(master, b"ax,ay,az,gx,gy,gz\n0.5,0,-9.8,0.1,0.2,0.3\n0.4,0,-9.8,0.1,0.2,0.3\n")
             got = collect(dev, 2)
+            t1 = time.monotonic()
             st = dev.stats
         finally:
             dev.close()
     assert len(got) == 2 and st["drops_no_columns"] == 1
     np.testing.assert_allclose(got[0].accel_m_s2, [0.5, 0, -9.8])
     np.testing.assert_allclose(got[0].gyro_rad_s, [0.1, 0.2, 0.3])
-    assert not got[0].device_time and abs(got[1].t_s - t0) < 1.0 and got[1].t_s > got[0].t_s
+    assert not got[0].device_time and t0 <= got[0].t_s < got[1].t_s <= t1  # host arrival times
 
 
 # -- vn100 over loop:// and socket:// -------------------------------------------------------
@@ -274,23 +279,65 @@ def test_file_replays_everything_then_closes(tmp_path):
     dev.close()
 
 
-def test_file_realtime_paces_by_timestamps(tmp_path):
+def _read_to_end(dev, clock=None, timeout_s: float = 1.0) -> list[tuple[float, Sample]]:
+    """Every sample of a finite device, each with the clock's time when ``read()`` returned it."""
+    out: list[tuple[float, Sample]] = []
+    with pytest.raises(DeviceClosed):
+        while True:
+            got = dev.read(timeout_s)
+            now = clock.now() if clock is not None else time.monotonic()
+            out += [(now, s) for s in got]
+    return out
+
+
+@pytest.mark.parametrize("speed", [1.0, 10.0])
+def test_file_realtime_releases_each_sample_at_its_time(tmp_path, speed):
+    """On a virtual clock: sample k comes out exactly (t_k - t_0) / speed after the first, not
+    before and not later, one per read as it falls due; the whole run takes no wall time."""
     path = tmp_path / "rec.csv"
-    _write_recording(path, n=31, rate=100.0)  # 0.30 s of data
-    dev = open_device(f"file://{path}?realtime=1")
+    want = _write_recording(path, n=31, rate=100.0)  # 0.30 s of data
+    clock = VirtualClock()
+    dev = FileDevice(f"file://{path}?realtime=1", str(path), realtime=True, speed=speed, clock=clock)
+    start = clock.now()
+    got = _read_to_end(dev, clock)
+    assert [s.t_s for _, s in got] == [s.t_s for s in want]
+    released = np.array([t - start for t, _ in got])
+    due = np.array([(s.t_s - want[0].t_s) / speed for s in want])
+    np.testing.assert_allclose(released, due, atol=1e-6)
+    assert dev.stats["samples"] == 31 and dev.stats["time_gaps"] == 0
+
+
+def test_file_realtime_hands_a_late_consumer_the_backlog(tmp_path):
+    path = tmp_path / "rec.csv"
+    want = _write_recording(path, n=31, rate=100.0)
+    clock = VirtualClock()
+    dev = FileDevice(f"file://{path}", str(path), realtime=True, clock=clock)
+    assert len(dev.read(0.0)) == 1  # the first sample is due at once
+    clock.advance(0.1049)  # samples 1..10 are now due, 11 is not
+    assert [s.t_s for s in dev.read(0.0)] == [s.t_s for s in want[1:11]]
+    assert dev.read(0.0) == []  # timeout 0: nothing due, nothing waited for
+    assert [s.t_s for s in dev.read(1.0)] == [want[11].t_s]
+
+
+def test_file_not_realtime_never_waits(tmp_path):
+    path = tmp_path / "rec.csv"
+    _write_recording(path, n=31, rate=100.0)
+    clock = VirtualClock()
+    dev = FileDevice(f"file://{path}", str(path), realtime=False, clock=clock)
+    got = _read_to_end(dev, clock)
+    assert len(got) == 31 and clock.waits == 0
+
+
+def test_file_realtime_on_the_host_clock_is_never_early(tmp_path):
+    """The default clock is the host's: a sample cannot come out before its time has passed
+    (a bound that holds however loaded the machine is)."""
+    path = tmp_path / "rec.csv"
+    want = _write_recording(path, n=31, rate=100.0)
     t0 = time.monotonic()
-    n = 0
-    with pytest.raises(DeviceClosed):
-        while True:
-            n += len(dev.read(1.0))
-    elapsed = time.monotonic() - t0
-    assert n == 31 and 0.25 < elapsed < 1.5
-    fast = open_device(f"file://{path}?realtime=1&speed=10")
-    t0 = time.monotonic()
-    with pytest.raises(DeviceClosed):
-        while True:
-            fast.read(1.0)
-    assert time.monotonic() - t0 < 0.2
+    got = _read_to_end(open_device(f"file://{path}?realtime=1&speed=2"))
+    assert len(got) == 31
+    for t, s in got:
+        assert t - t0 >= (s.t_s - want[0].t_s) / 2.0 - 1e-3
 
 
 # -- sim:// -----------------------------------------------------------------------------------
@@ -334,16 +381,66 @@ def test_sim_realism_and_new_scenarios(scenario):
     assert all(s.mag_uT is not None for s in plain)
 
 
-def test_sim_realtime_paces():
-    dev = open_device("sim://?rate=200&seed=1")
-    t0 = time.monotonic()
-    n = 0
-    while time.monotonic() - t0 < 0.5:
-        n += len(dev.read(0.1))
+def _sim(clock, rate=200.0, **kw) -> SimDevice:
+    return SimDevice("sim://", SimSettings(rate_hz=rate, seed=1), realtime=True, clock=clock, **kw)
+
+
+def test_sim_realtime_releases_each_sample_at_its_time():
+    """On a virtual clock: sample i (t_s = i / rate) is released at start + t_s, one per read
+    as it falls due; after 0.5 s of device time exactly floor(0.5 * 200) + 1 were given."""
+    clock = VirtualClock()
+    dev = _sim(clock)
+    start = clock.now()
+    got: list[tuple[float, Sample]] = []
+    while clock.now() - start < 0.5:
+        got += [(clock.now(), s) for s in dev.read(0.1)]
+    elapsed = clock.now() - start
+    assert len(got) == math.floor(elapsed * 200.0 + 1e-6) + 1 == 101
+    t = np.array([s.t_s for _, s in got])
+    np.testing.assert_allclose(t, np.arange(101) / 200.0, atol=1e-12)
+    np.testing.assert_allclose([r - start for r, _ in got], t, atol=1e-6)  # neither early nor late
+    assert dev.stats["samples"] == 101 and dev.n_generated == 101
     dev.close()
-    assert 80 <= n <= 120
     with pytest.raises(DeviceClosed):
         dev.read(0.1)
+
+
+def test_sim_realtime_timeout_and_backlog():
+    clock = VirtualClock()
+    dev = _sim(clock, rate=100.0)
+    assert len(dev.read(0.0)) == 1  # sample 0 is due at start
+    t = clock.now()
+    assert dev.read(0.004) == []  # sample 1 is 10 ms away: the read times out empty
+    assert clock.now() - t == pytest.approx(0.004, abs=1e-6)
+    clock.advance(0.2)  # a consumer 0.2 s late gets the backlog at once, in order
+    back = dev.read(0.0)
+    assert [round(s.t_s * 100) for s in back] == list(range(1, 21))
+    clock.advance(30.0)  # a very late one gets it in reads of at most 1000
+    assert len(dev.read(0.0)) == 1000 and len(dev.read(0.0)) == 1000 and len(dev.read(0.0)) == 1000
+    assert dev.stats["time_gaps"] == 0
+
+
+def test_sim_duration_ends_on_device_time():
+    clock = VirtualClock()
+    dev = _sim(clock, duration_s=1.5)
+    start = clock.now()
+    got = _read_to_end(dev, clock)
+    assert len(got) == 300 and got[-1][1].t_s == pytest.approx(1.495)
+    assert clock.now() - start == pytest.approx(1.495, abs=1e-6)
+
+
+def test_sim_realtime_on_the_host_clock_is_never_ahead():
+    """The default clock is the host's: no sample comes out before its time (a bound that
+    holds however loaded the machine is), and samples do come."""
+    t0 = time.monotonic()
+    dev = open_device("sim://?rate=200&seed=1")
+    got: list[tuple[float, Sample]] = []
+    while time.monotonic() - t0 < 0.3:
+        got += [(time.monotonic(), s) for s in dev.read(0.1)]
+    dev.close()
+    assert got
+    assert all(t - t0 >= s.t_s for t, s in got)
+    assert len(got) <= (time.monotonic() - t0) * 200.0 + 1
 
 
 # -- close() -----------------------------------------------------------------------------
