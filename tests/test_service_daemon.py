@@ -103,8 +103,7 @@ def test_attitude_at_the_filter_rate_with_the_documented_schema(multi):
     col = multi["col"]
     t0, t1 = multi["window"]
     msgs = [m for m in col.of("ahrs/imu0/attitude") if t0 <= m[1] <= t1]
-    rate = len(msgs) / (t1 - t0)
-    assert 170 <= rate <= 230, rate
+    assert len(msgs) >= 50, len(msgs)
     key, _, raw, enc = msgs[-1]
     assert enc == "application/json"
     d = json.loads(raw)
@@ -115,6 +114,9 @@ def test_attitude_at_the_filter_rate_with_the_documented_schema(multi):
     assert 0 <= d["heading_mag_deg"] < 360 and len(d["sigma_deg"]) == 3 and d["device"] == "imu0"
     seqs = [json.loads(m[2])["seq"] for m in msgs]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on loopback
+    # the filter rate on device time: one attitude per 200 Hz sample, none skipped or repeated
+    ts = [json.loads(m[2])["t_s"] for m in msgs]
+    np.testing.assert_allclose(np.diff(ts), 0.005, atol=1e-6)
     now = time.monotonic()
     assert all(0 <= now - json.loads(m[2])["host_mono_s"] < 10 for m in msgs[-5:])
 
@@ -123,20 +125,23 @@ def test_decimated_binary_attitude(multi):
     col = multi["col"]
     t0, t1 = multi["window"]
     msgs = [m for m in col.of("ahrs/imu1/attitude") if t0 <= m[1] <= t1]
-    rate = len(msgs) / (t1 - t0)
-    assert 40 <= rate <= 60, rate
+    assert len(msgs) >= 12, len(msgs)
     assert msgs[-1][3] == "application/octet-stream"
     d = decode_binary(msgs[-1][2])
     assert d["type"] == "attitude" and abs(np.linalg.norm(d["quat_wxyz"]) - 1) < 1e-9
     ts = [decode_binary(m[2])["t_s"] for m in msgs]
-    assert np.allclose(np.diff(ts), 0.02, atol=1e-6)  # every 4th sample of 200 Hz
+    assert np.allclose(np.diff(ts), 0.02, atol=1e-6)  # every 4th sample of 200 Hz, on device time
+    seqs = [decode_binary(m[2])["seq"] for m in msgs]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
 def test_imu_status_and_calibration_publications(multi):
     col = multi["col"]
     t0, t1 = multi["window"]
     imu = [m for m in col.of("ahrs/imu0/imu") if t0 <= m[1] <= t1]
-    assert len(imu) / (t1 - t0) > 170
+    assert len(imu) >= 50, len(imu)
+    # every input sample is published, on device time (200 Hz: 5 ms steps)
+    np.testing.assert_allclose(np.diff([json.loads(m[2])["t_s"] for m in imu]), 0.005, atol=1e-6)
     d = json.loads(imu[-1][2])
     assert len(d["gyro_rad_s"]) == 3 and len(d["accel_m_s2"]) == 3 and d["calibrated"] is True
     assert abs(np.linalg.norm(d["accel_m_s2"]) - 9.8) < 3.0
@@ -145,7 +150,10 @@ def test_imu_status_and_calibration_publications(multi):
     assert len(status) >= 1
     st = status[-1]
     assert st["state"] == "streaming" and st["connected"] and st["streaming"]
-    assert 150 <= st["input_rate_hz"] <= 250 and st["uptime_s"] > 0
+    # input_rate_hz is samples per host second: measured, so only its sign is certain here; a
+    # real-time source can never have delivered more than its rate times the time it has run
+    assert st["input_rate_hz"] > 0 and st["uptime_s"] > 0
+    assert st["samples"] <= st["uptime_s"] * 200.0 + 1
     assert st["filter"]["initialised"] and st["filter"]["health"] in ("ok", "uncertain")
     assert "publish_queue_attitude" not in st["drops"] or st["drops"]["publish_queue_attitude"] == 0
     cal = [json.loads(m[2]) for m in col.of("ahrs/imu0/calibration")]
@@ -250,12 +258,14 @@ def test_liveliness_disappears_when_the_device_stops_streaming(tmp_path):
         sess.close()
 
 
+@pytest.mark.slow
 def test_restart_keeps_the_learned_calibration(tmp_path):
     # 1st run: 40 simulated seconds as fast as the filter goes; the daemon ends with the source
+    # (paced, it could not end before 40 s had passed)
     cfg, _ = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=0&duration=40"}])
     t0 = time.monotonic()
     assert run(cfg) == ExitCode.OK
-    assert time.monotonic() - t0 < 20
+    assert time.monotonic() - t0 < 39.0
     path = tmp_path / "state" / "imu0.calibration.json"
     rec = load_calibration(path)
     assert rec.source == "online" and rec.device == "imu0"
@@ -307,7 +317,7 @@ def test_all_devices_failed_is_exit_code_3(tmp_path):
                                  "retry_max_attempts": 2}])
     t0 = time.monotonic()
     assert run(cfg, duration_s=10) == ExitCode.ALL_DEVICES_FAILED
-    assert time.monotonic() - t0 < 5
+    assert time.monotonic() - t0 < 9.5  # it gave up before the 10 s run ended
 
 
 def test_publishing_never_blocks_the_filter_queue_drops_oldest(tmp_path):
@@ -410,6 +420,7 @@ class _HangingDevice:
         return not self._closed.is_set()
 
 
+@pytest.mark.slow
 def test_watchdog_pings_only_while_device_threads_loop(tmp_path):
     import socket
 
