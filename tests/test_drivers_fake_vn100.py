@@ -16,7 +16,9 @@ import pytest
 from calib.model import HardSoftIron
 from drivers import DeviceClosed, DeviceNotConnected, open_device
 from drivers.fake_vn100 import FakeVn100
+from drivers.vn100_binary import IMU_RATE_HZ
 from drivers.sample import Sample
+from drivers.sim import Simulator
 from drivers.vn100 import HsiControl, VnCommandError, VnCommandTimeout
 from service.testing import wait_until
 
@@ -24,11 +26,50 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def collect_for(dev, seconds: float) -> list[Sample]:
+    """Whatever comes within ``seconds`` (to drain a stream; no count is asserted on it)."""
     out: list[Sample] = []
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         out += dev.read(0.05)
     return out
+
+
+def collect_n(dev, n: int, timeout_s: float = 15.0) -> list[Sample]:
+    """The next ``n`` samples; fewer only if they did not come within ``timeout_s`` (the
+    timeout only bounds a failing test: counts are asserted on what came, not on time)."""
+    out: list[Sample] = []
+    end = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < end:
+        out += dev.read(0.1)
+    return out[:n]
+
+
+def internal_indices(fake: FakeVn100, got: list[Sample], horizon_s: float = 60.0) -> np.ndarray:
+    """The fake's internal sample index (its 800 Hz device time) of each ASCII sample.
+
+    ASCII sentences carry no time, but the simulated readings identify the sample: the gyro
+    (6 decimals) and the accelerometer (3 decimals) are matched against the fake's own
+    simulator run again from the start."""
+    truth = Simulator(fake.settings).generate(int(horizon_s * IMU_RATE_HZ))
+    out = []
+    for s in got:
+        err = np.maximum(np.max(np.abs(truth.gyro_rad_s - s.gyro_rad_s), axis=1) / 1e-6,
+                         np.max(np.abs(truth.accel_m_s2 - s.accel_m_s2), axis=1) / 1e-3)
+        k = int(np.argmin(err))
+        assert err[k] <= 1.0, f"sample at t={s.t_s} matches no simulated reading (best {err[k]:.3g})"
+        out.append(k)
+    return np.array(out)
+
+
+def assert_device_rate(fake: FakeVn100, got: list[Sample], rate_hz: int) -> None:
+    """Consecutive samples are exactly ``IMU_RATE_HZ / rate_hz`` internal samples apart: the
+    stream's rate on device time, with nothing lost (unless the fake had to drop bytes)."""
+    steps = np.diff(internal_indices(fake, got))
+    div = IMU_RATE_HZ // rate_hz
+    if fake.bytes_dropped == 0:
+        assert set(steps.tolist()) == {div}, steps
+    else:
+        assert np.all(steps % div == 0) and np.all(steps > 0), steps
 
 
 def wait_for(cond, timeout_s: float = 3.0) -> bool:
@@ -45,9 +86,10 @@ def fake():
 def test_ascii_stream_rate_and_values(fake):
     with open_device(f"vn100://{fake.port_path}") as dev:
         dev.read(1.0)  # first bytes in
-        got = collect_for(dev, 1.0)
+        got = collect_n(dev, 200)
         st = dev.stats
-    assert 170 <= len(got) <= 230  # 200 Hz
+    assert len(got) == 200
+    assert_device_rate(fake, got, 200)  # 200 Hz
     assert all(s.source == "VNIMU" and not s.device_time for s in got)
     t = np.array([s.t_s for s in got])
     assert np.all(np.diff(t) > 0)
@@ -68,9 +110,10 @@ def test_configuration_only_when_asked_and_replies_matched(fake):
         dev.read(0.5)
         time.sleep(0.1)
         dev.read(0.1)  # flush what was sent before the change
-        got = collect_for(dev, 1.0)
+        got = collect_n(dev, 50)
+    assert len(got) == 50
     assert all(s.source == "VNYMR" and s.quat_device is not None for s in got)
-    assert 40 <= len(got) <= 60
+    assert_device_rate(fake, got, 50)
 
 
 def test_registers_and_magnetometer_calibration(fake):
@@ -110,11 +153,13 @@ def test_registers_and_magnetometer_calibration(fake):
 def test_listen_only_device_still_streams(fake):
     fake.answer_commands = False
     with open_device(f"vn100://{fake.port_path}?rate=100&output=imu&timeout=0.3") as dev:
-        got = collect_for(dev, 0.8)
+        got = collect_n(dev, 150)
         assert wait_for(lambda: dev.stats["config_no_response"] == 1)
         with pytest.raises(VnCommandTimeout):
             dev.read_register(1, timeout_s=0.2)
-    assert len(got) > 100 and fake.registers[7] == ["200"]  # nothing changed, stream goes on
+        got += collect_n(dev, 10)
+    assert len(got) == 160 and fake.registers[7] == ["200"]  # nothing changed, stream goes on
+    assert_device_rate(fake, got[-10:], 200)  # still 200 Hz, not the 100 Hz asked for
 
 
 def test_garbage_in_the_stream_is_counted_not_fatal(fake):
@@ -122,9 +167,9 @@ def test_garbage_in_the_stream_is_counted_not_fatal(fake):
         dev.read(1.0)
         fake.inject(b"\x00\x01noise\r\n$VNIMU,+1,2*00\r\n$GPGGA,1,2,3*00\r\n$VNIMU,+04.57$VNIMU,trunc\r\n")
         fake.inject(b"\xfa\xfb" * 300 + b"\r\n")
-        got = collect_for(dev, 0.5)
+        got = collect_n(dev, 60)
         st = dev.stats
-    assert len(got) > 60
+    assert len(got) == 60
     assert st["drops_non_ascii"] >= 1 and st["drops_checksum"] + st["drops_malformed"] >= 2
     assert st["drops_overlong"] >= 1
 
@@ -136,12 +181,12 @@ def test_binary_stream_with_device_time(tmp_path):
             dev.read(0.5)
             time.sleep(0.05)
             dev.read(0.05)
-            got = collect_for(dev, 1.0)
+            got = collect_n(dev, 100)
             st = dev.stats
             # commands work in binary mode too: replies are ASCII lines between the packets
             summary = dev.write_mag_calibration(HardSoftIron(np.eye(3), [1.0, 2.0, 3.0]), save=True)
             assert "echoed the values written" in summary and fake.saves == 1
-    assert 80 <= len(got) <= 120
+    assert len(got) == 100
     assert all(s.device_time and s.source == "VNBIN" and s.quat_device is not None for s in got)
     dt = np.diff([s.t_s for s in got])
     np.testing.assert_allclose(dt, 0.01, atol=1e-6)  # TimeStartup from the device: exact steps
@@ -154,10 +199,12 @@ def test_faster_than_real_time_binary_keeps_device_time():
                    soft_iron_C=soft) as fake:
         with open_device(f"vn100+binary://{fake.port_path}") as dev:
             dev.read(1.0)
-            got = collect_for(dev, 0.5)
+            got = collect_n(dev, 500)
         truth = fake.true_calibration()
+    assert len(got) == 500
+    # device time at the device's 200 Hz, whatever pace the bytes arrive at: no gap, no repeat
     span = got[-1].t_s - got[0].t_s
-    assert 1.5 < span < 3.5 and len(got) == pytest.approx(span * 200, rel=0.02)
+    assert span == pytest.approx(499 * 0.005, abs=1e-6)
     np.testing.assert_allclose(np.diff([s.t_s for s in got]), 0.005, atol=1e-6)
     np.testing.assert_allclose(truth.b_uT, [30.0, -20.0, 10.0])
     np.testing.assert_allclose(truth.C, soft)
@@ -171,7 +218,7 @@ def test_unplug_replug_resumes_with_backoff_and_reconfigures():
         dev = open_device(f"vn100://{fake.port_path}?rate=100")
         try:
             assert wait_for(lambda: fake.registers[7] == ["100"])
-            assert len(collect_for(dev, 0.3)) > 10
+            assert len(collect_n(dev, 20)) == 20
             fake.unplug()
             assert wait_for(lambda: not dev.connected, 2.0)
             time.sleep(0.4)  # a few failed reopen attempts (the link is gone)
@@ -181,13 +228,15 @@ def test_unplug_replug_resumes_with_backoff_and_reconfigures():
             fake.replug()  # boots from flash: rate back to 200 Hz until the driver re-applies it
             assert wait_for(lambda: dev.connected, 3.0)
             assert wait_for(lambda: fake.registers[7] == ["100"], 2.0)
-            got = collect_for(dev, 0.5)
+            got = collect_n(dev, 30)
             st = dev.stats
         finally:
             t0 = time.monotonic()
             dev.close()
             assert time.monotonic() - t0 < 0.5
-    assert len(got) > 20
+    assert len(got) == 30
+    # the rate re-applied after the replug (the first few may still be from before)
+    assert_device_rate(fake, got[-20:], 100)
     assert st["disconnects"] == 1 and st["reconnects"] == 1 and st["time_gaps"] >= 1
     with pytest.raises(DeviceClosed):
         dev.read(0.1)
@@ -196,13 +245,12 @@ def test_unplug_replug_resumes_with_backoff_and_reconfigures():
 def test_binary_replug_device_time_restarts_flagged_backwards():
     with FakeVn100(binary=True, rate_hz=100, seed=6) as fake:
         with open_device(f"vn100+binary://{fake.port_path}") as dev:
-            time.sleep(0.6)
-            assert len(collect_for(dev, 0.2)) > 10
+            assert len(collect_n(dev, 60)) == 60
             fake.unplug()
             assert wait_for(lambda: not dev.connected, 2.0)
             fake.replug()
             assert wait_for(lambda: dev.connected, 3.0)
-            collect_for(dev, 0.3)
+            assert len(collect_n(dev, 10)) == 10
             st = dev.stats
     assert st["reconnects"] == 1 and st["time_backwards"] == 1
 
@@ -215,10 +263,10 @@ def test_sim_device_cli_prints_the_path_and_stops_on_sigterm(tmp_path):
         path = proc.stdout.readline().strip()
         assert path == str(link) and os.path.islink(path)
         with open_device(f"vn100://{path}") as dev:
-            got = collect_for(dev, 0.5)
-        assert len(got) > 20
+            got = collect_n(dev, 30)
+        assert len(got) == 30
         # at rest: gravity on a tilted but still body
-        assert np.linalg.norm(got[-1].accel_m_s2) == pytest.approx(9.81, abs=0.1)
+        assert np.median(np.linalg.norm([s.accel_m_s2 for s in got], axis=1)) == pytest.approx(9.81, abs=0.1)
     finally:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(5)
