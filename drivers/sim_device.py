@@ -16,6 +16,7 @@ URL examples (parsed by :mod:`drivers.url`, opened by :func:`drivers.open_device
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 
@@ -27,7 +28,9 @@ from drivers.base import (
     Counters,
     Device,
     DeviceClosed,
+    Drops,
     ParseError,
+    RateLimitedLog,
     Timeline,
     check_values,
     count_flags,
@@ -35,6 +38,8 @@ from drivers.base import (
 from drivers.sample import Sample
 
 __all__ = ["SimDevice"]
+
+log = logging.getLogger(__name__)
 
 _MAX_PER_READ = 1000
 
@@ -63,6 +68,7 @@ class SimDevice(Device):
         self._end = None if duration_s is None else int(round(duration_s * self._rate))
         self._chunk = chunk
         self._counters = Counters(BASE_COUNTERS)
+        self._drops = Drops(self._counters, RateLimitedLog(log), "sim")
         self._timeline = Timeline(self._rate)
         self._wake = threading.Event()
         self._closed = False
@@ -117,7 +123,7 @@ class SimDevice(Device):
             try:
                 check_values(s, DEFAULT_LIMITS)
             except ParseError as e:
-                self._counters.inc(f"drops_{e.reason}")
+                self._drops.drop(e.reason, f"sample at t={t:.6f}: {e.detail}")
                 continue
             count_flags(self._counters, flags)
             out.append(s)

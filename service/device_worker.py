@@ -44,6 +44,8 @@ from ahrs.filter import AhrsFilter
 from ahrs.types import AhrsOutput, CalStatus
 from calib.model import HardSoftIron
 from calib.persistence import CalibrationFileError, CalibrationRecord, load_calibration
+from drivers.base import Counters, Drops
+from drivers.flow import Backoff
 from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
 from service.config import DeviceConfig
 from service.output import EventKind, Mounting, OutputPipeline, Sink
@@ -99,7 +101,9 @@ class DeviceWorker:
         # the Zenoh channel first (attach), then Rerun: the latency-sensitive sink goes first
         self._extra_sinks: tuple[Sink, ...] = (rerun_sink,) if rerun_sink is not None and cfg.rerun else ()
         self.sinks: tuple[Sink, ...] = self._extra_sinks
-        self.sink_errors = 0
+        # filter steps and sink writes that raised: counted and logged, rate-limited
+        self._errors = Counters(("drops_filter_error", "drops_sink_error"))
+        self._drops = Drops(self._errors, log, cfg.name)
         self.store = CalibrationStore(cfg.calibration_path(state_dir))
         self.channel: Any = None
         self._t0 = time.monotonic() if t0_mono is None else t0_mono
@@ -125,7 +129,6 @@ class DeviceWorker:
         self.last_error: str | None = None
         self.heartbeat = time.monotonic()
         self.samples = 0
-        self.filter_errors = 0
         self.attempts = 0
         self.last_out: AhrsOutput | None = None
         self.last_sample_mono: float | None = None
@@ -393,8 +396,18 @@ class DeviceWorker:
             self.channel.reply(query, {"ok": False, "command": name, "device": self.name,
                                        "refused": f"device thread ended (state {self.state})"})
 
+    @property
+    def filter_errors(self) -> int:
+        """Filter steps that raised (the sample was dropped)."""
+        return self._errors.get("drops_filter_error")
+
+    @property
+    def sink_errors(self) -> int:
+        """Sink writes that raised (that sink missed the record)."""
+        return self._errors.get("drops_sink_error")
+
     def _loop(self) -> None:
-        delay = self.cfg.retry_delay_s
+        backoff = Backoff(self.cfg.retry_delay_s, self.cfg.retry_max_delay_s)
         while not self._stop.is_set():
             self.state = "connecting"
             self.attempts += 1
@@ -411,10 +424,10 @@ class DeviceWorker:
                               self.attempts, e)
                     self.state = "failed"
                     return
+                delay = backoff.next_delay()
                 log.warning("%s: cannot open %s: %s; retrying in %.1f s", self.name, self.cfg.url, e, delay)
                 self.state = "retrying"
                 self._wait(delay)
-                delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
                 continue
             with self._device_lock:
                 self._device = dev
@@ -422,7 +435,7 @@ class DeviceWorker:
                 dev.close()
                 return
             log.info("%s: opened %s", self.name, self.cfg.url)
-            delay = self.cfg.retry_delay_s
+            backoff.reset()
             try:
                 ended = self._stream(dev)
             except Exception as e:  # noqa: BLE001 - e.g. OSError from a port that vanished
@@ -430,12 +443,12 @@ class DeviceWorker:
                     ended = False
                 else:
                     self.last_error = f"{type(e).__name__}: {e}"
+                    delay = backoff.next_delay()
                     log.warning("%s: device error: %s; reopening in %.1f s", self.name, e, delay)
                     self._set_alive(False)
                     self._close_device()
                     self.state = "retrying"
                     self._wait(delay)
-                    delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
                     continue
             self._close_device()
             if ended:
@@ -461,7 +474,7 @@ class DeviceWorker:
         step = f.step
         record = self.pipeline.step
         sinks = self.sinks
-        name = self.name
+        drops = self._drops
         mono_clock = time.monotonic
         wall_clock = time.time
         while not self._stop.is_set():
@@ -482,9 +495,7 @@ class DeviceWorker:
                     try:
                         out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
                     except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
-                        self.filter_errors += 1
-                        if self.filter_errors <= 3 or self.filter_errors % 1000 == 0:
-                            log.warning("%s: filter step failed (%d so far): %s", name, self.filter_errors, e)
+                        drops.drop("filter_error", f"filter step failed at t={s.t_s!r}: {e}")
                         continue
                     self.samples += 1
                     self.last_t_s = s.t_s
@@ -499,10 +510,7 @@ class DeviceWorker:
                         try:
                             sink.write(rec)
                         except Exception as e:  # noqa: BLE001 - a sink never stops the filter
-                            self.sink_errors += 1
-                            if self.sink_errors <= 3 or self.sink_errors % 1000 == 0:
-                                log.warning("%s: %s failed (%d so far): %s", name, type(sink).__name__,
-                                            self.sink_errors, e)
+                            drops.drop("sink_error", f"{type(sink).__name__} failed: {e}")
             elif not getattr(dev, "connected", True):
                 if self.state != "disconnected":
                     self.state = "disconnected"

@@ -94,6 +94,7 @@ import rerun.blueprint as rrb
 from ahrs.quat import rotmat_to_quat
 from ahrs.types import AhrsOutput
 from calib.model import HardSoftIron
+from drivers.base import Counters, Drops
 from service.output import OutputRecord
 
 __all__ = ["RerunSettings", "RerunSink", "SinkSpec", "parse_spec", "viewer_command", "ACCEPTED_SPECS"]
@@ -431,7 +432,8 @@ class RerunSink:
         self._lock = threading.RLock()
         self._closed = False
         self.errors = 0  # Rerun calls that raised (logged, never propagated)
-        self.dropped_samples = 0  # samples with a non-finite time
+        # samples with a non-finite time: counted and logged, rate-limited
+        self._drops = Drops(Counters(("drops_nonfinite",)), log, "rerun")
         self.rows_sent = 0
         self._viewer: subprocess.Popen | None = None  # a viewer this sink started (spawn)
         self._rec = rr.RecordingStream(application_id=app_id, recording_id=recording_id)
@@ -494,6 +496,11 @@ class RerunSink:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def dropped_samples(self) -> int:
+        """Samples dropped for a non-finite time."""
+        return self._drops.counters.get("drops_nonfinite")
+
     def __enter__(self) -> "RerunSink":
         return self
 
@@ -512,7 +519,7 @@ class RerunSink:
             except (TypeError, ValueError):
                 t = math.nan
             if not math.isfinite(t):
-                self.dropped_samples += 1
+                self._drops.drop("nonfinite", f"{record.device}: sample time {record.t_s!r}")
                 return
             st = self._device(record.device)
             if out is not None:

@@ -6,9 +6,10 @@
 * :class:`DeviceChannel`: everything one device has on Zenoh, and its
   :class:`service.output.Sink`. The device thread only *enqueues* (``write(record)``,
   ``publish_*``): a bounded queue with drop-oldest feeds a publisher thread that encodes
-  and puts, so publishing never blocks the filter. Drops are counted per kind
-  (``stats``, published in ``status``). Replies to commands and the liveliness token go
-  through a small control queue on the same thread, never dropped.
+  and puts, so publishing never blocks the filter (the queue is
+  :class:`drivers.flow.DropOldestQueue`). Drops are counted per kind (``stats``, published
+  in ``status``). Replies to commands and the liveliness token go through the queue's
+  priority lane on the same thread, never dropped.
 
 Keys under ``<prefix>`` (default ``ahrs/<device>``): publications ``attitude``, ``imu``,
 ``calibration``, ``status``; queryables ``calibration``, ``status``, ``config`` and
@@ -18,7 +19,6 @@ Keys under ``<prefix>`` (default ``ahrs/<device>``): publications ``attitude``, 
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import threading
@@ -27,11 +27,12 @@ from typing import Any, Callable
 
 import zenoh
 
+from drivers.flow import DropOldestQueue
 from service.config import ConfigError, ZenohConfig
 from service.output import OutputRecord
 from service.payloads import attitude_dict, encode_attitude, encode_imu, imu_dict, to_json
 
-__all__ = ["ZenohOpenError", "build_zenoh_config", "open_session", "DeviceChannel", "DropOldestQueue", "JSON", "BINARY"]
+__all__ = ["ZenohOpenError", "build_zenoh_config", "open_session", "DeviceChannel", "JSON", "BINARY"]
 
 log = logging.getLogger("ahrsd.zenoh")
 
@@ -80,51 +81,18 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
         raise ZenohOpenError(f"cannot open the Zenoh session: {e}") from None
 
 
-class DropOldestQueue:
-    """Bounded FIFO for the publisher thread: when full, the oldest item goes (counted).
+Item = tuple[str, Any]  # (kind, payload) on the publisher queue
 
-    A separate control FIFO (replies, liveliness) is never dropped and served first.
-    """
 
-    def __init__(self, maxlen: int):
-        self.maxlen = int(maxlen)
-        self._data: collections.deque = collections.deque()
-        self._ctrl: collections.deque = collections.deque()
-        self._cond = threading.Condition()
+class _KindCounter:
+    """``on_drop`` of the publisher queue: counts the dropped items per kind."""
+
+    def __init__(self) -> None:
         self.dropped: dict[str, int] = {}
-        self.enqueued = 0
-        self.high_water = 0
 
-    def put(self, kind: str, item: Any) -> None:
-        with self._cond:
-            if len(self._data) >= self.maxlen:
-                old_kind, _ = self._data.popleft()
-                self.dropped[old_kind] = self.dropped.get(old_kind, 0) + 1
-            self._data.append((kind, item))
-            self.enqueued += 1
-            n = len(self._data)
-            if n > self.high_water:
-                self.high_water = n
-            self._cond.notify()
-
-    def put_control(self, kind: str, item: Any) -> None:
-        with self._cond:
-            self._ctrl.append((kind, item))
-            self._cond.notify()
-
-    def get(self, timeout_s: float) -> tuple[str, Any] | None:
-        with self._cond:
-            if not self._ctrl and not self._data:
-                self._cond.wait(timeout_s)
-            if self._ctrl:
-                return self._ctrl.popleft()
-            if self._data:
-                return self._data.popleft()
-            return None
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._data)
+    def __call__(self, gone: list[Item]) -> None:  # under the queue's lock: cheap
+        for kind, _ in gone:
+            self.dropped[kind] = self.dropped.get(kind, 0) + 1
 
 
 # Called by the queryable callbacks (Zenoh threads); all must be cheap and thread-safe.
@@ -150,7 +118,10 @@ class DeviceChannel:
         self._next_pub_t: float | None = None
         self._status_fn, self._calibration_fn, self._config_fn, self._command_fn = (
             status_fn, calibration_fn, config_fn, command_fn)
-        self.queue = DropOldestQueue(queue_size)
+        # data in the normal lane (drop-oldest when full, drops counted per kind); replies,
+        # liveliness and stop in the priority lane (never dropped, served first)
+        self._drops = _KindCounter()
+        self.queue: DropOldestQueue[Item] = DropOldestQueue(queue_size, on_drop=self._drops)
         self.published: dict[str, int] = {}
         self.errors: dict[str, int] = {}
         self._seq: dict[str, int] = {"attitude": 0, "imu": 0}
@@ -181,32 +152,32 @@ class DeviceChannel:
         if record.out is not None:
             period = self._period
             if period is None:
-                self.queue.put("attitude", record)
+                self.queue.put(("attitude", record))
             else:
                 # decimation on sample time: publish when due; resync after a gap or a time
                 # reset so that no burst follows
                 t = record.t_s
                 nxt = self._next_pub_t
                 if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
-                    self.queue.put("attitude", record)
+                    self.queue.put(("attitude", record))
                     if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
                         nxt = t
                     self._next_pub_t = nxt + period
         if "imu" in self._pubs:
-            self.queue.put("imu", record)
+            self.queue.put(("imu", record))
 
     def publish_calibration(self, d: dict[str, Any]) -> None:
-        self.queue.put("calibration", d)
+        self.queue.put(("calibration", d))
 
     def publish_status(self, d: dict[str, Any]) -> None:
-        self.queue.put("status", d)
+        self.queue.put(("status", d))
 
     def set_alive(self, alive: bool) -> None:
-        self.queue.put_control("alive", bool(alive))
+        self.queue.put_priority(("alive", bool(alive)))
 
     def reply(self, query: Any, d: dict[str, Any]) -> None:
         """Answer a query (from any thread): queued to the publisher thread."""
-        self.queue.put_control("reply", (query, d))
+        self.queue.put_priority(("reply", (query, d)))
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -214,7 +185,7 @@ class DeviceChannel:
             "queue_len": len(self.queue),
             "queue_size": self.queue.maxlen,
             "queue_high_water": self.queue.high_water,
-            "dropped_oldest": dict(self.queue.dropped),
+            "dropped_oldest": dict(self._drops.dropped),
             "published": dict(self.published),
             "errors": dict(self.errors),
         }
@@ -328,7 +299,7 @@ class DeviceChannel:
     def close(self, timeout_s: float = 0.5) -> None:
         """Flush the control queue (replies, liveliness), stop the thread, undeclare all."""
         self.set_alive(False)
-        self.queue.put_control("stop", min(0.2, timeout_s / 2))
+        self.queue.put_priority(("stop", min(0.2, timeout_s / 2)))
         self._stop.set()
         self._thread.join(timeout_s)
         if self._token is not None:
