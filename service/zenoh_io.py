@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 import zenoh
 
+from drivers.base import RateLimitedLog
 from drivers.flow import DropOldestQueue
 from service.config import ConfigError, ZenohConfig
 from service.output import OutputRecord
@@ -124,6 +125,7 @@ class DeviceChannel:
         self.queue: DropOldestQueue[Item] = DropOldestQueue(queue_size, on_drop=self._drops)
         self.published: dict[str, int] = {}
         self.errors: dict[str, int] = {}
+        self._errlog = RateLimitedLog(log)  # one line per kind every 5 s
         self._seq: dict[str, int] = {"attitude": 0, "imu": 0}
         self._token: Any = None
         self._stop = threading.Event()
@@ -255,8 +257,8 @@ class DeviceChannel:
                 self._handle(kind, payload)
             except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
                 self._count(self.errors, kind)
-                if self.errors[kind] <= 3 or self.errors[kind] % 1000 == 0:
-                    log.warning("%s: publishing %s failed (%d so far): %s", self.device, kind, self.errors[kind], e)
+                self._errlog.warning(kind, "%s: publishing %s failed (%d so far): %s", self.device, kind,
+                                     self.errors[kind], e)
 
     def _drain(self, deadline: float) -> None:
         """At close: publish what is still queued (last status...) until ``deadline``."""
