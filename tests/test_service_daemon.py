@@ -80,7 +80,8 @@ def multi(tmp_path_factory):
         {"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=1", "publish_imu": True},
         {"name": "imu1", "url": "sim://?rate=200&seed=2&realtime=1", "attitude_rate_hz": 50, "encoding": "binary",
          "mounting": {"yaw_deg": 90.0}},
-        {"name": "broken", "url": "nosuchscheme://x"},
+        # a valid URL (a typo'd one is a config error now) whose device cannot open
+        {"name": "broken", "url": "file:///nonexistent-dir/rec.csv", "retry_max_attempts": 1},
     ])
     with running_daemon(cfg) as d:
         sess = client_session(port)
@@ -177,7 +178,7 @@ def test_queryables_answer(multi):
 
 def test_a_failing_device_does_not_stop_the_others(multi):
     (st,) = query_json(multi["session"], "ahrs/broken/status")
-    assert st["state"] == "failed" and "nosuchscheme" in st["last_error"]
+    assert st["state"] == "failed" and "nonexistent-dir" in st["last_error"]
     assert not st["streaming"]
     assert multi["daemon"].workers["imu0"].state == "streaming"
 
@@ -312,7 +313,7 @@ def test_zenoh_port_in_use_is_exit_code_4(tmp_path):
 
 
 def test_all_devices_failed_is_exit_code_3(tmp_path):
-    cfg, _ = _config(tmp_path, [{"name": "a", "url": "nosuch://"},
+    cfg, _ = _config(tmp_path, [{"name": "a", "url": "file:///nonexistent-dir/rec.csv", "retry_max_attempts": 1},
                                 {"name": "b", "url": "vn100:///dev/ahrsd-test-no-such-port", "retry_delay_s": 0.05,
                                  "retry_max_attempts": 2}])
     t0 = time.monotonic()
