@@ -38,7 +38,7 @@ def test_reopen_delays_double_up_to_the_cap_and_restart_after_an_open(tmp_path, 
     caplog.set_level(logging.WARNING, logger="ahrsd.device")
     p = tmp_path / "ahrs.toml"
     p.write_text(daemon_config_text(free_port(), str(tmp_path / "state"), [
-        {"name": "d", "url": "vanish://", "retry_delay_s": 0.1, "retry_max_delay_s": 0.4, "retry_max_attempts": 7}]))
+        {"name": "d", "url": "vn100:///dev/ahrsd-test-vanish", "retry_delay_s": 0.1, "retry_max_delay_s": 0.4, "retry_max_attempts": 7}]))
     calls = []
 
     def opener(url):
