@@ -89,9 +89,19 @@ class DropOldestQueue(Generic[T]):
             self._cond.notify_all()
             return over
 
-    def put_priority(self, item: T) -> None:
-        """Add to the priority lane (never dropped, served before the normal lane)."""
+    def put_priority(self, item: T, replaces: Callable[[T], bool] | None = None) -> None:
+        """Add to the priority lane (never dropped, served before the normal lane).
+
+        ``replaces``: a pending priority item for which it is true is replaced by ``item``
+        in its place (the latest status of a kind wins, so a slow consumer holds at most
+        one per kind and the lane stays bounded)."""
         with self._cond:
+            if replaces is not None:
+                for i, old in enumerate(self._prio):
+                    if replaces(old):
+                        self._prio[i] = item
+                        self._cond.notify_all()
+                        return
             self._prio.append(item)
             self._cond.notify_all()
 

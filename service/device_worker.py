@@ -127,6 +127,7 @@ class DeviceWorker:
         self._state = "connecting"
         self._state_changed = False
         self.last_error: str | None = None
+        self.last_save_error: str | None = None  # the last save's error until one succeeds
         self.heartbeat = time.monotonic()
         self.samples = 0
         self.attempts = 0
@@ -255,6 +256,7 @@ class DeviceWorker:
             rev = f.calibration_revision
 
             def done(err: Exception | None) -> None:
+                self._note_save(err)
                 if err is None:
                     self._saved_revision = rev
                     self.channel.reply(query, {"ok": True, "command": name, "device": self.name,
@@ -328,10 +330,21 @@ class DeviceWorker:
         self._last_save_mono = now
 
         def done(err: Exception | None) -> None:
+            self._note_save(err)
             if err is not None and self._saved_revision == rev:
                 self._saved_revision = -1  # not saved: try again after save_interval_s
 
         self.saver.submit(self.store, record, done)
+
+    def _note_save(self, err: Exception | None) -> None:
+        """A save finished (saver thread): its error, if any, is shown in status until a
+        save succeeds (``calibration_save_error``; failures counted in
+        ``calibration_save_errors``)."""
+        if err is None:
+            self.last_save_error = None
+        else:
+            self.last_save_error = str(err)
+            log.error("%s: calibration not saved: %s", self.name, err)
 
     def final_save(self) -> None:
         """At shutdown, on the caller's thread: save if changed since the last save."""
@@ -629,6 +642,8 @@ class DeviceWorker:
             "calibration_revision": self.filter.calibration_revision,
             "calibration_file": str(self.store.path),
             "calibration_saves": self.store.saves,
+            "calibration_save_errors": self.store.save_errors,
+            "calibration_save_error": self.last_save_error,
             "open_attempts": self.attempts,
             "last_error": self.last_error,
             "host_unix_s": time.time(),

@@ -8,8 +8,9 @@
   ``publish_*``): a bounded queue with drop-oldest feeds a publisher thread that encodes
   and puts, so publishing never blocks the filter (the queue is
   :class:`drivers.flow.DropOldestQueue`). Drops are counted per kind (``stats``, published
-  in ``status``). Replies to commands and the liveliness token go through the queue's
-  priority lane on the same thread, never dropped.
+  in ``status``). Replies to commands, the liveliness token, and the ``status`` and
+  ``calibration`` publications go through the queue's priority lane on the same thread,
+  never dropped (a pending status or calibration is replaced by a newer one of its kind).
 
 Keys under ``<prefix>`` (default ``ahrs/<device>``): publications ``attitude``, ``imu``,
 ``calibration``, ``status``; queryables ``calibration``, ``status``, ``config`` and
@@ -101,6 +102,10 @@ SnapshotFn = Callable[[], dict[str, Any]]
 CommandFn = Callable[[str, dict[str, Any], Any], None]  # (name, args, reply handle)
 
 
+def _of_kind(kind: str) -> Callable[[Any], bool]:
+    return lambda item: item[0] == kind
+
+
 class DeviceChannel:
     """One device's Zenoh entities and its publisher thread; the Zenoh :class:`~service.output.Sink`.
 
@@ -169,10 +174,12 @@ class DeviceChannel:
             self.queue.put(("imu", record))
 
     def publish_calibration(self, d: dict[str, Any]) -> None:
-        self.queue.put(("calibration", d))
+        """Priority lane, latest wins: never dropped behind attitude under load."""
+        self.queue.put_priority(("calibration", d), replaces=_of_kind("calibration"))
 
     def publish_status(self, d: dict[str, Any]) -> None:
-        self.queue.put(("status", d))
+        """Priority lane, latest wins: never dropped behind attitude under load."""
+        self.queue.put_priority(("status", d), replaces=_of_kind("status"))
 
     def set_alive(self, alive: bool) -> None:
         self.queue.put_priority(("alive", bool(alive)))

@@ -340,6 +340,9 @@ def test_publishing_never_blocks_the_filter_queue_drops_oldest(tmp_path):
     finally:
         sess.close()
     assert w.samples == 4000
+    # status and calibration messages are never dropped behind attitude (issue 10, item 6)
+    assert set(stats["dropped_oldest"]) <= {"attitude", "imu"}
+    assert stats["published"].get("status", 0) >= 1 and stats["published"].get("calibration", 0) >= 1
     dropped = stats["dropped_oldest"].get("attitude", 0)
     assert stats["queue_high_water"] <= 4
     assert dropped + stats["published"].get("attitude", 0) + stats["queue_len"] >= 3999 - 4
@@ -495,3 +498,29 @@ def test_vn100_over_a_pty_write_device_and_unplug_replug(tmp_path):
             lsub.undeclare()
         finally:
             sess.close()
+
+
+def test_a_failed_save_shows_in_status(tmp_path):
+    """Issue 10, item 6: a save that fails used to leave calibration_saves unchanged and
+    last_error null: now calibration_save_errors counts it and calibration_save_error says
+    why, until a save succeeds."""
+    blocker = tmp_path / "cal-is-a-dir.json"
+    blocker.mkdir()  # the calibration file's path is a directory: every save fails
+    cfg, port = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&realtime=1",
+                                    "calibration_file": str(blocker)}], commands=True)
+    with running_daemon(cfg) as d:
+        w = d.workers["imu0"]
+        assert wait_until(lambda: w.state == "streaming", 10.0)
+        assert w.status_snapshot()["calibration_save_error"] is None
+        sess = client_session(port)
+        try:
+            (reply,) = query_json(sess, "ahrs/imu0/cmd/save")
+            assert reply["ok"] is False and str(blocker) in reply["error"]
+            assert wait_until(lambda: w.status_snapshot()["calibration_save_errors"] >= 1, 5.0)
+            st = w.status_snapshot()
+            (published,) = query_json(sess, "ahrs/imu0/status")
+        finally:
+            sess.close()
+    assert st["calibration_save_error"] is not None and str(blocker) in st["calibration_save_error"]
+    assert st["calibration_saves"] == 0
+    assert published["calibration_save_errors"] >= 1 and published["calibration_save_error"]

@@ -99,3 +99,17 @@ def test_sim_on_a_virtual_clock_equals_the_fast_run():
     assert len(got["paced"]) == len(got["fast"]) == 200
     np.testing.assert_array_equal([s.t_s for s in got["paced"]], [s.t_s for s in got["fast"]])
     np.testing.assert_allclose([s.mag_uT for s in got["paced"]], [s.mag_uT for s in got["fast"]], rtol=1e-12)
+
+
+def test_priority_items_of_a_kind_replace_the_pending_one_and_are_never_dropped():
+    from drivers.flow import DropOldestQueue
+
+    q = DropOldestQueue(2)
+    for i in range(100):
+        q.put(("attitude", i))
+        q.put_priority(("status", i), replaces=lambda it: it[0] == "status")
+    q.put_priority(("reply", "r"))
+    q.put_priority(("status", 100), replaces=lambda it: it[0] == "status")
+    got = q.get_many(0.0)
+    assert got[:2] == [("status", 100), ("reply", "r")]  # one status, the latest, in its place
+    assert got[2:] == [("attitude", 98), ("attitude", 99)] and q.dropped == 98
