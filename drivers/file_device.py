@@ -75,7 +75,7 @@ class FileDevice(Device):
         self._clock = clock
         self._counters = Counters((*BASE_COUNTERS, "rows", "nonfinite_cells", "partial_triples"))
         self._timeline = Timeline()
-        self._drops = Drops(self._counters, RateLimitedLog(log), "file")
+        self._drops = Drops(self._counters, RateLimitedLog(log), f"file {path}")
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._closed = False

@@ -139,7 +139,8 @@ class SerialDevice(Device):
 
     def __init__(self, url: str, link: SerialLink, protocol: Protocol) -> None:
         self.url = url
-        self.name = protocol.name
+        # log lines name the device (its port), not only the protocol: two VN-100s differ
+        self.name = f"{protocol.name} {link.port}"
         self.link = link
         self.protocol = protocol
         self._counters = Counters((*BASE_COUNTERS, *SERIAL_COUNTERS,
@@ -149,15 +150,15 @@ class SerialDevice(Device):
         self._stop = threading.Event()
         self._closed = False
         self._close_lock = threading.Lock()
-        self._rlog = RateLimitedLog(logging.getLogger(f"drivers.{self.name}"))
+        self._rlog = RateLimitedLog(logging.getLogger(f"drivers.{protocol.name}"))
         self._drops = Drops(self._counters, self._rlog, self.name)
         protocol.attach(ProtocolContext(self.name, self._counters, self._drops, self._rlog, self.write,
                                         lambda: self._closed))
         try:
             link.open()
         except OPEN_ERRORS as e:
-            raise DeviceOpenError(f"{self.name}: cannot open {link.port!r} ({url}): {e}") from e
-        log.info("%s: opened %s", self.name, link.port)
+            raise DeviceOpenError(f"{protocol.name}: cannot open {link.port!r} ({url}): {e}") from e
+        log.info("%s: opened (%s)", self.name, url)
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-reader", daemon=True)
         protocol.on_connect()
         self._thread.start()

@@ -101,7 +101,8 @@ def test_a_new_protocol_is_one_class_and_one_registration_over_a_pty():
         assert spec.value("baud") == 115200  # every serial protocol gets a baud parameter
         dev = open_device(f"toy://{path}?scale=100")
         try:
-            assert isinstance(dev, SerialDevice) and dev.name == "toy"
+            # named by protocol and port, so log lines tell two devices of a protocol apart
+            assert isinstance(dev, SerialDevice) and dev.name == f"toy {path}"
             os.write(master, PAYLOAD)
             got = collect(dev, 2)
             assert dev.connected
