@@ -41,6 +41,7 @@ __all__ = [
     "DeviceClosed",
     "DeviceOpenError",
     "DeviceUrlError",
+    "DeviceContentError",
     "NotSupportedError",
     "DeviceNotConnected",
     "ParseError",
@@ -70,6 +71,11 @@ class DeviceOpenError(OSError):
 
 class DeviceUrlError(ValueError):
     """An unknown scheme or a bad parameter in a device URL; the message lists what is accepted."""
+
+
+class DeviceContentError(ValueError):
+    """The source opened, but what it holds can never be read (an empty or binary file
+    where a recording belongs): no retry will cure it."""
 
 
 class NotSupportedError(Exception):

@@ -20,6 +20,7 @@ from drivers.base import (
     Counters,
     Device,
     DeviceClosed,
+    DeviceContentError,
     DeviceOpenError,
     Drops,
     ParseError,
@@ -92,7 +93,7 @@ class FileDevice(Device):
                 pass
         except RecordingError as e:
             self._f.close()
-            raise DeviceOpenError(f"file: {path!r} is not a recording: {e}") from e
+            raise DeviceContentError(f"file: {path!r} is not a recording: {e}") from e
         self._reader = self._new_reader()
         self._next = self._pull()
 

@@ -524,3 +524,19 @@ def test_a_failed_save_shows_in_status(tmp_path):
     assert st["calibration_save_error"] is not None and str(blocker) in st["calibration_save_error"]
     assert st["calibration_saves"] == 0
     assert published["calibration_save_errors"] >= 1 and published["calibration_save_error"]
+
+
+@pytest.mark.parametrize("content", [b"", b"\x00\xff\xfe" * 100])
+def test_an_empty_or_binary_recording_fails_at_once_instead_of_retrying_forever(tmp_path, content):
+    """Issue 10, item 8: file:// retried an empty or binary file for ever."""
+    from drivers import open_device
+    from drivers.base import DeviceContentError
+
+    rec = tmp_path / "rec.csv"
+    rec.write_bytes(content)
+    with pytest.raises(DeviceContentError, match="is not a recording"):
+        open_device(f"file://{rec}")
+    cfg, _ = _config(tmp_path, [{"name": "a", "url": f"file://{rec}", "retry_delay_s": 0.05}])
+    t0 = time.monotonic()
+    assert run(cfg, duration_s=10) == ExitCode.ALL_DEVICES_FAILED
+    assert time.monotonic() - t0 < 5.0
