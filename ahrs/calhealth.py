@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.bank import BANK_MAX_ENTRIES, StoredCalibration
+from calib.quality import STATUS_POLICY
 
 __all__ = ["HealthSettings", "CalibrationHealth", "MemorySettings", "CalibrationMemory", "BankMatch"]
 
@@ -41,7 +42,9 @@ class HealthSettings:
     explain_nis: float = 12.0  # slow mean NIS (3 dof; chi-square mean 3) at most this
     misfit_resid_pct: float = 8.0  # fast RMS above this: the readings no longer fit
     misfit_dip_deg: float = 8.0  # fast RMS of the dip error above this: no longer fit
-    min_coverage: float = 0.3  # share of direction bins seen ("diverse enough motion"), unless given
+    # share of direction bins seen ("diverse enough motion"), unless given: the good level's
+    # coverage of the one status policy
+    min_coverage: float = STATUS_POLICY.good_min_coverage
 
     def __post_init__(self) -> None:
         for name in ("slow_tau_s", "fast_tau_s", "explain_resid_pct", "explain_dip_deg", "explain_nis",

@@ -46,6 +46,7 @@ from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg,
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
 from calib.bank import StoredCalibration
 from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
+from calib.quality import STATUS_POLICY
 
 __all__ = ["AhrsFilter"]
 
@@ -810,9 +811,10 @@ class AhrsFilter:
             explains, why = self._health.verdict(cov, self._active_proven)
             if not explains:
                 status = CalStatus.COARSE
-            elif resid is not None and resid > 5.0:
+            elif resid is not None and not STATUS_POLICY.residual_good(resid):
                 status, why = CalStatus.COARSE, f"residual {resid:.1f} % of the field"
-            elif resid is not None and resid < 1.5 and cov > 0.6 and float(np.max(b_sig)) < 1.0:
+            elif (resid is not None and STATUS_POLICY.excellent(resid, cov)
+                  and float(np.max(b_sig)) < STATUS_POLICY.excellent_max_hard_iron_sigma_uT):
                 status = CalStatus.EXCELLENT
         learning = self._cal.state
         return CalibrationEstimate(

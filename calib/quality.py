@@ -2,16 +2,24 @@
 
 The status scale 0-3 is that of NXP's sensor-fusion library and ArduPilot's calibration
 report (and :class:`ahrs.types.CalStatus`): 0 uncalibrated/unusable, 1 coarse, 2 good,
-3 excellent. Thresholds (all must hold for a level):
+3 excellent. One policy, :data:`STATUS_POLICY`, decides the levels both here (offline) and
+in the filter's online status (:meth:`ahrs.filter.AhrsFilter.calibration_estimate`); all
+conditions must hold for a level:
 
 ============  =============  ===========  ===================  =========
 status        residual_pct   coverage     condition_number     n_samples
 ============  =============  ===========  ===================  =========
-3 excellent   <= 1.0 %       >= 0.80      <= 3                 >= 100
-2 good        <= 3.0 %       >= 0.50      <= 5                 >= 50
+3 excellent   < 1.5 %        > 0.60       <= 3                 >= 100
+2 good        <= 5.0 %       >= 0.30      <= 5                 >= 50
 1 coarse      <= 10.0 %      >= 0.20      <= 10                >= 20
 0 unusable    anything else
 ============  =============  ===========  ===================  =========
+
+The residual and coverage limits of levels 3 and 2 are the filter's online ones (it also
+asks, for 3, that the hard iron be known within 1 uT; for 2, that the calibration explain
+the recent readings, :class:`ahrs.calhealth.CalibrationHealth`). The condition-number and
+sample-count limits, and the whole of level 1, are offline conditions only (online, 1 is
+any calibration in use that does not reach 2).
 
 ``residual_pct`` is the RMS of ``|M| - field`` in percent of the field (the "fit error"
 NXP reports as a percentage; ArduPilot's "fitness" in mGauss), ``coverage`` the share of
@@ -29,18 +37,52 @@ import numpy as np
 from calib.buffer import fibonacci_directions, nearest_bins
 from calib.model import HardSoftIron
 
-__all__ = ["Quality", "quality_report", "status_of", "STATUS_THRESHOLDS", "COVERAGE_BINS"]
+__all__ = ["Quality", "quality_report", "status_of", "StatusPolicy", "STATUS_POLICY", "COVERAGE_BINS"]
 
 #: Number of direction bins used for ``coverage``.
 COVERAGE_BINS = 100
 _DIRECTIONS = fibonacci_directions(COVERAGE_BINS)
 
-#: (status, max residual %, min coverage, max condition number, min samples), best first.
-STATUS_THRESHOLDS: tuple[tuple[int, float, float, float, int], ...] = (
-    (3, 1.0, 0.80, 3.0, 100),
-    (2, 3.0, 0.50, 5.0, 50),
-    (1, 10.0, 0.20, 10.0, 20),
-)
+@dataclass(frozen=True)
+class StatusPolicy:
+    """The limits of the calibration status levels, shared by the offline report
+    (:func:`status_of`) and the filter's online status. Residuals are percent of the field,
+    coverage the share of direction bins (0-1)."""
+
+    # 3 excellent: residual below, coverage above (the online limits the benchmarks'
+    # status-honesty figures were measured with)
+    excellent_max_residual_pct: float = 1.5
+    excellent_min_coverage: float = 0.6
+    excellent_max_hard_iron_sigma_uT: float = 1.0  # online only: b known this well
+    excellent_max_condition_number: float = 3.0  # offline only
+    excellent_min_samples: int = 100  # offline only
+    # 2 good: residual at most (online, above it the status drops to coarse), coverage at
+    # least (online, unless the calibration was given: :class:`ahrs.calhealth.HealthSettings`)
+    good_max_residual_pct: float = 5.0
+    good_min_coverage: float = 0.3
+    good_max_condition_number: float = 5.0  # offline only
+    good_min_samples: int = 50  # offline only
+    # 1 coarse: offline only (online, coarse is any calibration in use short of good)
+    coarse_max_residual_pct: float = 10.0
+    coarse_min_coverage: float = 0.2
+    coarse_max_condition_number: float = 10.0
+    coarse_min_samples: int = 20
+
+    def excellent(self, residual_pct: float, coverage: float) -> bool:
+        """Residual and coverage good enough for 3 (the other conditions apart)."""
+        return residual_pct < self.excellent_max_residual_pct and coverage > self.excellent_min_coverage
+
+    def residual_good(self, residual_pct: float) -> bool:
+        """Residual small enough for 2."""
+        return residual_pct <= self.good_max_residual_pct
+
+    def coverage_good(self, coverage: float) -> bool:
+        """Coverage enough for 2."""
+        return coverage >= self.good_min_coverage
+
+
+#: The one status policy (offline report and online filter).
+STATUS_POLICY = StatusPolicy()
 
 
 @dataclass(frozen=True)
@@ -101,11 +143,19 @@ class Quality:
         return q
 
 
-def status_of(residual_pct: float, coverage: float, condition_number: float, n_samples: int) -> int:
-    """Status 0-3 from the thresholds of :data:`STATUS_THRESHOLDS`."""
-    for status, res_max, cov_min, cond_max, n_min in STATUS_THRESHOLDS:
-        if residual_pct <= res_max and coverage >= cov_min and condition_number <= cond_max and n_samples >= n_min:
-            return status
+def status_of(residual_pct: float, coverage: float, condition_number: float, n_samples: int,
+              policy: StatusPolicy = STATUS_POLICY) -> int:
+    """Status 0-3 of an offline report by :data:`STATUS_POLICY` (see the module docstring)."""
+    p = policy
+    if (p.excellent(residual_pct, coverage) and condition_number <= p.excellent_max_condition_number
+            and n_samples >= p.excellent_min_samples):
+        return 3
+    if (p.residual_good(residual_pct) and p.coverage_good(coverage) and condition_number <= p.good_max_condition_number
+            and n_samples >= p.good_min_samples):
+        return 2
+    if (residual_pct <= p.coarse_max_residual_pct and coverage >= p.coarse_min_coverage
+            and condition_number <= p.coarse_max_condition_number and n_samples >= p.coarse_min_samples):
+        return 1
     return 0
 
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ahrs.calhealth import HealthSettings
 from calib.fit import fit_ellipsoid
 from calib.model import HardSoftIron
-from calib.quality import Quality, quality_report, status_of
+from calib.quality import STATUS_POLICY, Quality, StatusPolicy, quality_report, status_of
 
 
 def _dirs(rng, n):
@@ -62,11 +63,30 @@ def test_status_thresholds():
     assert status_of(0.5, 0.9, 1.2, 500) == 3
     assert status_of(0.5, 0.6, 1.2, 500) == 2
     assert status_of(2.0, 0.9, 1.2, 500) == 2
-    assert status_of(5.0, 0.3, 1.2, 500) == 1
+    assert status_of(5.0, 0.3, 1.2, 500) == 2
+    assert status_of(6.0, 0.3, 1.2, 500) == 1
+    assert status_of(0.5, 0.29, 1.2, 500) == 1
     assert status_of(0.5, 0.9, 1.2, 30) == 1
     assert status_of(0.5, 0.9, 20.0, 500) == 0
     assert status_of(15.0, 1.0, 1.0, 500) == 0
     assert status_of(0.5, 0.1, 1.0, 500) == 0
+
+
+def test_status_levels_are_the_filters_online_limits():
+    """One policy: excellent below 1.5 % and above 60 % coverage (strict, as online), good
+    up to 5 % (online the status drops to coarse above it) and from 30 % coverage (the
+    calibration health's coverage), the offline extra conditions apart."""
+    assert status_of(1.49, 0.61, 1.2, 500) == 3
+    assert status_of(1.5, 0.9, 1.2, 500) == 2  # not below 1.5 %
+    assert status_of(0.5, 0.6, 1.2, 500) == 2  # not above 60 %
+    assert status_of(0.5, 0.9, 3.5, 500) == 2  # offline: condition number
+    assert status_of(0.5, 0.9, 1.2, 99) == 2  # offline: sample count
+    assert status_of(5.01, 0.9, 1.2, 500) == 1
+    p = STATUS_POLICY
+    assert (p.excellent_max_residual_pct, p.excellent_min_coverage, p.excellent_max_hard_iron_sigma_uT) == (1.5, 0.6, 1.0)
+    assert (p.good_max_residual_pct, p.good_min_coverage) == (5.0, 0.3)
+    assert HealthSettings().min_coverage == p.good_min_coverage
+    assert status_of(1.49, 0.61, 1.2, 500, StatusPolicy(excellent_max_residual_pct=1.0)) == 2
 
 
 def test_bad_input():
