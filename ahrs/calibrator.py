@@ -23,6 +23,7 @@ rejected, not learned.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,16 @@ from calib.buffer import DirectionBuffer
 from calib.fit import FitError, FitLimits, FitResult, fit_acceptable, fit_ellipsoid, fit_sphere
 from calib.model import HardSoftIron
 
-__all__ = ["CalibratorSettings", "SeedDecision", "MagCalibrator"]
+__all__ = ["CalibratorState", "CalibratorSettings", "SeedDecision", "MagCalibrator"]
+
+
+class CalibratorState(enum.StrEnum):
+    """The calibration state machine's states (str-valued: payloads and CSV text carry the
+    value, e.g. ``"learning"``)."""
+
+    COLLECTING = "collecting"  # no accepted calibration yet, filling the direction buffer
+    LEARNING = "learning"  # an accepted or loaded calibration; the EKF refines it
+    FROZEN = "frozen"  # learning switched off; the calibration is used only
 
 
 @dataclass(frozen=True)
@@ -80,7 +90,7 @@ class MagCalibrator:
         self.limits = limits
         self.buffer = DirectionBuffer(settings.n_bins, settings.per_bin)
         self.disturbed_buffer = DirectionBuffer(settings.n_bins, 3)
-        self.state = "collecting"
+        self.state = CalibratorState.COLLECTING
         self.last_reason = "collecting samples"
         self.fits_tried = 0
         self.fits_accepted = 0
@@ -92,19 +102,20 @@ class MagCalibrator:
         self._bin_centre: np.ndarray | None = None
 
     # -- one setter for every transition -----------------------------------------------
-    def _set_state(self, state: str, reason: str) -> None:
+    def _set_state(self, state: CalibratorState, reason: str) -> None:
         self.state = state
         self.last_reason = reason
 
     def mark_loaded(self, reason: str = "calibration loaded") -> None:
         self._loaded = True
-        self._set_state("learning", reason)
+        self._set_state(CalibratorState.LEARNING, reason)
 
     def freeze(self, frozen: bool) -> None:
         if frozen:
-            self._set_state("frozen", "learning frozen")
-        elif self.state == "frozen":
-            self._set_state("learning" if self.fits_accepted or self._loaded else "collecting", "learning resumed")
+            self._set_state(CalibratorState.FROZEN, "learning frozen")
+        elif self.state is CalibratorState.FROZEN:
+            resumed = CalibratorState.LEARNING if self.fits_accepted or self._loaded else CalibratorState.COLLECTING
+            self._set_state(resumed, "learning resumed")
 
     def restored(self, reason: str) -> None:
         """A stored calibration was made active again: learn on from it with fresh buffers
@@ -113,8 +124,8 @@ class MagCalibrator:
         self.disturbed_buffer.clear()
         self._disturbed_since = None
         self._next_fit_t = None
-        if self.state != "frozen":
-            self._set_state("learning", reason)
+        if self.state is not CalibratorState.FROZEN:
+            self._set_state(CalibratorState.LEARNING, reason)
 
     def reset(self) -> None:
         self.buffer.clear()
@@ -124,7 +135,7 @@ class MagCalibrator:
         self._next_fit_t = None
         self._disturbed_since = None
         self._lo = self._hi = self._bin_centre = None
-        self._set_state("collecting", "calibration reset")
+        self._set_state(CalibratorState.COLLECTING, "calibration reset")
 
     def coverage(self) -> float:
         return self.buffer.coverage()
@@ -136,7 +147,7 @@ class MagCalibrator:
         reading would fall into the same few bins; the mid-range of the raw readings per
         axis, (max + min) / 2, is then a robust first estimate of the hard iron.
         """
-        if self.state != "collecting" or self._loaded:
+        if self.state is not CalibratorState.COLLECTING or self._loaded:
             return b_uT
         if self._lo is None:
             self._lo = raw_uT.copy()
@@ -166,7 +177,7 @@ class MagCalibrator:
         ``field_uT`` is the reference strength fits are normalised to, None while it is
         still to be learned. Returns a seed for the EKF when a fit is accepted.
         """
-        if self.state == "frozen":
+        if self.state is CalibratorState.FROZEN:
             return None
         if disturbed:
             return self._watch_sensor_fixed(t_s, raw_uT, C, b_uT, rotating, field_uT)
@@ -184,7 +195,8 @@ class MagCalibrator:
             return None
         if t_s < self._next_fit_t:
             return None
-        interval = self.settings.fit_interval_s if self.state == "collecting" else self.settings.refit_interval_s
+        collecting = self.state is CalibratorState.COLLECTING
+        interval = self.settings.fit_interval_s if collecting else self.settings.refit_interval_s
         self._next_fit_t = t_s + interval
         return self._try_fit(C, b_uT, field_uT)
 
@@ -223,7 +235,7 @@ class MagCalibrator:
         # the first fit, or one that would re-seed, must explain the readings clearly better
         # than the calibration in use (the first ellipsoid fit after a sphere seed, which
         # fixes the scale while no field strength is known, replaces a sphere whatever)
-        fixes_scale = self.state != "collecting" and field_uT is None and fit.model == "ellipsoid"
+        fixes_scale = self.state is not CalibratorState.COLLECTING and field_uT is None and fit.model == "ellipsoid"
         spread_now = _strength_spread_pct(raw, HardSoftIron(current_C, current_b_uT))
         spread_fit = _strength_spread_pct(raw, fit.calibration)
         if not fixes_scale and spread_fit > s.fit_improvement_ratio * spread_now:
@@ -231,18 +243,19 @@ class MagCalibrator:
                                 f"{spread_now:.2f} % with the calibration in use (not clearly better)")
             return None
         cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
-        if self.state == "collecting" or (field_uT is None and fit.model == "ellipsoid"):
+        if self.state is CalibratorState.COLLECTING or (field_uT is None and fit.model == "ellipsoid"):
             # the first fit seeds the EKF; the first ellipsoid fit also fixes the scale
             # (field strength) while no reference strength is known
             self.fits_accepted += 1
-            self._set_state("learning", f"{fit.model} fit accepted ({fit.residual_pct:.1f} % residual, coverage {cov:.0%})")
+            self._set_state(CalibratorState.LEARNING,
+                            f"{fit.model} fit accepted ({fit.residual_pct:.1f} % residual, coverage {cov:.0%})")
             self.buffer.rebin(cal.b_uT)
             return SeedDecision(fit, cal, self.last_reason)
         # learning: only re-seed when the EKF has clearly wandered away from the data
         moved = float(np.linalg.norm(cal.b_uT - current_b_uT))
         if fit.model == "ellipsoid" and moved > s.refit_disagreement_uT:
             self.fits_accepted += 1
-            self._set_state("learning", f"re-seeded: fresh {fit.model} fit differs by {moved:.1f} uT")
+            self._set_state(CalibratorState.LEARNING, f"re-seeded: fresh {fit.model} fit differs by {moved:.1f} uT")
             self.buffer.rebin(cal.b_uT)
             return SeedDecision(fit, cal, self.last_reason)
         self.last_reason = f"fresh {fit.model} fit agrees with the online estimate"
@@ -297,7 +310,7 @@ class MagCalibrator:
             cal = HardSoftIron(C, new_b)
             fit = FitResult(cal, "sphere", fit.field_uT, fit.residual_uT_rms, fit.b_sigma_uT, fit.n_samples)
             self.fits_accepted += 1
-            self._set_state("learning", f"sensor-fixed hard-iron change of {moved:.1f} uT re-learned")
+            self._set_state(CalibratorState.LEARNING, f"sensor-fixed hard-iron change of {moved:.1f} uT re-learned")
             self.buffer.clear()
             self.disturbed_buffer.clear()
             self._disturbed_since = None

@@ -7,6 +7,7 @@ coefficients shipped inside the package, works offline). Reference: NOAA NCEI / 
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 
@@ -14,7 +15,17 @@ import numpy as np
 
 from ahrs.types import Location
 
-__all__ = ["FieldReference", "wmm_reference", "field_vector_uT"]
+__all__ = ["FieldSource", "FieldReference", "wmm_reference", "field_vector_uT"]
+
+
+class FieldSource(enum.StrEnum):
+    """Where the reference field came from (str-valued)."""
+
+    WMM = "wmm"  # the World Magnetic Model at the configured location
+    SETTINGS = "settings"  # FilterSettings.field_strength_uT
+    LOADED = "loaded"  # given with a loaded calibration
+    PROVISIONAL = "provisional"  # the first plausible reading, until the first accepted fit
+    LEARNED = "learned"  # averaged through a given calibration, or from the first ellipsoid fit
 
 
 @dataclass(frozen=True)
@@ -29,7 +40,7 @@ class FieldReference:
     strength_uT: float
     dip_deg: float
     declination_deg: float | None
-    source: str  # "wmm", "learned", "settings"
+    source: FieldSource
 
     def __post_init__(self) -> None:
         if not (5.0 <= self.strength_uT <= 200.0):
@@ -58,4 +69,4 @@ def wmm_reference(location: Location) -> FieldReference:
     f_nT = float(np.asarray(r["f"]).reshape(-1)[0])
     inc = float(np.asarray(r["inc"]).reshape(-1)[0])
     dec = float(np.asarray(r["dec"]).reshape(-1)[0])
-    return FieldReference(strength_uT=f_nT / 1000.0, dip_deg=inc, declination_deg=dec, source="wmm")
+    return FieldReference(strength_uT=f_nT / 1000.0, dip_deg=inc, declination_deg=dec, source=FieldSource.WMM)

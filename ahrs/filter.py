@@ -38,8 +38,8 @@ from ahrs.aiding.mag_delay import MagDelayEstimator
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
 from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
-from ahrs.calibrator import CalibratorSettings, MagCalibrator, SeedDecision
-from ahrs.field import FieldReference, wmm_reference
+from ahrs.calibrator import CalibratorSettings, CalibratorState, MagCalibrator, SeedDecision
+from ahrs.field import FieldReference, FieldSource, wmm_reference
 from ahrs.index import IDX
 from ahrs.models import attitude_transition
 from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
@@ -161,10 +161,10 @@ class AhrsFilter:
         self._dip_rad = 0.0
         base = wmm_reference(settings.location) if settings.location is not None else None
         if base is not None:
-            self._set_reference(base.strength_uT, base.dip_deg, base.declination_deg, "wmm", final=True)
+            self._set_reference(base.strength_uT, base.dip_deg, base.declination_deg, FieldSource.WMM, final=True)
         if settings.field_strength_uT is not None:
             self._set_reference(settings.field_strength_uT, base.dip_deg if base else 60.0,
-                                base.declination_deg if base else None, "settings", final=True)
+                                base.declination_deg if base else None, FieldSource.SETTINGS, final=True)
         self._dip_known = base is not None
         self._base_ref = (self._ref, self._ref_final)
         self._learning_enabled = settings.online_calibration
@@ -285,7 +285,7 @@ class AhrsFilter:
         earlier calibrations saved beside it (None keeps the bank the filter has)."""
         if field_uT is not None and not self._ref_final:
             dip = self._dip_deg() if self._ref is not None else 60.0
-            self._set_reference(float(field_uT), dip, None, "loaded", final=True)
+            self._set_reference(float(field_uT), dip, None, FieldSource.LOADED, final=True)
         self._set_calibration(cal, loaded=True)
         self._active_source, self._accepted_t = "loaded", None
         self._active_proven = True
@@ -347,7 +347,7 @@ class AhrsFilter:
         if match is not None:
             self._switch_to(match)
 
-    def _set_reference(self, strength_uT: float, dip_deg: float, declination_deg: float | None, source: str,
+    def _set_reference(self, strength_uT: float, dip_deg: float, declination_deg: float | None, source: FieldSource,
                        final: bool | None = None) -> None:
         self._ref = FieldReference(strength_uT, dip_deg, declination_deg, source)
         self._dip_rad = math.radians(dip_deg)
@@ -425,7 +425,7 @@ class AhrsFilter:
         F = float(np.linalg.norm(M))
         if not 5.0 <= F <= 200.0:
             return
-        self._set_reference(F, mag_fuse.dip_deg(M, F, down_body), None, "provisional", final=False)
+        self._set_reference(F, mag_fuse.dip_deg(M, F, down_body), None, FieldSource.PROVISIONAL, final=False)
 
     def _average_reference(self, F: float, sin_dip: float) -> None:
         """A given calibration and no known field: the reference strength and dip are the
@@ -438,7 +438,7 @@ class AhrsFilter:
             self._ref_t0 = self._t
         if self._t - self._ref_t0 >= _REF_AVERAGE_S and self._ref_sum[2] >= 10:
             n = self._ref_sum[2]
-            self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, "learned", final=True)
+            self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, FieldSource.LEARNED, final=True)
 
     def _snap_yaw_to_mag(self, mag: np.ndarray) -> None:
         """Set the heading directly from the magnetometer (first fix, or after a re-seed)."""
@@ -711,7 +711,7 @@ class AhrsFilter:
         P[:, a] = A.T
         P[a, a] = Aa
         # process noise on the diagonal
-        learning = self._learning_enabled and self._cal.state == "learning"
+        learning = self._learning_enabled and self._cal.state is CalibratorState.LEARNING
         qd = self._q_diag_learning if learning else self._q_diag_fixed
         P[_DIAG] += qd * dt
         k = self.settings.gyro_scale_noise_sqrt_s
@@ -724,7 +724,7 @@ class AhrsFilter:
         """Calibration states move only while learning an accepted calibration, and while
         the body rotates (the motion excites them); otherwise they are considered states.
         Before the first accepted fit nothing is learned by the EKF (the batch fit decides)."""
-        if not (self._learning_enabled and self._cal.state == "learning"):
+        if not (self._learning_enabled and self._cal.state is CalibratorState.LEARNING):
             return False
         return self._motion_deg > _ROTATING_DEG
 
@@ -778,7 +778,7 @@ class AhrsFilter:
         if not self._ref_final:
             # Soft-iron scale is only observable relative to the field: learn the strength
             # once, from the first ellipsoid fit (det C = 1 convention), and hold it.
-            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else 60.0, None, "learned",
+            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else 60.0, None, FieldSource.LEARNED,
                                 final=decision.fit.model == "ellipsoid")
         self._snap_yaw_to_mag(mag)
         if not self._dip_known:

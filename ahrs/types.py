@@ -216,7 +216,7 @@ class CalibrationEstimate:
     b_sigma_uT: np.ndarray  # (3,) 1-sigma of b
     C_sigma: np.ndarray  # (3, 3) 1-sigma of the entries of C
     status: CalStatus
-    learning: str  # state of the calibration state machine
+    learning: str  # state of the calibration state machine (an ahrs.calibrator.CalibratorState)
     field_uT: float | None  # reference field strength the scale of C is tied to
     dip_deg: float | None  # reference inclination (positive down, NED)
     coverage: float  # share of direction bins visited, 0-1

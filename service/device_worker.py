@@ -31,6 +31,7 @@ computes the end-to-end latency as ``time.monotonic() - host_mono_s``.
 from __future__ import annotations
 
 import datetime as _dt
+import enum
 import logging
 import math
 import queue
@@ -49,7 +50,7 @@ from service.config import DeviceConfig
 from service.output import EventKind, Mounting, OutputPipeline, Sink
 from service.payloads import calibration_dict
 
-__all__ = ["DeviceWorker", "COMMANDS", "open_device_default"]
+__all__ = ["DeviceWorker", "WorkerState", "FilterHealth", "COMMANDS", "open_device_default"]
 
 log = logging.getLogger("ahrsd.device")
 
@@ -57,6 +58,30 @@ COMMANDS = ("reset_calibration", "freeze", "unfreeze", "save", "load", "write_de
 READ_TIMEOUT_S = 0.1
 STALL_TIMEOUT_S = 1.0
 ON_CHANGE_MIN_INTERVAL_S = 0.1  # calibration "on change" publications at most 10 Hz
+
+
+class WorkerState(enum.StrEnum):
+    """The device thread's states (``status.state``; see the module docstring)."""
+
+    CONNECTING = "connecting"
+    OPENED = "opened"
+    STREAMING = "streaming"
+    STALLED = "stalled"
+    DISCONNECTED = "disconnected"
+    RETRYING = "retrying"
+    FAILED = "failed"
+    ENDED = "ended"
+    STOPPED = "stopped"
+
+
+class FilterHealth(enum.StrEnum):
+    """``status.filter.health``."""
+
+    INITIALISING = "initialising"  # no output yet
+    STALE = "stale"  # no samples arrive
+    FAILING = "failing"
+    UNCERTAIN = "uncertain"  # an attitude sigma over 10 deg
+    OK = "ok"
 
 
 def open_device_default(url: str) -> Any:
@@ -120,7 +145,7 @@ class DeviceWorker:
         self._device_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name=f"ahrsd-dev-{cfg.name}", daemon=True)
         # state, read by other threads (plain attribute writes are atomic under the GIL)
-        self._state = "connecting"
+        self._state = WorkerState.CONNECTING
         self._state_changed = False
         self.last_error: str | None = None
         self.heartbeat = time.monotonic()
@@ -142,11 +167,11 @@ class DeviceWorker:
         self._refresh_snapshots(time.monotonic())
 
     @property
-    def state(self) -> str:
+    def state(self) -> WorkerState:
         return self._state
 
     @state.setter
-    def state(self, value: str) -> None:
+    def state(self, value: WorkerState) -> None:
         if value != self._state:
             self._state = value
             self._state_changed = True  # status goes out at once (device thread, _periodic)
@@ -183,7 +208,7 @@ class DeviceWorker:
 
     @property
     def finished(self) -> bool:
-        return self.state in ("failed", "ended", "stopped") and not self._thread.is_alive()
+        return self.state in (WorkerState.FAILED, WorkerState.ENDED, WorkerState.STOPPED) and not self._thread.is_alive()
 
     # -- snapshots for the queryables (any thread) -------------------------------------------
     def status_snapshot(self) -> dict[str, Any]:
@@ -373,12 +398,12 @@ class DeviceWorker:
             self._loop()
         except Exception as e:  # noqa: BLE001 - a bug in one device never takes the daemon down
             log.exception("%s: device thread crashed", self.name)
-            self.state = "failed"
+            self.state = WorkerState.FAILED
             self.last_error = f"{type(e).__name__}: {e}"
         finally:
             self._set_alive(False)
-            if self.state not in ("failed", "ended"):
-                self.state = "stopped"
+            if self.state not in (WorkerState.FAILED, WorkerState.ENDED):
+                self.state = WorkerState.STOPPED
             self._drain_commands()
             self._refresh_snapshots(time.monotonic())
             if self.channel is not None:
@@ -396,7 +421,7 @@ class DeviceWorker:
     def _loop(self) -> None:
         delay = self.cfg.retry_delay_s
         while not self._stop.is_set():
-            self.state = "connecting"
+            self.state = WorkerState.CONNECTING
             self.attempts += 1
             try:
                 dev = self.opener(self.cfg.url)
@@ -404,15 +429,15 @@ class DeviceWorker:
                 self.last_error = f"{type(e).__name__}: {e}"
                 if _permanent_error(e):
                     log.error("%s: cannot open %s: %s (not retrying)", self.name, self.cfg.url, e)
-                    self.state = "failed"
+                    self.state = WorkerState.FAILED
                     return
                 if self.cfg.retry_max_attempts is not None and self.attempts >= self.cfg.retry_max_attempts:
                     log.error("%s: cannot open %s after %d attempts: %s; giving up", self.name, self.cfg.url,
                               self.attempts, e)
-                    self.state = "failed"
+                    self.state = WorkerState.FAILED
                     return
                 log.warning("%s: cannot open %s: %s; retrying in %.1f s", self.name, self.cfg.url, e, delay)
-                self.state = "retrying"
+                self.state = WorkerState.RETRYING
                 self._wait(delay)
                 delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
                 continue
@@ -433,14 +458,14 @@ class DeviceWorker:
                     log.warning("%s: device error: %s; reopening in %.1f s", self.name, e, delay)
                     self._set_alive(False)
                     self._close_device()
-                    self.state = "retrying"
+                    self.state = WorkerState.RETRYING
                     self._wait(delay)
                     delay = min(delay * 2.0, self.cfg.retry_max_delay_s)
                     continue
             self._close_device()
             if ended:
                 log.info("%s: end of data from %s", self.name, self.cfg.url)
-                self.state = "ended"
+                self.state = WorkerState.ENDED
             return
 
     def _close_device(self) -> None:
@@ -456,7 +481,7 @@ class DeviceWorker:
         """Read until stop (False) or the end of a finite source (True)."""
         from drivers.base import DeviceClosed
 
-        self.state = "opened"
+        self.state = WorkerState.OPENED
         f = self.filter
         step = f.step
         record = self.pipeline.step
@@ -475,7 +500,7 @@ class DeviceWorker:
             if batch:
                 self.last_sample_mono = mono
                 if not self._alive:
-                    self.state = "streaming"
+                    self.state = WorkerState.STREAMING
                     self._set_alive(True)
                     self._note("info", "streaming")
                 for s in batch:
@@ -504,12 +529,12 @@ class DeviceWorker:
                                 log.warning("%s: %s failed (%d so far): %s", name, type(sink).__name__,
                                             self.sink_errors, e)
             elif not getattr(dev, "connected", True):
-                if self.state != "disconnected":
-                    self.state = "disconnected"
+                if self.state != WorkerState.DISCONNECTED:
+                    self.state = WorkerState.DISCONNECTED
                     self._set_alive(False)
                     self._note("warning", "device disconnected; the driver is reopening it")
             elif self._alive and self.last_sample_mono is not None and mono - self.last_sample_mono > STALL_TIMEOUT_S:
-                self.state = "stalled"
+                self.state = WorkerState.STALLED
                 self._set_alive(False)
                 self._note("warning", f"no sample for {mono - self.last_sample_mono:.1f} s")
             self._run_commands()
@@ -579,15 +604,15 @@ class DeviceWorker:
             drops[f"publish_queue_{kind}"] = n
         drops["filter_error"] = self.filter_errors
         if out is None:
-            health = "initialising"
+            health = FilterHealth.INITIALISING
         elif not self._alive:
-            health = "stale"
-        elif self.filter_errors and self.state == "streaming" and self.samples == 0:
-            health = "failing"
+            health = FilterHealth.STALE
+        elif self.filter_errors and self.state == WorkerState.STREAMING and self.samples == 0:
+            health = FilterHealth.FAILING
         elif float(np.max(out.attitude_sigma_deg)) > 10.0:
-            health = "uncertain"
+            health = FilterHealth.UNCERTAIN
         else:
-            health = "ok"
+            health = FilterHealth.OK
         self._status_snapshot = {
             "device": self.name,
             "url": self.cfg.url,
