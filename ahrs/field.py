@@ -8,14 +8,13 @@ coefficients shipped inside the package, works offline). Reference: NOAA NCEI / 
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ahrs.types import Location
 
-__all__ = ["FieldSource", "FieldReference", "wmm_reference", "field_vector_uT"]
+__all__ = ["FieldSource", "FieldReference", "wmm_reference"]
 
 
 class FieldSource(enum.StrEnum):
@@ -47,15 +46,6 @@ class FieldReference:
             raise ValueError(f"field strength {self.strength_uT} uT is implausible (5-200 uT)")
         if not -90.0 <= self.dip_deg <= 90.0:
             raise ValueError(f"dip {self.dip_deg} deg outside [-90, 90]")
-
-    def vector_magnetic_ned_uT(self) -> np.ndarray:
-        """Field in the magnetic-north NED frame: [F cos(dip), 0, F sin(dip)]."""
-        return field_vector_uT(self.strength_uT, self.dip_deg)
-
-
-def field_vector_uT(strength_uT: float, dip_deg: float) -> np.ndarray:
-    d = math.radians(dip_deg)
-    return np.array([strength_uT * math.cos(d), 0.0, strength_uT * math.sin(d)])
 
 
 def wmm_reference(location: Location) -> FieldReference:

@@ -168,10 +168,6 @@ class AhrsFilter:
         self._dip_known = base is not None
         self._base_ref = (self._ref, self._ref_final)
         self._learning_enabled = settings.online_calibration
-        if settings.accel_lp_order not in (1, 2):
-            raise ValueError(f"accel_lp_order must be 1 or 2, got {settings.accel_lp_order!r}")
-        if not settings.update_rate_hz > 0.0:
-            raise ValueError(f"update_rate_hz must be positive, got {settings.update_rate_hz!r}")
         self._update_period = 1.0 / settings.update_rate_hz
         qd = np.zeros(IDX.dim)
         qd[IDX.attitude] = settings.gyro_noise_rad_s_sqrt_hz**2
@@ -464,7 +460,6 @@ class AhrsFilter:
         gyro_rad_s=None,
         accel_m_s2=None,
         mag_uT=None,
-        temp_C: float | None = None,
     ) -> AhrsOutput | None:
         """Process one sample (any sensor may be None). Returns None until initialised.
 
@@ -505,7 +500,7 @@ class AhrsFilter:
             dt = 0.0
         elif dt > self.settings.max_dt_s:
             self.stats["gaps"] += 1
-            self._gap(dt)
+            self._gap()
             self._t = t_s
             dt = 0.0
         elif dt > 0.0:
@@ -734,7 +729,7 @@ class AhrsFilter:
         P = self._ekf.P
         P[IDX.attitude, IDX.attitude] += math.radians(20.0) ** 2 * np.outer(down, down)
 
-    def _gap(self, dt: float) -> None:
+    def _gap(self) -> None:
         """No integration across a gap: the motion during it is unknown, so the attitude
         is re-initialised from the next accelerometer (and magnetometer) reading; gyro
         bias and calibration are kept."""

@@ -6,7 +6,7 @@
 3x3 soft-iron compensation matrix, ``M`` the compensated field.  The 12 parameters are
 ordered as VectorNav's register 23: the 9 entries of ``C`` row by row, then ``b``.
 
-This one module applies, inverts and differentiates the model; the batch fits and the EKF
+This one module applies, composes and normalises the model; the batch fits and the EKF
 both call it (see x-io Fusion's ``FusionModelMagnetic`` for the same habit).
 """
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["HardSoftIron", "sym6_to_mat", "mat_to_sym6", "SYM6_INDEX"]
+__all__ = ["HardSoftIron", "sym6_to_mat", "SYM6_INDEX"]
 
 # Order of the 6 unique entries of a symmetric 3x3 matrix as used by the EKF's soft-iron
 # error state: (00, 11, 22, 01, 02, 12).
@@ -26,12 +26,6 @@ SYM6_INDEX: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2
 def sym6_to_mat(s: np.ndarray) -> np.ndarray:
     """Symmetric 3x3 matrix from its 6 unique entries (order :data:`SYM6_INDEX`)."""
     return np.array([[s[0], s[3], s[4]], [s[3], s[1], s[5]], [s[4], s[5], s[2]]], dtype=float)
-
-
-def mat_to_sym6(m: np.ndarray) -> np.ndarray:
-    """The 6 unique entries of the symmetric part of ``m`` (order :data:`SYM6_INDEX`)."""
-    m = 0.5 * (np.asarray(m, dtype=float) + np.asarray(m, dtype=float).T)
-    return np.array([m[0, 0], m[1, 1], m[2, 2], m[0, 1], m[0, 2], m[1, 2]])
 
 
 @dataclass(frozen=True)
@@ -85,11 +79,6 @@ class HardSoftIron:
         H = np.asarray(H, dtype=float)
         return (H - self.b_uT) @ self.C.T
 
-    def invert(self, M: np.ndarray) -> np.ndarray:
-        """Raw reading that would produce ``M``: ``H = C^-1 M + b``."""
-        M = np.asarray(M, dtype=float)
-        return np.linalg.solve(self.C, np.atleast_2d(M).T).T.reshape(M.shape) + self.b_uT
-
     def compose(self, inner: "HardSoftIron") -> "HardSoftIron":
         """The calibration equal to applying ``inner`` first, then ``self``.
 
@@ -98,10 +87,6 @@ class HardSoftIron:
         C = self.C @ inner.C
         b = inner.b_uT + np.linalg.solve(inner.C, self.b_uT)
         return HardSoftIron(C, b)
-
-    def jacobian_H(self) -> np.ndarray:
-        """dM/dH = C."""
-        return self.C.copy()
 
     def scaled(self, factor: float) -> "HardSoftIron":
         """Same centre, C multiplied by ``factor`` (changes the compensated field strength)."""

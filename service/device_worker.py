@@ -79,7 +79,6 @@ class FilterHealth(enum.StrEnum):
 
     INITIALISING = "initialising"  # no output yet
     STALE = "stale"  # no samples arrive
-    FAILING = "failing"
     UNCERTAIN = "uncertain"  # an attitude sigma over 10 deg
     OK = "ok"
 
@@ -505,7 +504,7 @@ class DeviceWorker:
                     self._note("info", "streaming")
                 for s in batch:
                     try:
-                        out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+                        out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
                     except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
                         self.filter_errors += 1
                         if self.filter_errors <= 3 or self.filter_errors % 1000 == 0:
@@ -607,8 +606,6 @@ class DeviceWorker:
             health = FilterHealth.INITIALISING
         elif not self._alive:
             health = FilterHealth.STALE
-        elif self.filter_errors and self.state == WorkerState.STREAMING and self.samples == 0:
-            health = FilterHealth.FAILING
         elif float(np.max(out.attitude_sigma_deg)) > 10.0:
             health = FilterHealth.UNCERTAIN
         else:

@@ -217,7 +217,7 @@ def replay(args: argparse.Namespace) -> int:
         reader = RecordingReader(fin, name=args.input)
         sink = ReplayCsvWriter(fout)
         for s in reader:
-            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
             sink.write(pipeline.step(s, out))
         sink.close()
     rows = sink.rows

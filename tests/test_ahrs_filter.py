@@ -284,8 +284,19 @@ def test_accel_low_pass_sees_every_sample_not_only_the_decimated_updates():
 
 
 def test_accel_low_pass_order_is_validated():
+    # by the settings themselves (FilterSettings.__post_init__), before any filter exists
     with pytest.raises(ValueError, match="accel_lp_order"):
         AhrsFilter(FilterSettings(accel_lp_order=3))
+    with pytest.raises(ValueError, match="update_rate_hz"):
+        FilterSettings(update_rate_hz=0.0)
+
+
+def test_step_takes_no_temperature():
+    """The filter has no temperature model: step() takes time, gyro, accel and mag only."""
+    f = AhrsFilter()
+    with pytest.raises(TypeError):
+        f.step(0.0, np.zeros(3), np.array([0.0, 0.0, -9.81]), None, 25.0)
+    assert f.step(0.0, np.zeros(3), np.array([0.0, 0.0, -9.81]), None) is not None
 
 
 def test_rotate_back_is_the_transposed_rotation_of_the_gyro_increment():

@@ -32,7 +32,7 @@ def test_fake_vn100_through_the_driver_into_the_filter_converges():
                     break
                 for s in batch:
                     t_first = s.t_s if t_first is None else t_first
-                    out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+                    out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
                     if out is not None:
                         outs.append(out)
                 if outs and outs[-1].t_s - t_first > 60.0:

@@ -72,7 +72,7 @@ def test_replay_reproduces_the_stored_output(name):
     f = _filter(case)
     none_rows, mismatches, compared = [], [], 0
     for i, s in enumerate(samples):
-        out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+        out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
         if out is None:
             none_rows.append(i)
             continue

@@ -192,7 +192,7 @@ def main() -> int:
         none_rows = []
         prev_flags = None
         for i, s in enumerate(samples):
-            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
             if out is None:
                 none_rows.append(i)
                 continue
