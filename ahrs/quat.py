@@ -5,6 +5,17 @@ rotating body (FRD) vectors into the world (NED) frame: ``v_world = R(q) @ v_bod
 Euler angles are the aerospace ZYX sequence (yaw about z, then pitch about y, then roll
 about x), the same as VectorNav's yaw/pitch/roll.
 
+Two kinds of function live here, on the same conventions:
+
+* **scalar kernels** (``quat_mul``, ``quat_to_rotmat``, ``quat_mul_exp``...) on one
+  quaternion or vector in float arithmetic, for the filter's hot path (no numpy call
+  overhead per element);
+* **array versions** (suffix ``_array``; ``quat_prefix_mul``) on ``(..., 4)`` quaternions and
+  ``(..., 3)`` vectors with numpy broadcasting over the leading axes, for the simulator, the
+  sinks, the benchmarks and the tests. They agree with the scalar kernels to rounding
+  (``tests/test_ahrs_quat.py``); their exact formulas are those the simulator has always
+  used, so its output is bit for bit what it was.
+
 Reference: J. Sola, "Quaternion kinematics for the error-state Kalman filter", 2017,
 arXiv:1711.02508 (sections 1-4).
 """
@@ -28,6 +39,19 @@ __all__ = [
     "skew",
     "cross3",
     "rotate",
+    "quat_mul_exp",
+    "QUAT_CONJ_SIGNS",
+    "quat_mul_array",
+    "quat_conj_array",
+    "quat_normalize_array",
+    "quat_exp_array",
+    "quat_log_array",
+    "quat_prefix_mul",
+    "quat_to_rotmat_array",
+    "rotate_array",
+    "rotmat_transpose_apply",
+    "quat_yaw_array",
+    "quat_to_euler_deg_array",
 ]
 
 
@@ -177,3 +201,136 @@ def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
     if w < 0.0:
         n = -n
     return np.array([w / n, x / n, y / n, z / n])
+
+
+# ---------------------------------------------------------------------- array versions
+#: ``q * QUAT_CONJ_SIGNS`` is the conjugate of ``q`` (any leading axes).
+QUAT_CONJ_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_mul_array(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton products ``p * q`` of (..., 4) arrays, broadcasting over the leading axes."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj_array(q: np.ndarray) -> np.ndarray:
+    """Conjugates of (..., 4) quaternions."""
+    return np.asarray(q, dtype=float) * QUAT_CONJ_SIGNS
+
+
+def quat_normalize_array(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions with ``w >= 0`` of (..., 4) arrays (no check for zero norm: the
+    callers' quaternions are products of unit ones)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+# below this angle (rad) the exponential map's sin(a/2)/a is its series
+_EXP_SERIES_RAD = 1e-6
+# below this |vector part| the logarithmic map's angle/|v| is its limit 2/w
+_LOG_SERIES = 1e-9
+
+
+def quat_exp_array(theta: np.ndarray) -> np.ndarray:
+    """Exponential map of (..., 3) rotation vectors (rad) to unit quaternions (..., 4)
+    (the array version of :func:`quat_from_rotvec`)."""
+    theta = np.asarray(theta, dtype=float)
+    angle = np.linalg.norm(theta, axis=-1)
+    half = 0.5 * angle
+    small = angle < _EXP_SERIES_RAD
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
+    return np.concatenate([np.cos(half)[..., None], s[..., None] * theta], axis=-1)
+
+
+def quat_log_array(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of unit quaternions (..., 4), the shorter way round (the
+    array version of :func:`quat_to_rotvec`)."""
+    q = np.asarray(q, dtype=float)
+    q = q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
+    vn = np.linalg.norm(q[..., 1:], axis=-1)
+    small = vn < _LOG_SERIES
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(small, 2.0 / np.maximum(q[..., 0], 1e-300),
+                     2.0 * np.arctan2(vn, q[..., 0]) / np.where(small, 1.0, vn))
+    return k[..., None] * q[..., 1:]
+
+
+def quat_prefix_mul(dq: np.ndarray) -> np.ndarray:
+    """Inclusive prefix products ``P[k] = dq[0] * dq[1] * ... * dq[k]`` along the first axis
+    of (N, 4) quaternions (Hillis-Steele scan: log2(N) array products)."""
+    P = np.array(dq, dtype=float)
+    off = 1
+    while off < P.shape[0]:
+        P[off:] = quat_mul_array(P[:-off], P[off:])
+        off *= 2
+    return P
+
+
+def quat_to_rotmat_array(q: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices ``R`` (``v_world = R @ v_body``) of (..., 4) body-to-world
+    quaternions."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def rotate_array(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Body vectors (..., 3) rotated into the world by unit quaternions (..., 4): ``R(q) v``.
+
+    ``q v q*`` written as ``v + w t + u x t`` with ``u`` the vector part and ``t = 2 u x v``
+    (the rotation of a vector by a quaternion expanded; Sola 2017), without forming R.
+    """
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + q[..., :1] * t + np.cross(u, t)
+
+
+def rotmat_transpose_apply(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R^T v`` (world to body) for (N, 3, 3) ``R`` and (N, 3) or (3,) ``v``."""
+    if v.ndim == 1:
+        return np.einsum("nji,j->ni", R, v)
+    return np.einsum("nji,nj->ni", R, v)
+
+
+def quat_yaw_array(q: np.ndarray) -> np.ndarray:
+    """ZYX yaw (rad, in (-pi, pi]) of (..., 4) quaternions."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def quat_to_euler_deg_array(q: np.ndarray) -> np.ndarray:
+    """(..., 3) of (yaw, pitch, roll) in degrees, ZYX aerospace sequence, of (..., 4)
+    quaternions (the array version of :func:`quat_to_euler_deg`)."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    return np.degrees(np.stack([yaw, pitch, roll], axis=-1))

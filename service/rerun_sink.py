@@ -91,7 +91,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from ahrs.quat import rotmat_to_quat
+from ahrs.quat import rotate_array, rotmat_to_quat
 from ahrs.types import AhrsOutput
 from calib.model import HardSoftIron
 from service.output import OutputRecord
@@ -286,17 +286,6 @@ _NAN_OUT = np.full(_Row.ACCEL.start, math.nan)  # every filter-output part of th
 
 def _nan_if_none(x: float | None) -> float:
     return math.nan if x is None else x
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rows of ``v`` rotated by the rows of unit quaternions ``q`` ([w, x, y, z], body to world).
-
-    ``q v q*`` written as ``v + w t + u x t`` with ``u`` the vector part and ``t = 2 u x v``
-    (the rotation of a vector by a quaternion expanded; J. Sola 2017, arXiv:1711.02508).
-    """
-    u = q[:, 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + q[:, :1] * t + np.cross(u, t)
 
 
 _SCALARS = rr.Scalars.descriptor_scalars()
@@ -780,8 +769,8 @@ class RerunSink:
         field_ref_uT = S[:, _Row.FIELD]
         ref = np.where(np.isfinite(field_ref_uT) & (field_ref_uT > 0), field_ref_uT, norm_M)
         with np.errstate(invalid="ignore", divide="ignore"):
-            gravity = -_rotate(q, V[:, _Row.ACCEL]) / STANDARD_GRAVITY_M_S2
-            field = _rotate(q, V[:, _Row.M_BODY]) / ref[:, None]
+            gravity = -rotate_array(q, V[:, _Row.ACCEL]) / STANDARD_GRAVITY_M_S2
+            field = rotate_array(q, V[:, _Row.M_BODY]) / ref[:, None]
         dip = np.radians(S[:, _Row.DIP])
         dec = np.radians(np.where(np.isfinite(S[:, _Row.DECL]), S[:, _Row.DECL], 0.0))
         expected = np.stack((np.cos(dip) * np.cos(dec), np.cos(dip) * np.sin(dec), np.sin(dip)), axis=1)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from ahrs.calhealth import CalibrationHealth, CalibrationMemory, HealthSettings, MemorySettings
+from ahrs.quat import quat_to_rotmat_array, rotmat_transpose_apply
 from calib.bank import StoredCalibration
 from calib.model import HardSoftIron
 
@@ -24,17 +25,12 @@ def _random_rotations(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1)[:, None]
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
+    return quat_to_rotmat_array(q)
 
 
 def _raw(cal: HardSoftIron, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Raw readings H = C^-1 R^T m + b, and the world vertical in the body."""
-    m_body = np.einsum("nji,j->ni", R, _field_world())
+    m_body = rotmat_transpose_apply(R, _field_world())
     Cinv = np.linalg.inv(cal.C)
     return m_body @ Cinv.T + cal.b_uT, R[:, 2, :]
 

@@ -18,8 +18,20 @@ from ahrs.quat import (
     quat_normalize,
     quat_to_euler_deg,
     quat_to_rotmat,
+    quat_conj_array,
+    quat_exp_array,
+    quat_log_array,
+    quat_mul_array,
+    quat_normalize_array,
+    quat_prefix_mul,
+    quat_to_euler_deg_array,
+    quat_to_rotmat_array,
     quat_to_rotvec,
+    quat_yaw_array,
+    rotate,
+    rotate_array,
     rotmat_to_quat,
+    rotmat_transpose_apply,
     skew,
 )
 
@@ -75,3 +87,68 @@ def test_a_zero_quaternion_cannot_be_normalised():
         quat_normalize(np.zeros(4))
     with pytest.raises(ValueError):
         quat_normalize(np.array([math.nan, 0.0, 0.0, 1.0]))
+
+
+# ---------------------------------------------------------------------- array versions
+def _quats(rng, shape) -> np.ndarray:
+    q = rng.normal(size=shape + (4,))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _each(shape):
+    return list(np.ndindex(*shape))
+
+
+@pytest.mark.parametrize("shape", [(7,), (3, 5)])
+def test_array_versions_agree_with_the_scalar_kernels(shape):
+    rng = np.random.default_rng(11)
+    p, q = _quats(rng, shape), _quats(rng, shape)
+    v = rng.normal(size=shape + (3,))
+    theta = rng.normal(size=shape + (3,))
+    pq = quat_mul_array(p, q)
+    R = quat_to_rotmat_array(q)
+    e = quat_exp_array(theta)
+    assert pq.shape == shape + (4,) and R.shape == shape + (3, 3) and e.shape == shape + (4,)
+    for i in _each(shape):
+        np.testing.assert_allclose(pq[i], quat_mul(p[i], q[i]), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(quat_conj_array(q)[i], quat_conj(q[i]))
+        np.testing.assert_allclose(quat_normalize_array(3.0 * q)[i], quat_normalize(3.0 * q[i]), atol=1e-15)
+        np.testing.assert_allclose(R[i], quat_to_rotmat(q[i]), atol=1e-15)
+        np.testing.assert_allclose(rotate_array(q, v)[i], rotate(q[i], v[i]), atol=1e-14)
+        np.testing.assert_allclose(e[i], quat_from_rotvec(theta[i]), atol=1e-15)
+        np.testing.assert_allclose(quat_log_array(q)[i], quat_to_rotvec(q[i]), atol=1e-13)
+        np.testing.assert_allclose(quat_to_euler_deg_array(q)[i], quat_to_euler_deg(q[i]), atol=1e-12)
+        assert quat_yaw_array(q)[i] == pytest.approx(math.radians(quat_to_euler_deg(q[i])[0]), abs=1e-13)
+
+
+def test_array_versions_broadcast_over_leading_axes():
+    rng = np.random.default_rng(12)
+    q = _quats(rng, (6,))
+    one = euler_deg_to_quat(90.0, 0.0, 0.0)
+    left = quat_mul_array(one, q)  # (4,) with (6, 4)
+    for k in range(6):
+        np.testing.assert_allclose(left[k], quat_mul(one, q[k]), atol=1e-15)
+    v = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(rotate_array(np.broadcast_to(one, (6, 4)), v), np.tile([0.0, 1.0, 0.0], (6, 1)),
+                               atol=1e-15)
+    R = quat_to_rotmat_array(q)
+    w = rng.normal(size=(6, 3))
+    np.testing.assert_allclose(rotmat_transpose_apply(R, w), np.einsum("nji,nj->ni", R, w))
+    np.testing.assert_allclose(rotmat_transpose_apply(R, v), np.stack([Rk.T @ v for Rk in R]))
+
+
+def test_array_small_angles_and_prefix_products():
+    tiny = np.array([[1e-9, -2e-9, 0.5e-9], [0.0, 0.0, 0.0]])
+    e = quat_exp_array(tiny)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(e[0, 1:], 0.5 * tiny[0], rtol=1e-12)
+    np.testing.assert_allclose(quat_log_array(e), tiny, atol=1e-20)
+    # the log takes the shorter way: q and -q give the same rotation vector
+    q = _quats(np.random.default_rng(13), (4,))
+    np.testing.assert_allclose(quat_log_array(-q), quat_log_array(q), atol=1e-15)
+    dq = quat_exp_array(np.random.default_rng(14).normal(scale=0.1, size=(37, 3)))
+    P = quat_prefix_mul(dq)
+    acc = np.array([1.0, 0.0, 0.0, 0.0])
+    for k in range(37):
+        acc = quat_mul(acc, dq[k])
+        np.testing.assert_allclose(P[k], acc, atol=1e-14)

@@ -8,15 +8,20 @@ import math
 import numpy as np
 import pytest
 
-from ahrs.quat import quat_conj, quat_from_rotvec, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat, quat_to_rotvec
+from ahrs.quat import (
+    quat_conj,
+    quat_from_rotvec,
+    quat_mul,
+    quat_normalize,
+    quat_to_euler_deg,
+    quat_to_rotmat,
+    quat_to_rotmat_array,
+    quat_to_rotvec,
+)
 from drivers.sim import PHASES, SCENARIOS, SimChunk, SimSettings, Simulator, simulate
 from calib.model import HardSoftIron
 
 G = 9.80665
-
-
-def _rotmats(q: np.ndarray) -> np.ndarray:
-    return np.stack([quat_to_rotmat(x) for x in q])
 
 
 def _angle(q1: np.ndarray, q2: np.ndarray) -> float:
@@ -48,7 +53,7 @@ def test_rest_accel_is_gravity_and_gyro_is_bias():
 def test_true_calibration_recovers_field_strength_and_dip(scenario):
     s = SimSettings(scenario=scenario, seed=2, rate_hz=20.0, declination_deg=12.0).without_noise()
     c = simulate(s, 90.0)
-    R = _rotmats(c.quat_true)
+    R = quat_to_rotmat_array(c.quat_true)
     M = np.stack([c.true_calibration(i).apply(c.mag_uT[i]) for i in range(len(c))])
     np.testing.assert_allclose(np.linalg.norm(M, axis=1), s.field_strength_uT, rtol=1e-9)
     # dip against gravity: "down" in the body from the specific force (a is small while tumbling)
@@ -165,7 +170,7 @@ def test_magnet_flag_only_in_magnet_phases(scenario):
     assert len(starts) == (6 if scenario == "magnet" else 2)
     assert 2.0 < flagged.sum() / s.rate_hz / len(starts) < 10.0
     # the disturbance really is in the readings, ~40 uT at its peak, none outside
-    R = _rotmats(c.quat_true)
+    R = quat_to_rotmat_array(c.quat_true)
     M = np.stack([c.true_calibration(i).apply(c.mag_uT[i]) for i in range(len(c))])
     extra = np.linalg.norm(np.einsum("nij,nj->ni", R, M) - c.field_world_uT, axis=1)
     assert 30.0 < extra.max() < 50.0
@@ -200,7 +205,7 @@ def test_drive_is_vehicle_like():
     w = c.gyro_true_rad_s[:, 2]
     assert w.max() > 0.1 and w.min() < -0.1  # turns both ways
     assert np.ptp(yaw) > 2 * math.pi
-    R = _rotmats(c.quat_true)
+    R = quat_to_rotmat_array(c.quat_true)
     a_world = np.einsum("nij,nj->ni", R, c.accel_true_m_s2) + [0.0, 0.0, G]
     horiz = np.linalg.norm(a_world[:, :2], axis=1)
     assert 0.5 < np.median(horiz) and horiz.max() < 6.0
@@ -208,7 +213,7 @@ def test_drive_is_vehicle_like():
 
 def test_tumble_covers_the_sphere():
     c = simulate(SimSettings(scenario="tumble", seed=1, rate_hz=20.0).without_noise(), 60.0)
-    R = _rotmats(c.quat_true)
+    R = quat_to_rotmat_array(c.quat_true)
     down = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, 1.0]))
     octants = {tuple(x) for x in (down > 0).astype(int)}
     assert len(octants) == 8
@@ -310,7 +315,7 @@ _QUIET = dict(gyro_noise_rad_s_sqrt_hz=0.0, gyro_bias_walk_rad_s2_sqrt_hz=0.0, a
 def _world_field(c: SimChunk) -> np.ndarray:
     """The field the readings show, calibrated with the truth and turned to the world frame."""
     M = np.stack([c.true_calibration(i).apply(c.mag_uT[i]) for i in range(len(c))])
-    return np.einsum("nij,nj->ni", _rotmats(c.quat_true), M)
+    return np.einsum("nij,nj->ni", quat_to_rotmat_array(c.quat_true), M)
 
 
 def test_defaults_have_no_realism():

@@ -49,9 +49,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ahrs.quat import euler_deg_to_quat, quat_to_rotmat
 from calib.linear import OFFDIAG_INDEX
-from drivers.sim._quat_arrays import CONJ, qexp, qlog, qmul, qnormalize
+from ahrs.quat import (
+    euler_deg_to_quat,
+    quat_conj_array,
+    quat_exp_array,
+    quat_log_array,
+    quat_mul_array,
+    quat_normalize_array,
+    quat_to_rotmat,
+)
 
 if TYPE_CHECKING:
     from drivers.sim.settings import SimSettings
@@ -225,9 +232,9 @@ class SensorErrors:
         j = np.floor(u).astype(np.int64)
         frac = u - j
         qa, qb = Q[j - base], Q[np.minimum(j + 1, idx) - base]
-        rel = qlog(qmul(qa * CONJ, qb))
+        rel = quat_log_array(quat_mul_array(quat_conj_array(qa), qb))
         self._q_hist = Q[-(math.ceil(d) + 1) :].copy()
-        return qnormalize(qmul(qa, qexp(frac[:, None] * rel)))
+        return quat_normalize_array(quat_mul_array(qa, quat_exp_array(frac[:, None] * rel)))
 
     def digitise(self, gyro: np.ndarray, accel: np.ndarray, mag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The gyro clipped to its range, then all three quantised."""

@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from calib.model import HardSoftIron
-from drivers.sim._quat_arrays import rotmats, to_body
+from ahrs.quat import quat_to_rotmat_array, rotmat_transpose_apply
 from drivers.sim.disturbances import DISTURBED_THRESHOLD_UT, Magnets, RoomField, Taps, Vibration, earth_field_world, room_field_on
 from drivers.sim.sensor_errors import Noise, SensorErrors
 from drivers.sim.settings import SimSettings, finite
@@ -175,7 +175,7 @@ class Simulator:
     def _block(self, i0: int, n: int) -> dict[str, np.ndarray]:
         s, e, seg = self.settings, self._errors, self._traj.seg
         idx, t, tau, q, omega = self._traj.attitude(i0, n)
-        R = rotmats(q)
+        R = quat_to_rotmat_array(q)
         z = self._noise.draws(i0, n)
 
         temp = e.temperature(t)
@@ -200,9 +200,10 @@ class Simulator:
             # the reading shows the field as the body was mag_delay_s ago (attitude and place)
             t_d = t - s.mag_delay_s
             pos_d = self._path.position(t_d)
-            field_body = to_body(rotmats(e.delayed_attitude(idx, q)), self._room.ambient(pos_d) + self._magnets.world(t_d, pos_d)[0])
+            R_d = quat_to_rotmat_array(e.delayed_attitude(idx, q))
+            field_body = rotmat_transpose_apply(R_d, self._room.ambient(pos_d) + self._magnets.world(t_d, pos_d)[0])
         else:
-            field_body = to_body(R, ambient + dist_w)
+            field_body = rotmat_transpose_apply(R, ambient + dist_w)
         mag = e.mag(field_body, hard, z, idx)
         disturbed = np.linalg.norm(dist_w, axis=1) > DISTURBED_THRESHOLD_UT
         gyro, accel, mag = e.digitise(gyro, accel, mag)

@@ -33,8 +33,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ahrs.quat import euler_deg_to_quat, quat_conj, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotvec
-from drivers.sim._quat_arrays import CONJ, prefix_qmul, qexp, qlog, qmul, qnormalize, to_body, yaw
+from ahrs.quat import (
+    euler_deg_to_quat,
+    quat_conj,
+    quat_conj_array,
+    quat_exp_array,
+    quat_log_array,
+    quat_mul,
+    quat_mul_array,
+    quat_normalize,
+    quat_normalize_array,
+    quat_prefix_mul,
+    quat_to_euler_deg,
+    quat_to_rotvec,
+    quat_yaw_array,
+    rotmat_transpose_apply,
+)
 
 __all__ = ["PHASES", "SCENARIOS", "PHASE_CODE", "Program", "PROGRAMS", "Trajectory", "Path", "smoother", "sines"]
 
@@ -292,22 +306,22 @@ class Trajectory:
         t = idx / r
         tau = t - t0_seg
         w_all = self._omega(np.concatenate([tau_mid, tau]))  # one evaluation: midpoints, then samples
-        dq = qexp(w_all[: n * S] * (1.0 / (r * S)))
-        P = prefix_qmul(dq)
+        dq = quat_exp_array(w_all[: n * S] * (1.0 / (r * S)))
+        P = quat_prefix_mul(dq)
         q0 = self._q
         q = np.empty((n, 4))
         q[0] = q0
         if n > 1:
-            q[1:] = qmul(q0[None, :], P[S - 1 : (n - 1) * S : S])
-        q = qnormalize(q)
-        self._q = qnormalize(qmul(q0, P[-1]))
+            q[1:] = quat_mul_array(q0[None, :], P[S - 1 : (n - 1) * S : S])
+        q = quat_normalize_array(q)
+        self._q = quat_normalize_array(quat_mul_array(q0, P[-1]))
         # the gyro measures the mean rate over the sample interval ending at each sample
         # (as IMUs with internal filtering and decimation do): the rotation vector of the
         # attitude change over that interval times the rate
         prev = np.empty((n, 4))
         prev[0] = self._q_prev_sample if self._q_prev_sample is not None else q0
         prev[1:] = q[:-1]
-        omega = qlog(qmul(prev * CONJ, q)) * r
+        omega = quat_log_array(quat_mul_array(quat_conj_array(prev), q)) * r
         if self._q_prev_sample is None:
             omega[0] = w_all[n * S]  # the very first sample: no interval before it
         self._q_prev_sample = q[-1].copy()
@@ -316,7 +330,7 @@ class Trajectory:
     def specific_force(self, tau: np.ndarray, q: np.ndarray, R: np.ndarray, z_vibration: np.ndarray) -> np.ndarray:
         """True specific force (n, 3) in the body at segment times tau (attitudes q, their
         rotation matrices R), with the drive vibration from the standard normals z_vibration (n, 3)."""
-        return to_body(R, self._accel_world(tau, q) - self._g_world) + self._vibration_scale(tau)[:, None] * z_vibration
+        return rotmat_transpose_apply(R, self._accel_world(tau, q) - self._g_world) + self._vibration_scale(tau)[:, None] * z_vibration
 
     def _omega(self, tau: np.ndarray) -> np.ndarray:
         """True body rate (len(tau), 3) in the current segment at segment time tau."""
@@ -363,7 +377,7 @@ class Trajectory:
             v = envv * v_raw
             a_fwd = envv_d * v_raw + envv * v_raw_d
             a_lat = v * yaw_rate  # centripetal, to the right for a right turn
-            psi = yaw(q)
+            psi = quat_yaw_array(q)
             c, s = np.cos(psi), np.sin(psi)
             out[:, 0] = c * a_fwd - s * a_lat
             out[:, 1] = s * a_fwd + c * a_lat

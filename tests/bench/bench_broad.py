@@ -49,9 +49,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
-from metrics import errors_deg, header, qmul, rmse  # noqa: E402
+from metrics import errors_deg, header, rmse  # noqa: E402
 
-from ahrs.quat import rotmat_to_quat  # noqa: E402
+from ahrs.quat import quat_mul_array, rotmat_to_quat  # noqa: E402
 from calib.model import HardSoftIron  # noqa: E402
 from calib.persistence import CalibrationRecord, save_calibration  # noqa: E402
 from drivers.recording import RecordingWriter  # noqa: E402
@@ -142,7 +142,7 @@ def run_trial(path: str, replay_args: list[str], tmpdir: str, vqf_only: bool = F
         os.remove(out)
         if len(q) != n:
             raise RuntimeError(f"{name}: ahrs-replay wrote {len(q)} rows for {n} samples")
-        q_enu = qmul(np.tile(_Q_NED_TO_ENU, (n, 1)), q)
+        q_enu = quat_mul_array(_Q_NED_TO_ENU, q)
         result["ours"] = {**_score(q_enu, truth, movement), "us_per_sample": us}
         result["honesty"] = honesty(q_enu, truth, status, sigma_d)
     from vqf import VQF

@@ -30,10 +30,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
-from metrics import errors_deg, header, parse_overrides, qmul, rmse  # noqa: E402
+from metrics import errors_deg, header, parse_overrides, rmse  # noqa: E402
 
 from ahrs.filter import AhrsFilter  # noqa: E402
-from ahrs.quat import rotmat_to_quat  # noqa: E402
+from ahrs.quat import quat_mul_array, rotmat_to_quat  # noqa: E402
 from drivers.sim import SCENARIOS, SimSettings, simulate  # noqa: E402
 from ahrs.types import FilterSettings  # noqa: E402
 
@@ -74,7 +74,7 @@ def run_vqf(ch):
     mag = np.where(np.isnan(mag), 0.0, mag)  # VQF: zeros mean "no mag sample"
     v = VQF(float(ch.t_s[1] - ch.t_s[0]))
     out = v.updateBatch(np.ascontiguousarray(ch.gyro_rad_s), np.ascontiguousarray(ch.accel_m_s2), np.ascontiguousarray(mag))
-    return qmul(np.tile(_Q_ENU_TO_NED, (len(ch.t_s), 1)), out["quat9D"])
+    return quat_mul_array(_Q_ENU_TO_NED, out["quat9D"])
 
 
 def main(argv=None) -> int:

@@ -16,29 +16,12 @@ import sys
 
 import numpy as np
 
-
-def qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Row-wise Hamilton product of (N, 4) arrays."""
-    pw, px, py, pz = p.T
-    qw, qx, qy, qz = q.T
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=1,
-    )
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+from ahrs.quat import quat_conj_array, quat_mul_array
 
 
 def errors_deg(q_est: np.ndarray, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(total, heading, inclination) errors in degrees, per sample."""
-    e = qmul(q_est, qconj(q_true))
+    e = quat_mul_array(q_est, quat_conj_array(q_true))
     w = np.abs(e[:, 0])
     z = np.abs(e[:, 3])
     total = 2 * np.degrees(np.arccos(np.clip(w, 0.0, 1.0)))
