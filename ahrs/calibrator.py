@@ -44,6 +44,11 @@ class CalibratorState(enum.StrEnum):
     FROZEN = "frozen"  # learning switched off; the calibration is used only
 
 
+# the states as module constants for the per-sample checks (looking a member up on the
+# enum class costs five times a global)
+_COLLECTING, _FROZEN = CalibratorState.COLLECTING, CalibratorState.FROZEN
+
+
 @dataclass(frozen=True)
 class CalibratorSettings:
     fit_interval_s: float = 2.0  # how often a background fit is tried while collecting
@@ -147,7 +152,7 @@ class MagCalibrator:
         reading would fall into the same few bins; the mid-range of the raw readings per
         axis, (max + min) / 2, is then a robust first estimate of the hard iron.
         """
-        if self.state is not CalibratorState.COLLECTING or self._loaded:
+        if self.state is not _COLLECTING or self._loaded:
             return b_uT
         if self._lo is None:
             self._lo = raw_uT.copy()
@@ -177,7 +182,7 @@ class MagCalibrator:
         ``field_uT`` is the reference strength fits are normalised to, None while it is
         still to be learned. Returns a seed for the EKF when a fit is accepted.
         """
-        if self.state is CalibratorState.FROZEN:
+        if self.state is _FROZEN:
             return None
         if disturbed:
             return self._watch_sensor_fixed(t_s, raw_uT, C, b_uT, rotating, field_uT)

@@ -14,7 +14,11 @@ import numpy as np
 
 from ahrs.types import Location
 
-__all__ = ["FieldSource", "FieldReference", "wmm_reference"]
+__all__ = ["FieldSource", "FieldReference", "wmm_reference", "FIELD_PLAUSIBLE_UT"]
+
+#: Field strengths (uT) a reference may have: the Earth field is 22-67 uT; beyond this a
+#: reading is no Earth field.
+FIELD_PLAUSIBLE_UT = (5.0, 200.0)
 
 
 class FieldSource(enum.StrEnum):
@@ -42,8 +46,9 @@ class FieldReference:
     source: FieldSource
 
     def __post_init__(self) -> None:
-        if not (5.0 <= self.strength_uT <= 200.0):
-            raise ValueError(f"field strength {self.strength_uT} uT is implausible (5-200 uT)")
+        lo, hi = FIELD_PLAUSIBLE_UT
+        if not (lo <= self.strength_uT <= hi):
+            raise ValueError(f"field strength {self.strength_uT} uT is implausible ({lo:g}-{hi:g} uT)")
         if not -90.0 <= self.dip_deg <= 90.0:
             raise ValueError(f"dip {self.dip_deg} deg outside [-90, 90]")
 

@@ -39,7 +39,7 @@ from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
 from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.calibrator import CalibratorSettings, CalibratorState, MagCalibrator, SeedDecision
-from ahrs.field import FieldReference, FieldSource, wmm_reference
+from ahrs.field import FIELD_PLAUSIBLE_UT, FieldReference, FieldSource, wmm_reference
 from ahrs.index import IDX
 from ahrs.models import attitude_transition
 from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
@@ -52,13 +52,35 @@ __all__ = ["AhrsFilter"]
 
 _RAD2DEG = 180.0 / math.pi
 # the body counts as rotating (the motion excites the calibration) while its decaying
-# rotation integral (time constant 2 s) exceeds this
+# rotation integral (time constant _MOTION_TAU_S) exceeds this
 _ROTATING_DEG = 20.0
+_MOTION_TAU_S = 2.0  # time constant of that decaying rotation integral
 _REF_AVERAGE_S = 2.0  # a given calibration's reference field: averaged this long
 _UNKNOWN_HEADING_SIGMA_DEG = 360.0 / math.sqrt(12.0)  # std of a heading uniform over the circle
 _MIN_COS_DIP = 0.2  # the heading-sigma allowance for field variation is capped near the magnetic poles
 _BANK_MISFIT_S = 0.5  # the active calibration misfits this long: test the stored ones
 _BANK_CHECK_S = 0.25  # ... at most this often
+_INIT_ATTITUDE_SIGMA_RAD = math.radians(10.0)  # attitude sigma at (re-)initialisation from accel/mag
+_REACQUIRE_HEADING_SIGMA_RAD = math.radians(20.0)  # heading sigma added when the mag must pull it back
+_SNAP_HEADING_SIGMA_RAD = math.radians(5.0)  # heading sigma added after a snap to the magnetometer
+_DEFAULT_DIP_DEG = 60.0  # the dip assumed until one is known (mid-latitudes, northern hemisphere)
+_DIP_SIGMA_KNOWN_DEG = 0.5  # dip sigma at a new calibration with the dip from the WMM
+_DIP_SIGMA_UNKNOWN_DEG = 3.0  # ... and without
+_LOADED_SOFT_IRON_SIGMA = 0.02  # soft-iron (D entries) sigma of a given or loaded calibration
+_UNCALIBRATED_SOFT_IRON_SIGMA = 0.1  # ... of the identity while uncalibrated
+_SEED_SOFT_IRON_SIGMA = 0.01  # ... of a batch-fit seed
+_SEED_MIN_HARD_IRON_SIGMA_UT = 0.3  # a seed's hard-iron sigma: the fit's, at least this ...
+_SEED_HARD_IRON_SIGMA_FACTOR = 2.0  # ... times this margin
+_RESTORED_HARD_IRON_SIGMA_UT = 0.5  # hard-iron sigma of a calibration switched back to from the bank
+_RESTORED_SOFT_IRON_SIGMA = 0.005  # ... and its soft-iron sigma
+_MIN_ACCEL_NORM_M_S2 = 1e-3  # an accelerometer reading shorter than this gives no vertical
+_MIN_HORIZONTAL_UT = 1e-6  # a field this close to vertical gives no heading
+_NEAR_AXIS_COS = 0.9  # no heading at all: body x is north unless the vertical is this near it (then y)
+_REF_AVERAGE_TOLERANCE = 0.1  # averaged readings: within this share of the reference strength
+_REF_AVERAGE_MIN_READINGS = 10  # ... at least this many
+_ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed at most this often
+_DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
+_LEARNING = CalibratorState.LEARNING  # for the per-update checks (a global is cheaper than the enum's attribute)
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
 _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
@@ -163,7 +185,7 @@ class AhrsFilter:
         if base is not None:
             self._set_reference(base.strength_uT, base.dip_deg, base.declination_deg, FieldSource.WMM, final=True)
         if settings.field_strength_uT is not None:
-            self._set_reference(settings.field_strength_uT, base.dip_deg if base else 60.0,
+            self._set_reference(settings.field_strength_uT, base.dip_deg if base else _DEFAULT_DIP_DEG,
                                 base.declination_deg if base else None, FieldSource.SETTINGS, final=True)
         self._dip_known = base is not None
         self._base_ref = (self._ref, self._ref_final)
@@ -214,14 +236,14 @@ class AhrsFilter:
         self._estimate_cache: CalibrationEstimate | None = None
         self._estimate_t = -math.inf
         P = np.zeros((IDX.dim, IDX.dim))
-        P[IDX.attitude, IDX.attitude] = np.eye(3) * math.radians(10.0) ** 2
+        P[IDX.attitude, IDX.attitude] = np.eye(3) * _INIT_ATTITUDE_SIGMA_RAD**2
         P[IDX.gyro_bias, IDX.gyro_bias] = np.eye(3) * self.settings.gyro_bias_init_sigma_rad_s**2
         self._ekf.P = P
         self._ekf.x = np.zeros(IDX.dim)
         self._set_calibration(calibration, loaded=calibration is not None)
 
     def _set_calibration(self, cal: HardSoftIron | None, loaded: bool, b_sigma_uT: float | None = None,
-                         D_sigma: float = 0.02) -> None:
+                         D_sigma: float = _LOADED_SOFT_IRON_SIGMA) -> None:
         if b_sigma_uT is None:
             b_sigma_uT = self.settings.loaded_hard_iron_sigma_uT
         if loaded or cal is None:
@@ -231,7 +253,7 @@ class AhrsFilter:
         if cal is None:
             self._b = np.zeros(3)
             self._D = np.eye(3)
-            b_sigma_uT, D_sigma = self.settings.uncalibrated_hard_iron_sigma_uT, 0.1
+            b_sigma_uT, D_sigma = self.settings.uncalibrated_hard_iron_sigma_uT, _UNCALIBRATED_SOFT_IRON_SIGMA
             self._status = CalStatus.UNCALIBRATED
         else:
             self._b = np.array(cal.b_uT, dtype=float)
@@ -244,7 +266,7 @@ class AhrsFilter:
         P[:, IDX.calibration] = 0.0
         P[IDX.hard_iron, IDX.hard_iron] = np.eye(3) * b_sigma_uT**2
         P[IDX.soft_iron, IDX.soft_iron] = np.eye(6) * D_sigma**2
-        P[IDX.field_dip, IDX.field_dip] = math.radians(0.5 if self._dip_known else 3.0) ** 2
+        P[IDX.field_dip, IDX.field_dip] = math.radians(_DIP_SIGMA_KNOWN_DEG if self._dip_known else _DIP_SIGMA_UNKNOWN_DEG) ** 2
         if loaded:
             self._cal.mark_loaded()
         if not self._learning_enabled:
@@ -280,7 +302,7 @@ class AhrsFilter:
         """Start from a saved calibration (e.g. loaded from a file), with the bank of
         earlier calibrations saved beside it (None keeps the bank the filter has)."""
         if field_uT is not None and not self._ref_final:
-            dip = self._dip_deg() if self._ref is not None else 60.0
+            dip = self._dip_deg() if self._ref is not None else _DEFAULT_DIP_DEG
             self._set_reference(float(field_uT), dip, None, FieldSource.LOADED, final=True)
         self._set_calibration(cal, loaded=True)
         self._active_source, self._accepted_t = "loaded", None
@@ -312,7 +334,8 @@ class AhrsFilter:
         if old is not None:
             self._memory.remember(old)
         e = match.entry
-        self._set_calibration(e.calibration, loaded=False, b_sigma_uT=0.5, D_sigma=0.005)
+        self._set_calibration(e.calibration, loaded=False, b_sigma_uT=_RESTORED_HARD_IRON_SIGMA_UT,
+                              D_sigma=_RESTORED_SOFT_IRON_SIGMA)
         self._status = CalStatus.GOOD
         self._active_source, self._accepted_t = e.source, e.accepted_s
         self._active_proven = True  # it was accepted with coverage before
@@ -397,15 +420,15 @@ class AhrsFilter:
 
     def _initialise(self, accel: np.ndarray, mag: np.ndarray | None) -> bool:
         na = float(np.linalg.norm(accel))
-        if not na > 1e-3:
+        if not na > _MIN_ACCEL_NORM_M_S2:
             return False
         down = -accel / na  # world z (down) seen in the body
         ref = None
         if mag is not None:
             M = self._C @ (mag - self._b)
             ref = M - (M @ down) * down
-        if ref is None or float(np.linalg.norm(ref)) < 1e-6:
-            ex = np.array([1.0, 0.0, 0.0]) if abs(down[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        if ref is None or float(np.linalg.norm(ref)) < _MIN_HORIZONTAL_UT:
+            ex = np.array([1.0, 0.0, 0.0]) if abs(down[0]) < _NEAR_AXIS_COS else np.array([0.0, 1.0, 0.0])
             ref = ex - (ex @ down) * down
         north = ref / np.linalg.norm(ref)
         east = np.cross(down, north)
@@ -419,7 +442,7 @@ class AhrsFilter:
     def _learn_reference_from(self, mag: np.ndarray, down_body: np.ndarray) -> None:
         M = self._C @ (mag - self._b)
         F = float(np.linalg.norm(M))
-        if not 5.0 <= F <= 200.0:
+        if not FIELD_PLAUSIBLE_UT[0] <= F <= FIELD_PLAUSIBLE_UT[1]:
             return
         self._set_reference(F, mag_fuse.dip_deg(M, F, down_body), None, FieldSource.PROVISIONAL, final=False)
 
@@ -427,12 +450,12 @@ class AhrsFilter:
         """A given calibration and no known field: the reference strength and dip are the
         mean of the first ``_REF_AVERAGE_S`` of readings (within 10 % of the first), then
         held, so that the given calibration's scale stands (no fit replaces it to fix it)."""
-        if self._ref is not None and abs(F / self._ref.strength_uT - 1.0) > 0.1:
+        if self._ref is not None and abs(F / self._ref.strength_uT - 1.0) > _REF_AVERAGE_TOLERANCE:
             return
         self._ref_sum += (F, math.degrees(math.asin(max(-1.0, min(1.0, sin_dip)))), 1.0)
         if self._ref_t0 is None:
             self._ref_t0 = self._t
-        if self._t - self._ref_t0 >= _REF_AVERAGE_S and self._ref_sum[2] >= 10:
+        if self._t - self._ref_t0 >= _REF_AVERAGE_S and self._ref_sum[2] >= _REF_AVERAGE_MIN_READINGS:
             n = self._ref_sum[2]
             self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, FieldSource.LEARNED, final=True)
 
@@ -442,14 +465,14 @@ class AhrsFilter:
         down = R[2, :]  # world z in body
         M = self._C @ (mag - self._b)
         h = M - (M @ down) * down
-        if float(np.linalg.norm(h)) < 1e-6:
+        if float(np.linalg.norm(h)) < _MIN_HORIZONTAL_UT:
             return
         north = h / np.linalg.norm(h)
         east = np.cross(down, north)
         self._q = rotmat_to_quat(np.vstack([north, east, down]))
         P = self._ekf.P
         # heading uncertainty after a snap: a few degrees about world down, in body axes
-        Pd = math.radians(5.0) ** 2 * np.outer(down, down)
+        Pd = _SNAP_HEADING_SIGMA_RAD**2 * np.outer(down, down)
         P[IDX.attitude, IDX.attitude] += Pd
         self._yaw_from_mag = True
 
@@ -511,7 +534,7 @@ class AhrsFilter:
             P = self._ekf.P
             P[IDX.attitude, :] = 0.0
             P[:, IDX.attitude] = 0.0
-            P[IDX.attitude, IDX.attitude] = np.eye(3) * math.radians(10.0) ** 2
+            P[IDX.attitude, IDX.attitude] = np.eye(3) * _INIT_ATTITUDE_SIGMA_RAD**2
 
         # ---- rest source: every sample, with its own zero-rate update of the gyro bias
         zaru = self._rest.control(gyro, accel, dt, t_s, self._bg)
@@ -525,7 +548,7 @@ class AhrsFilter:
         # Covariance prediction and measurement updates run at most at update_rate_hz (as
         # PX4's EKF2 runs on a down-sampled IMU); the quaternion is integrated every sample.
         period = self._update_period
-        due = self._pend_dt >= period * 0.999 or (mag is not None and self._mag.forces_update(t_s, period))
+        due = self._pend_dt >= period * _DUE_TOLERANCE or (mag is not None and self._mag.forces_update(t_s, period))
         if not due and self._yaw_from_mag:
             return self._output(t_s, (_ACCEL_NOT_DUE[accel is None],
                                       _MAG_NOT_DUE[0 if mag is not None else 1 if mag_repeated else 2],
@@ -685,7 +708,7 @@ class AhrsFilter:
             wdt = (self._gyro_interval - self._bg) * dt
             self._q = quat_mul_exp(self._q, wdt)
             self._accel_lp.rotate(wdt)
-            self._motion_deg = self._motion_deg * math.exp(-dt / 2.0) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
+            self._motion_deg = self._motion_deg * math.exp(-dt / _MOTION_TAU_S) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             self._pend_w = self._pend_w + wdt
         self._pend_dt += dt
 
@@ -706,7 +729,7 @@ class AhrsFilter:
         P[:, a] = A.T
         P[a, a] = Aa
         # process noise on the diagonal
-        learning = self._learning_enabled and self._cal.state is CalibratorState.LEARNING
+        learning = self._learning_enabled and self._cal.state is _LEARNING
         qd = self._q_diag_learning if learning else self._q_diag_fixed
         P[_DIAG] += qd * dt
         k = self.settings.gyro_scale_noise_sqrt_s
@@ -719,7 +742,7 @@ class AhrsFilter:
         """Calibration states move only while learning an accepted calibration, and while
         the body rotates (the motion excites them); otherwise they are considered states.
         Before the first accepted fit nothing is learned by the EKF (the batch fit decides)."""
-        if not (self._learning_enabled and self._cal.state is CalibratorState.LEARNING):
+        if not (self._learning_enabled and self._cal.state is _LEARNING):
             return False
         return self._motion_deg > _ROTATING_DEG
 
@@ -727,7 +750,7 @@ class AhrsFilter:
         """Open the heading uncertainty (about world down) so the magnetometer pulls it back."""
         down = Rt[:, 2]
         P = self._ekf.P
-        P[IDX.attitude, IDX.attitude] += math.radians(20.0) ** 2 * np.outer(down, down)
+        P[IDX.attitude, IDX.attitude] += _REACQUIRE_HEADING_SIGMA_RAD**2 * np.outer(down, down)
 
     def _gap(self) -> None:
         """No integration across a gap: the motion during it is unknown, so the attitude
@@ -762,8 +785,8 @@ class AhrsFilter:
             self._memory.remember(old)
         sensor_fixed = decision.reason.startswith("sensor-fixed")
         soft_iron_known = sensor_fixed and self._status >= CalStatus.GOOD
-        b_sig = float(max(np.max(decision.fit.b_sigma_uT), 0.3)) * 2.0
-        self._set_calibration(cal, loaded=False, b_sigma_uT=b_sig, D_sigma=0.01)
+        b_sig = float(max(np.max(decision.fit.b_sigma_uT), _SEED_MIN_HARD_IRON_SIGMA_UT)) * _SEED_HARD_IRON_SIGMA_FACTOR
+        self._set_calibration(cal, loaded=False, b_sigma_uT=b_sig, D_sigma=_SEED_SOFT_IRON_SIGMA)
         # a sensor-fixed change re-learns the hard iron with the soft iron it had
         self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" or soft_iron_known else CalStatus.COARSE
         self._active_source = "sensor_fixed" if sensor_fixed else "fit"
@@ -773,7 +796,7 @@ class AhrsFilter:
         if not self._ref_final:
             # Soft-iron scale is only observable relative to the field: learn the strength
             # once, from the first ellipsoid fit (det C = 1 convention), and hold it.
-            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else 60.0, None, FieldSource.LEARNED,
+            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else _DEFAULT_DIP_DEG, None, FieldSource.LEARNED,
                                 final=decision.fit.model == "ellipsoid")
         self._snap_yaw_to_mag(mag)
         if not self._dip_known:
@@ -820,7 +843,7 @@ class AhrsFilter:
 
     def _output(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> AhrsOutput:
         """The output of this step; the flat accel/mag fields are read off the records."""
-        if self._estimate_cache is None or t_s - self._estimate_t >= 0.1 or t_s < self._estimate_t:
+        if self._estimate_cache is None or t_s - self._estimate_t >= _ESTIMATE_CACHE_S or t_s < self._estimate_t:
             self._estimate_cache = self.calibration_estimate()
             self._estimate_t = t_s
         dec = self._ref.declination_deg if self._ref is not None else None
