@@ -266,7 +266,8 @@ class AhrsFilter:
         P[:, IDX.calibration] = 0.0
         P[IDX.hard_iron, IDX.hard_iron] = np.eye(3) * b_sigma_uT**2
         P[IDX.soft_iron, IDX.soft_iron] = np.eye(6) * D_sigma**2
-        P[IDX.field_dip, IDX.field_dip] = math.radians(_DIP_SIGMA_KNOWN_DEG if self._dip_known else _DIP_SIGMA_UNKNOWN_DEG) ** 2
+        dip_sigma_deg = _DIP_SIGMA_KNOWN_DEG if self._dip_known else _DIP_SIGMA_UNKNOWN_DEG
+        P[IDX.field_dip, IDX.field_dip] = math.radians(dip_sigma_deg) ** 2
         if loaded:
             self._cal.mark_loaded()
         if not self._learning_enabled:
@@ -796,7 +797,8 @@ class AhrsFilter:
         if not self._ref_final:
             # Soft-iron scale is only observable relative to the field: learn the strength
             # once, from the first ellipsoid fit (det C = 1 convention), and hold it.
-            self._set_reference(decision.fit.field_uT, self._dip_deg() if self._ref else _DEFAULT_DIP_DEG, None, FieldSource.LEARNED,
+            dip = self._dip_deg() if self._ref else _DEFAULT_DIP_DEG
+            self._set_reference(decision.fit.field_uT, dip, None, FieldSource.LEARNED,
                                 final=decision.fit.model == "ellipsoid")
         self._snap_yaw_to_mag(mag)
         if not self._dip_known:

@@ -207,7 +207,8 @@ class DeviceWorker:
 
     @property
     def finished(self) -> bool:
-        return self.state in (WorkerState.FAILED, WorkerState.ENDED, WorkerState.STOPPED) and not self._thread.is_alive()
+        done = (WorkerState.FAILED, WorkerState.ENDED, WorkerState.STOPPED)
+        return self.state in done and not self._thread.is_alive()
 
     # -- snapshots for the queryables (any thread) -------------------------------------------
     def status_snapshot(self) -> dict[str, Any]:

@@ -83,7 +83,8 @@ def test_status_levels_are_the_filters_online_limits():
     assert status_of(0.5, 0.9, 1.2, 99) == 2  # offline: sample count
     assert status_of(5.01, 0.9, 1.2, 500) == 1
     p = STATUS_POLICY
-    assert (p.excellent_max_residual_pct, p.excellent_min_coverage, p.excellent_max_hard_iron_sigma_uT) == (1.5, 0.6, 1.0)
+    assert (p.excellent_max_residual_pct, p.excellent_min_coverage) == (1.5, 0.6)
+    assert p.excellent_max_hard_iron_sigma_uT == 1.0
     assert (p.good_max_residual_pct, p.good_min_coverage) == (5.0, 0.3)
     assert HealthSettings().min_coverage == p.good_min_coverage
     assert status_of(1.49, 0.61, 1.2, 500, StatusPolicy(excellent_max_residual_pct=1.0)) == 2

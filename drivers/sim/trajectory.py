@@ -330,7 +330,8 @@ class Trajectory:
     def specific_force(self, tau: np.ndarray, q: np.ndarray, R: np.ndarray, z_vibration: np.ndarray) -> np.ndarray:
         """True specific force (n, 3) in the body at segment times tau (attitudes q, their
         rotation matrices R), with the drive vibration from the standard normals z_vibration (n, 3)."""
-        return rotmat_transpose_apply(R, self._accel_world(tau, q) - self._g_world) + self._vibration_scale(tau)[:, None] * z_vibration
+        specific_force = rotmat_transpose_apply(R, self._accel_world(tau, q) - self._g_world)
+        return specific_force + self._vibration_scale(tau)[:, None] * z_vibration
 
     def _omega(self, tau: np.ndarray) -> np.ndarray:
         """True body rate (len(tau), 3) in the current segment at segment time tau."""
