@@ -7,14 +7,28 @@ coefficients shipped inside the package, works offline). Reference: NOAA NCEI / 
 
 from __future__ import annotations
 
-import math
+import enum
 from dataclasses import dataclass
 
 import numpy as np
 
 from ahrs.types import Location
 
-__all__ = ["FieldReference", "wmm_reference", "field_vector_uT"]
+__all__ = ["FieldSource", "FieldReference", "wmm_reference", "FIELD_PLAUSIBLE_UT"]
+
+#: Field strengths (uT) a reference may have: the Earth field is 22-67 uT; beyond this a
+#: reading is no Earth field.
+FIELD_PLAUSIBLE_UT = (5.0, 200.0)
+
+
+class FieldSource(enum.StrEnum):
+    """Where the reference field came from (str-valued)."""
+
+    WMM = "wmm"  # the World Magnetic Model at the configured location
+    SETTINGS = "settings"  # FilterSettings.field_strength_uT
+    LOADED = "loaded"  # given with a loaded calibration
+    PROVISIONAL = "provisional"  # the first plausible reading, until the first accepted fit
+    LEARNED = "learned"  # averaged through a given calibration, or from the first ellipsoid fit
 
 
 @dataclass(frozen=True)
@@ -29,22 +43,14 @@ class FieldReference:
     strength_uT: float
     dip_deg: float
     declination_deg: float | None
-    source: str  # "wmm", "learned", "settings"
+    source: FieldSource
 
     def __post_init__(self) -> None:
-        if not (5.0 <= self.strength_uT <= 200.0):
-            raise ValueError(f"field strength {self.strength_uT} uT is implausible (5-200 uT)")
+        lo, hi = FIELD_PLAUSIBLE_UT
+        if not (lo <= self.strength_uT <= hi):
+            raise ValueError(f"field strength {self.strength_uT} uT is implausible ({lo:g}-{hi:g} uT)")
         if not -90.0 <= self.dip_deg <= 90.0:
             raise ValueError(f"dip {self.dip_deg} deg outside [-90, 90]")
-
-    def vector_magnetic_ned_uT(self) -> np.ndarray:
-        """Field in the magnetic-north NED frame: [F cos(dip), 0, F sin(dip)]."""
-        return field_vector_uT(self.strength_uT, self.dip_deg)
-
-
-def field_vector_uT(strength_uT: float, dip_deg: float) -> np.ndarray:
-    d = math.radians(dip_deg)
-    return np.array([strength_uT * math.cos(d), 0.0, strength_uT * math.sin(d)])
 
 
 def wmm_reference(location: Location) -> FieldReference:
@@ -58,4 +64,4 @@ def wmm_reference(location: Location) -> FieldReference:
     f_nT = float(np.asarray(r["f"]).reshape(-1)[0])
     inc = float(np.asarray(r["inc"]).reshape(-1)[0])
     dec = float(np.asarray(r["dec"]).reshape(-1)[0])
-    return FieldReference(strength_uT=f_nT / 1000.0, dip_deg=inc, declination_deg=dec, source="wmm")
+    return FieldReference(strength_uT=f_nT / 1000.0, dip_deg=inc, declination_deg=dec, source=FieldSource.WMM)
