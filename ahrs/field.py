@@ -13,12 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ahrs.types import Location
+from calib.model import PLAUSIBLE_FIELD_UT
 
-__all__ = ["FieldSource", "FieldReference", "wmm_reference", "FIELD_PLAUSIBLE_UT"]
-
-#: Field strengths (uT) a reference may have: the Earth field is 22-67 uT; beyond this a
-#: reading is no Earth field.
-FIELD_PLAUSIBLE_UT = (5.0, 200.0)
+__all__ = ["FieldSource", "FieldReference", "wmm_reference"]
 
 
 class FieldSource(enum.StrEnum):
@@ -46,7 +43,7 @@ class FieldReference:
     source: FieldSource
 
     def __post_init__(self) -> None:
-        lo, hi = FIELD_PLAUSIBLE_UT
+        lo, hi = PLAUSIBLE_FIELD_UT
         if not (lo <= self.strength_uT <= hi):
             raise ValueError(f"field strength {self.strength_uT} uT is implausible ({lo:g}-{hi:g} uT)")
         if not -90.0 <= self.dip_deg <= 90.0:

@@ -39,13 +39,21 @@ from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
 from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.calibrator import CalibratorSettings, CalibratorState, MagCalibrator, SeedDecision
-from ahrs.field import FIELD_PLAUSIBLE_UT, FieldReference, FieldSource, wmm_reference
+from ahrs.field import FieldReference, FieldSource, wmm_reference
 from ahrs.index import IDX
 from ahrs.models import attitude_transition
-from ahrs.quat import quat_mul, quat_mul_exp, quat_normalize, quat_to_euler_deg, quat_to_rotmat, rotmat_to_quat
+from ahrs.quat import (
+    heading_deg,
+    quat_mul,
+    quat_mul_exp,
+    quat_normalize,
+    quat_to_euler_deg,
+    quat_to_rotmat,
+    rotmat_to_quat,
+)
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
 from calib.bank import StoredCalibration
-from calib.model import SYM6_INDEX, HardSoftIron, sym6_to_mat
+from calib.model import PLAUSIBLE_FIELD_UT, SYM6_INDEX, HardSoftIron, sym6_to_mat
 from calib.quality import STATUS_POLICY
 
 __all__ = ["AhrsFilter"]
@@ -443,7 +451,7 @@ class AhrsFilter:
     def _learn_reference_from(self, mag: np.ndarray, down_body: np.ndarray) -> None:
         M = self._C @ (mag - self._b)
         F = float(np.linalg.norm(M))
-        if not FIELD_PLAUSIBLE_UT[0] <= F <= FIELD_PLAUSIBLE_UT[1]:
+        if not PLAUSIBLE_FIELD_UT[0] <= F <= PLAUSIBLE_FIELD_UT[1]:
             return
         self._set_reference(F, mag_fuse.dip_deg(M, F, down_body), None, FieldSource.PROVISIONAL, final=False)
 
@@ -873,8 +881,8 @@ class AhrsFilter:
             sig[2] = math.sqrt(sig[2] * sig[2] + floor * floor)
         return AhrsOutput(
             t_s=t_s, quat=q_out, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
-            heading_mag_deg=yaw_mag % 360.0,
-            heading_true_deg=None if dec is None else (yaw_mag + dec) % 360.0,
+            heading_mag_deg=heading_deg(yaw_mag),
+            heading_true_deg=None if dec is None else heading_deg(yaw_mag + dec),
             declination_deg=dec, attitude_sigma_deg=sig, gyro_bias_rad_s=self._bg.copy(),
             calibration=self._estimate_cache, mag_disturbed=self._mag.disturbed, accel_disturbed=self._accel.disturbed,
             mag_used=mag_rec.fused, accel_used=acc_rec.fused, mag_nis=mag_rec.nis, accel_nis=acc_rec.nis,

@@ -38,6 +38,7 @@ __all__ = [
     "euler_deg_to_quat",
     "skew",
     "cross3",
+    "heading_deg",
     "rotate",
     "quat_mul_exp",
     "QUAT_CONJ_SIGNS",
@@ -59,6 +60,13 @@ def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix: ``skew(a) @ b == np.cross(a, b)``."""
     x, y, z = float(v[0]), float(v[1]), float(v[2])
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def heading_deg(angle_deg: float) -> float:
+    """An angle as a heading in [0, 360) degrees (``x % 360`` gives 360.0 for a tiny
+    negative ``x``; so does printing 359.9999999999 to 9 digits, hence the margin)."""
+    h = angle_deg % 360.0
+    return 0.0 if h >= 360.0 - 1e-9 else h
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:

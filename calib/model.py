@@ -16,7 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["HardSoftIron", "sym6_to_mat", "SYM6_INDEX"]
+__all__ = ["HardSoftIron", "sym6_to_mat", "SYM6_INDEX", "PLAUSIBLE_FIELD_UT"]
+
+#: Field strengths (uT) a calibrated field (or a reference) may have: the Earth field is
+#: 22-67 uT; beyond this a reading is no Earth field in uT (a unit-normalised fit, say).
+PLAUSIBLE_FIELD_UT = (5.0, 200.0)
 
 # Order of the 6 unique entries of a symmetric 3x3 matrix as used by the EKF's soft-iron
 # error state: (00, 11, 22, 01, 02, 12).

@@ -51,7 +51,7 @@ import numpy as np
 
 from calib.atomicfile import atomic_text_writer
 from calib.bank import BANK_MAX_ENTRIES, StoredCalibration, validate_bank
-from calib.model import HardSoftIron
+from calib.model import PLAUSIBLE_FIELD_UT, HardSoftIron
 from calib.quality import Quality
 from calib.temperature import TemperatureModel
 
@@ -61,7 +61,6 @@ __all__ = [
     "UNITS",
     "CalibrationFileError",
     "CalibrationFileUnreadable",
-    "PLAUSIBLE_FIELD_UT",
     "check_usable",
     "CalibrationRecord",
     "save_calibration",
@@ -76,11 +75,6 @@ SCHEMA_VERSION = 2
 #: The schema versions read (1: no bank).
 READABLE_SCHEMA_VERSIONS = (1, 2)
 UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
-
-
-#: Field strengths a calibration for heading can hold, uT (Earth's field is 30-60 uT; the
-#: margins admit a sensor's own scale error and odd places, not a unit-normalised fit).
-PLAUSIBLE_FIELD_UT = (5.0, 200.0)
 
 
 class CalibrationFileError(ValueError):

@@ -10,6 +10,7 @@ from __future__ import annotations
 from drivers.base import (
     Device,
     DeviceClosed,
+    DeviceContentError,
     DeviceNotConnected,
     DeviceOpenError,
     DeviceUrlError,
@@ -26,6 +27,7 @@ __all__ = [
     "Device",
     "DeviceClosed",
     "DeviceOpenError",
+    "DeviceContentError",
     "DeviceUrlError",
     "DeviceNotConnected",
     "NotSupportedError",

@@ -24,13 +24,12 @@ and the filter's innovations stay in the sensor frame, matching the device's reg
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ahrs.quat import quat_conj, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat
+from ahrs.quat import heading_deg, quat_conj, quat_mul, quat_normalize, quat_to_euler_deg, quat_to_rotmat
 from ahrs.types import AhrsOutput, CalStatus
 from drivers.sample import Sample
 
@@ -205,11 +204,6 @@ class OutputRecord:
         return v
 
 
-def _wrap360(a: float) -> float:
-    a = math.fmod(a, 360.0)
-    return a + 360.0 if a < 0.0 else a
-
-
 def _fmt(x: object, spec: str, unit: str = "") -> str:
     try:
         return format(float(x), spec) + unit
@@ -246,9 +240,9 @@ class OutputPipeline:
             q = mount.quat(out.quat)
             yaw, pitch, roll = quat_to_euler_deg(q)
             # the heading keeps its offset from the yaw (declination, wrap to 0-360)
-            hmag = _wrap360(yaw + (float(out.heading_mag_deg) - float(out.yaw_deg)))
+            hmag = heading_deg(yaw + (float(out.heading_mag_deg) - float(out.yaw_deg)))
             htrue = (None if out.heading_true_deg is None
-                     else _wrap360(yaw + (float(out.heading_true_deg) - float(out.yaw_deg))))
+                     else heading_deg(yaw + (float(out.heading_true_deg) - float(out.yaw_deg))))
         cal = out.calibration
         if (cal.status != self._status or cal.learning != self._learning or out.mag_disturbed != self._mag_dist
                 or out.accel_disturbed != self._accel_dist):

@@ -152,3 +152,14 @@ def test_array_small_angles_and_prefix_products():
     for k in range(37):
         acc = quat_mul(acc, dq[k])
         np.testing.assert_allclose(P[k], acc, atol=1e-14)
+
+
+def test_a_heading_is_in_0_360_and_never_prints_as_360():
+    """Issue 10, item 8: heading_deg could print 360 (a tiny negative yaw, or 359.9999999999
+    printed to 9 digits)."""
+    from ahrs.quat import heading_deg
+
+    for a in (-1e-15, -1e-12, 359.9999999999, 720.0, -360.0, 0.0):
+        h = heading_deg(a)
+        assert 0.0 <= h < 360.0 and f"{h:.9g}" != "360"
+    assert heading_deg(-90.0) == 270.0 and heading_deg(450.0) == 90.0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import DeviceOpenError, DeviceUrlError, NotSupportedError, open_device, parse_device_url
+from drivers import DeviceContentError, DeviceOpenError, DeviceUrlError, NotSupportedError, open_device, parse_device_url
 from drivers.url import EXAMPLES
 
 
@@ -96,9 +96,10 @@ def test_open_errors(tmp_path):
         open_device(f"file://{tmp_path}/missing.csv")
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b,c\n1,2,3\n")
-    with pytest.raises(DeviceOpenError, match="not a recording"):
+    # a file that is no recording will not become one on a retry: not an OSError
+    with pytest.raises(DeviceContentError, match="not a recording"):
         open_device(f"file://{bad}")
-    assert isinstance(DeviceOpenError("x"), OSError)
+    assert isinstance(DeviceOpenError("x"), OSError) and not isinstance(DeviceContentError("x"), OSError)
 
 
 def test_write_mag_calibration_is_vn100_only():

@@ -328,7 +328,9 @@ def test_a_calibration_status_change_is_published_at_once(tmp_path):
     assert all(d["cal_status"] == CalStatus.COARSE for i, d in att if i < first_good)
     good = [i for i, d in cal if d["status"] == CalStatus.GOOD]
     assert good, [d["status_name"] for _, d in cal]
-    # after the step that changed it, within the batch being read (at most 10 Hz)
+    # within the batch being read (at most 10 Hz); calibration messages take the priority
+    # lane, so one may even arrive before the attitude of the step that changed it
     n_between = sum(1 for i, _ in att if first_good <= i < good[0])
-    assert 0 < n_between <= 100, n_between
+    assert 0 <= n_between <= 100, n_between
+    assert good[0] > att[0][0]  # not a message from before the run
     assert len({d["revision"] for _, d in cal}) == 1  # no new calibration: the status alone changed
