@@ -46,7 +46,9 @@ def _instructions(tree: str, data: str, stepper: str, n: int) -> int:
         out = subprocess.run(
             ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
              sys.executable, stepper, tree, data, str(n)],
-            capture_output=True, text=True, check=True)
+            capture_output=True, text=True, check=True,
+            # one BLAS thread and a fixed hash seed: the count repeats to ~0.1 % (it varied ~8 % without)
+            env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0"))
     m = re.search(r"I\s+refs:\s+([\d,]+)", out.stderr)
     if m is None:
         raise SystemExit(f"no instruction count in valgrind's output:\n{out.stderr[-2000:]}")
