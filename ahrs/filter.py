@@ -686,7 +686,6 @@ class AhrsFilter:
         """The reading (delay-compensated), its calibrated field and magnitude; None while
         no plausible reference field exists (e.g. a hard iron of hundreds of uT: then the
         reading only feeds the batch fit). Learns or averages the reference on the way."""
-        s = self.settings
         delay = self.mag_delay_s
         if delay and self._gyro_interval is not None:
             mag = mag_fuse.compensate_delay(mag, self._gyro_interval - self._bg, self._b, self._C, self._D, delay)

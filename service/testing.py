@@ -1,20 +1,78 @@
-"""Helpers for tests and benchmarks that talk to a real ``ahrsd`` over real Zenoh on loopback.
+"""Helpers for tests and benchmarks that talk to a real ``ahrsd`` over real Zenoh on loopback,
+read real ``.rrd`` files and feed real bytes through a pty.
 
 Nothing here is used by the daemon itself.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import socket
 import time
-from typing import Any, Callable
+import tty
+from collections import defaultdict
+from typing import Any, Callable, Iterator
 
 import zenoh
 
 from service.echo_cli import client_config
 
-__all__ = ["free_port", "client_session", "wait_until", "query_json", "daemon_config_text"]
+__all__ = ["free_port", "client_session", "wait_until", "query_json", "daemon_config_text", "pty_pair",
+           "collect_samples", "read_rrd"]
+
+
+@contextlib.contextmanager
+def pty_pair() -> Iterator[tuple[int, str]]:
+    """(master fd, slave path) of a raw pty; the test writes to the master."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        yield master, os.ttyname(slave)
+    finally:
+        for fd in (master, slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def collect_samples(dev: Any, n: int, timeout_s: float = 3.0) -> list:
+    """Read ``dev`` until ``n`` samples came (or the timeout, which ends a failing test)."""
+    out: list = []
+    end = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < end:
+        out += dev.read(0.1)
+    return out
+
+
+def read_rrd(path: Any) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, int], Any]:
+    """A real ``.rrd`` read back with ``rerun.chunk.RrdReader``: temporal rows per entity
+    as (sensor_time_s, {component: value}) sorted by time, static row counts, the reader."""
+    import warnings
+
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[tuple[float, dict]]] = defaultdict(list)
+    static: dict[str, int] = defaultdict(int)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # files streamed through a server have no footer
+        reader = RrdReader(path)
+        chunks = reader.stream().to_chunks()
+    for chunk in chunks:
+        if chunk.is_static:
+            static[chunk.entity_path] += chunk.num_rows
+            continue
+        rb = chunk.to_record_batch()
+        if "sensor_time" not in rb.schema.names:
+            continue
+        times_ns = rb.column("sensor_time").cast(pa.int64()).to_pylist()
+        comps = {k: rb.column(k).to_pylist() for k in rb.schema.names if ":" in k}
+        for i, t_ns in enumerate(times_ns):
+            rows[chunk.entity_path].append((t_ns * 1e-9, {c: v[i] for c, v in comps.items()}))
+    for r in rows.values():
+        r.sort(key=lambda x: x[0])
+    return rows, static, reader
 
 
 def free_port() -> int:

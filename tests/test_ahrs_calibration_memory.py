@@ -6,7 +6,6 @@ the magnetometer's lag is estimated online."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -17,7 +16,6 @@ from ahrs.quat import quat_to_euler_deg
 from drivers.sim import SimSettings, simulate
 from ahrs.types import CalStatus, FilterSettings
 from calib.bank import StoredCalibration
-from calib.model import HardSoftIron
 
 
 def _run(f: AhrsFilter, ch, every: int = 1):

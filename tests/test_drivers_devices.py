@@ -9,7 +9,6 @@ import os
 import socket
 import threading
 import time
-import tty
 
 import numpy as np
 import pytest
@@ -27,28 +26,11 @@ from drivers.recording import RecordingWriter
 from drivers.sample import Sample
 from drivers.sim_device import SimDevice
 from drivers.vn100_ascii import format_vnimu
-from service.testing import wait_until
-
-
-@contextlib.contextmanager
-def pty_pair():
-    """(master fd, slave path) of a raw pty; the test writes to the master."""
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    try:
-        yield master, os.ttyname(slave)
-    finally:
-        for fd in (master, slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+from service.testing import collect_samples, pty_pair, wait_until
 
 
 def collect(dev, n: int, timeout_s: float = 3.0) -> list[Sample]:
-    out: list[Sample] = []
-    end = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < end:
-        out += dev.read(0.1)
-    return out
+    return collect_samples(dev, n, timeout_s)
 
 
 def wait_for(cond, timeout_s: float = 3.0) -> bool:

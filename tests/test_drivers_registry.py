@@ -9,7 +9,6 @@ import os
 import pathlib
 import re
 import time
-import tty
 
 import numpy as np
 import pytest
@@ -20,6 +19,7 @@ from drivers.flow import Backoff, DropOldestQueue, QueueClosed
 from drivers.framing import LineFramer
 from drivers.registry import Param, float_range, register_serial_protocol
 from drivers.sample import Sample
+from service.testing import collect_samples, pty_pair
 from drivers.serial_device import Protocol, ProtocolContext, SerialDevice
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -74,24 +74,8 @@ def toy_registered():
         registry.unregister("toy")
 
 
-@contextlib.contextmanager
-def pty_pair():
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    try:
-        yield master, os.ttyname(slave)
-    finally:
-        for fd in (master, slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-
-
 def collect(dev, n: int, timeout_s: float = 5.0) -> list[Sample]:
-    out: list[Sample] = []
-    end = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < end:
-        out += dev.read(0.1)
-    return out
+    return collect_samples(dev, n, timeout_s)
 
 
 def test_a_new_protocol_is_one_class_and_one_registration_over_a_pty():

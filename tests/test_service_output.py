@@ -14,13 +14,9 @@ import json
 import math
 import threading
 import time
-import warnings
-from collections import defaultdict
 
 import numpy as np
-import pyarrow as pa
 import pytest
-from rerun.chunk import RrdReader
 
 from ahrs.quat import euler_deg_to_quat, quat_mul, quat_to_euler_deg, rotate
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
@@ -32,7 +28,7 @@ from service.daemon import ExitCode, run
 from service.output import EventKind, Mounting, OutputPipeline, Sink
 from service.payloads import attitude_dict
 from service.rerun_sink import RerunSink
-from service.testing import client_session, daemon_config_text, free_port, query_json
+from service.testing import client_session, daemon_config_text, free_port, query_json, read_rrd
 from service.zenoh_io import DeviceChannel
 
 C_CAL = np.array([[1.1, 0.02, 0.0], [0.02, 0.9, 0.01], [0.0, 0.01, 1.05]])
@@ -185,21 +181,7 @@ def test_the_three_sinks_implement_the_protocol(tmp_path):
 
 # -- end to end: the same body attitude in Zenoh, Rerun and ahrs-replay ------------------------
 def _rrd_rows(path) -> dict[str, list[tuple[float, dict]]]:
-    rows: dict[str, list[tuple[float, dict]]] = defaultdict(list)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        chunks = RrdReader(path).stream().to_chunks()
-    for chunk in chunks:
-        if chunk.is_static:
-            continue
-        rb = chunk.to_record_batch()
-        if "sensor_time" not in rb.schema.names:
-            continue
-        times_ns = rb.column("sensor_time").cast(pa.int64()).to_pylist()
-        comps = {k: rb.column(k).to_pylist() for k in rb.schema.names if ":" in k}
-        for i, t_ns in enumerate(times_ns):
-            rows[chunk.entity_path].append((t_ns * 1e-9, {c: v[i] for c, v in comps.items()}))
-    return rows
+    return read_rrd(path)[0]
 
 
 def _key(t: float) -> int:

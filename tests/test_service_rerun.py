@@ -17,17 +17,15 @@ import subprocess
 import sys
 import time
 import warnings
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
-from rerun.chunk import RrdReader
 
 from ahrs.quat import euler_deg_to_quat, quat_to_rotmat
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus
 from drivers.sample import Sample
+from service.testing import read_rrd
 from service.output import OutputPipeline
 from service.rerun_sink import RerunSettings, RerunSink, parse_spec, raw_ellipsoid, viewer_command
 
@@ -75,30 +73,6 @@ def feed(sink: RerunSink, pipeline: OutputPipeline, records) -> None:
     """(Sample, AhrsOutput) pairs through the device's pipeline into the sink."""
     for sample, out in records:
         sink.write(pipeline.step(sample, out))
-
-
-def read_rrd(path: Path) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, int], RrdReader]:
-    """Temporal rows per entity as (sensor_time_s, {component: value}), static row counts."""
-    rows: dict[str, list[tuple[float, dict]]] = defaultdict(list)
-    static: dict[str, int] = defaultdict(int)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # files streamed through a server have no footer
-        reader = RrdReader(path)
-        chunks = reader.stream().to_chunks()
-    for chunk in chunks:
-        if chunk.is_static:
-            static[chunk.entity_path] += chunk.num_rows
-            continue
-        rb = chunk.to_record_batch()
-        if "sensor_time" not in rb.schema.names:
-            continue
-        times_ns = rb.column("sensor_time").cast(pa.int64()).to_pylist()
-        comps = {k: rb.column(k).to_pylist() for k in rb.schema.names if ":" in k}
-        for i, t_ns in enumerate(times_ns):
-            rows[chunk.entity_path].append((t_ns * 1e-9, {c: v[i] for c, v in comps.items()}))
-    for r in rows.values():
-        r.sort(key=lambda x: x[0])
-    return rows, static, reader
 
 
 @pytest.fixture(scope="module")
