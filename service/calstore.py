@@ -71,6 +71,7 @@ class CalibrationStore:
         self.save_errors = 0
         self.loaded_from: Path | None = None
         self.unreadable: str | None = None  # why the main file could not be read at load, or None
+        self.read_only: str | None = None  # why the file's directory cannot be written (probe_writable), or None
 
     # -- loading --------------------------------------------------------------------------
     def _move_aside(self, p: Path, why: str) -> None:
@@ -148,6 +149,21 @@ class CalibrationStore:
         except OSError as e:
             log.warning("could not keep a backup of %s: %s", self.path, e)
 
+    def probe_writable(self) -> str | None:
+        """Can saves be written beside the file? None if so, else why not (also kept in
+        :attr:`read_only`: saves are then refused without touching the disk)."""
+        d = self.path.parent
+        probe = d / f".{self.path.name}.write-test-{os.getpid()}"
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            self.read_only = f"{d} is not writable: {e.strerror or e}"
+        else:
+            self.read_only = None
+        return self.read_only
+
     def _still_unreadable(self) -> bool:
         try:
             with open(self.path, "rb") as f:
@@ -161,6 +177,8 @@ class CalibrationStore:
     def save(self, record: CalibrationRecord) -> None:
         """Write ``record`` (previous file kept as ``.bak``); raises CalibrationFileError."""
         with self._lock:
+            if self.read_only is not None:
+                raise CalibrationFileError(f"{self.path}: not saved: {self.read_only}")
             if self.unreadable is not None:
                 if self._still_unreadable():
                     self.save_errors += 1

@@ -16,7 +16,7 @@ Exit codes (:class:`ExitCode`):
 2  configuration error (bad key, type, range; bad Zenoh/Rerun settings; bad arguments)
 3  every device failed (bad URL, or ``retry_max_attempts`` reached for all)
 4  the Zenoh session could not be opened (port in use, bad endpoint)
-5  the state directory cannot be created or written
+5  the state directory cannot be created (a read-only one is a warning: calibrations load, nothing is saved)
 == ===================================================================================
 """
 
@@ -101,11 +101,17 @@ class Daemon:
     def _start(self, cfg: DaemonConfig) -> None:
         try:
             cfg.state_dir.mkdir(parents=True, exist_ok=True)
-            probe = cfg.state_dir / f".ahrsd-write-test-{os.getpid()}"
+        except OSError as e:
+            raise StartupError(ExitCode.STATE_DIR, f"state directory {cfg.state_dir} is not usable: {e}") from None
+        probe = cfg.state_dir / f".ahrsd-write-test-{os.getpid()}"
+        try:
             probe.write_bytes(b"")
             probe.unlink()
         except OSError as e:
-            raise StartupError(ExitCode.STATE_DIR, f"state directory {cfg.state_dir} is not usable: {e}") from None
+            # read-only (a read-only mount, say): the calibrations there still load; the
+            # devices run without saving and say so in status (calibration_save_error)
+            log.warning("state directory %s is not writable (%s): calibrations are loaded but not saved",
+                        cfg.state_dir, e.strerror or e)
         today = self.today or _dt.date.today()
         cfg_dict = config_to_dict(cfg, redact=True)
         common = {k: v for k, v in cfg_dict.items() if k != "devices"}

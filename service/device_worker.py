@@ -129,6 +129,7 @@ class DeviceWorker:
         self._errors = Counters(("drops_filter_error", "drops_sink_error"))
         self._drops = Drops(self._errors, log, cfg.name)
         self.store = CalibrationStore(cfg.calibration_path(state_dir))
+        self.last_save_error: str | None = None  # the last save's error until one succeeds
         self.channel: Any = None
         self._t0 = time.monotonic() if t0_mono is None else t0_mono
         today = today or _dt.date.today()
@@ -138,6 +139,11 @@ class DeviceWorker:
         if rec is not None:
             self.filter.load_calibration(rec.calibration, rec.field_uT, bank=rec.bank)
         self._loaded_record = rec
+        if self.store.probe_writable() is not None:
+            # a read-only state directory: run on what was loaded, without saving
+            self.last_save_error = f"saving off: {self.store.read_only}"
+            log.warning("%s: %s; the calibration %s, but nothing will be saved", self.name, self.store.read_only,
+                        "was loaded" if rec is not None else "starts from defaults")
         self._saved_revision = self.filter.calibration_revision
         # the first save comes no earlier than save_interval_s after the start, like every
         # later one (rate limit); a stop saves at once whatever the interval
@@ -151,7 +157,6 @@ class DeviceWorker:
         self._state = WorkerState.CONNECTING
         self._state_changed = False
         self.last_error: str | None = None
-        self.last_save_error: str | None = None  # the last save's error until one succeeds
         self.heartbeat = time.monotonic()
         self.samples = 0
         self.attempts = 0
@@ -342,6 +347,8 @@ class DeviceWorker:
         )
 
     def _maybe_save(self, now: float) -> None:
+        if self.store.read_only is not None:
+            return  # shown in status as calibration_save_error
         rev = self.filter.calibration_revision
         if rev == self._saved_revision or now - self._last_save_mono < self.cfg.save_interval_s:
             return
@@ -365,7 +372,9 @@ class DeviceWorker:
         """A save finished (saver thread): its error, if any, is shown in status until a
         save succeeds (``calibration_save_error``; failures counted in
         ``calibration_save_errors``)."""
-        if err is None:
+        if self.store.read_only is not None:
+            self.last_save_error = f"saving off: {self.store.read_only}"
+        elif err is None:
             self.last_save_error = None
         else:
             self.last_save_error = str(err)
@@ -374,6 +383,9 @@ class DeviceWorker:
     def final_save(self) -> None:
         """At shutdown, on the caller's thread: save if changed since the last save."""
         if self.filter.calibration_revision == self._saved_revision:
+            return
+        if self.store.read_only is not None:
+            log.warning("%s: calibration not saved at shutdown: %s", self.name, self.store.read_only)
             return
         try:
             self.store.save(self._record())

@@ -540,3 +540,53 @@ def test_an_empty_or_binary_recording_fails_at_once_instead_of_retrying_forever(
     t0 = time.monotonic()
     assert run(cfg, duration_s=10) == ExitCode.ALL_DEVICES_FAILED
     assert time.monotonic() - t0 < 5.0
+
+
+@pytest.fixture()
+def read_only_state_dir(tmp_path):
+    """A real read-only file system holding a good calibration: a tmpfs, written, then
+    remounted read-only (skipped where this process may not mount)."""
+    import shutil
+    import subprocess
+
+    from calib.model import HardSoftIron
+    from calib.persistence import CalibrationRecord, save_calibration
+
+    d = tmp_path / "ro-state"
+    d.mkdir()
+    if shutil.which("mount") is None or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)],
+                                                       capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs CAP_SYS_ADMIN)")
+    try:
+        save_calibration(d / "imu0.calibration.json",
+                         CalibrationRecord(HardSoftIron(np.eye(3), np.array([10.0, -5.0, 3.0])), field_uT=50.0,
+                                           source="test"))
+        assert subprocess.run(["mount", "-o", "remount,ro", str(d)], capture_output=True).returncode == 0
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_a_read_only_state_dir_loads_its_calibration_and_runs_without_saving(tmp_path, read_only_state_dir):
+    """Issue 10, item 8: a read-only state directory exited 5 although a good calibration
+    could be loaded. Now: a warning, the calibration loaded, nothing saved, and status says
+    so."""
+    import dataclasses
+
+    cfg, port = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&realtime=1&hard_iron=10,-5,3"}],
+                        commands=True)
+    cfg = dataclasses.replace(cfg, state_dir=read_only_state_dir)
+    before = sorted(p.name for p in read_only_state_dir.iterdir())
+    with running_daemon(cfg) as d:
+        w = d.workers["imu0"]
+        assert wait_until(lambda: w.state == "streaming", 10.0)
+        np.testing.assert_allclose(w.filter.calibration_estimate().b_uT, [10.0, -5.0, 3.0])  # loaded
+        sess = client_session(port)
+        try:
+            (st,) = query_json(sess, "ahrs/imu0/status")
+            (reply,) = query_json(sess, "ahrs/imu0/cmd/save")
+        finally:
+            sess.close()
+    assert "saving off" in st["calibration_save_error"] and "not writable" in st["calibration_save_error"]
+    assert reply["ok"] is False and "not writable" in reply["error"]
+    assert sorted(p.name for p in read_only_state_dir.iterdir()) == before
