@@ -27,6 +27,11 @@ PLAUSIBLE_FIELD_UT = (5.0, 200.0)
 SYM6_INDEX: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
+#: No soft-iron matrix comes near this (a real one is within 0.2-5 per entry); beyond it
+#: the determinant would overflow.
+_MAX_ABS_C = 1e6
+
+
 def sym6_to_mat(s: np.ndarray) -> np.ndarray:
     """Symmetric 3x3 matrix from its 6 unique entries (order :data:`SYM6_INDEX`)."""
     return np.array([[s[0], s[3], s[4]], [s[3], s[1], s[5]], [s[4], s[5], s[2]]], dtype=float)
@@ -53,6 +58,8 @@ class HardSoftIron:
             raise ValueError(f"hard-iron offset b must have 3 values, got shape {b.shape}")
         if not (np.all(np.isfinite(C)) and np.all(np.isfinite(b))):
             raise ValueError("calibration contains NaN or infinite values")
+        if np.max(np.abs(C)) > _MAX_ABS_C:
+            raise ValueError(f"soft-iron matrix C has an entry beyond {_MAX_ABS_C:g}")
         if abs(np.linalg.det(C)) < 1e-9:
             raise ValueError("soft-iron matrix C is singular")
         C.setflags(write=False)

@@ -408,3 +408,19 @@ def test_a_huge_integer_in_a_calibration_file_is_a_clear_error(tmp_path):
         d[key] = [10 ** 400, 0, 0] if key == "b" else 10 ** 400
         with pytest.raises(CalibrationFileError):
             loads_calibration(_json.dumps(d).encode(), "huge.json")
+
+
+def test_a_soft_iron_matrix_of_huge_entries_is_refused_without_overflow_warnings():
+    """Found by bench_fuzz: C entries of 1e300 made det() overflow (a RuntimeWarning)
+    before the file was refused."""
+    import json as _json
+    import warnings
+
+    from calib.persistence import CalibrationFileError, loads_calibration
+
+    d = _good_dict()
+    d["C"] = [[1e300, 0, 0], [0, 1e300, 0], [0, 0, 1e300]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(CalibrationFileError, match="beyond"):
+            loads_calibration(_json.dumps(d).encode(), "huge-C.json")

@@ -3,7 +3,8 @@
 For each target, ``--n`` inputs (default 1,000,000) made by mutating valid seeds (bit
 flips, byte insertions and deletions, truncation, duplication, random splices, and
 numbers swapped for hostile ones: 1e308, inf, nan, -0, 1e-400, 400-digit integers). A
-target passes when nothing but its documented error type is ever raised, and every
+target passes when nothing but its documented error type is ever raised (a numpy
+RuntimeWarning, e.g. an overflow on the way, counts as a failure), and every
 sample it does return is finite and within the drivers' sanity limits. A second check
 per stream parser feeds valid records mixed with junk and counts the valid ones kept
 (each junk chunk ends with a line end or sits before a '$'/sync byte, as on a real line;
@@ -274,6 +275,9 @@ def main(argv=None) -> int:
     import logging
 
     logging.disable(logging.CRITICAL)  # the drop logs of a million bad inputs
+    import warnings
+
+    warnings.simplefilter("error", RuntimeWarning)  # an overflow on the way counts as a failure too
     rng = random.Random(args.seed)
     print(header(f"Fuzz: {args.n:,} mutated inputs per target"))
     print("| target | inputs | accepted | documented errors | other exceptions | s |")
