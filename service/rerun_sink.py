@@ -545,8 +545,14 @@ class RerunSink:
             if t >= st.next_send_t:
                 st.next_send_t = _next_due(st.next_send_t, t, self.settings.series_send_period_s)
                 self._guarded("send", self._send, st)
+                # start a flush, without waiting: left to itself the SDK held what it had
+                # been sent (about 3 MB per sensor-minute with a file sink) until close
+                self._guarded("flush", self._flush_soon)
             st.t_lo = t
             st.t_next = min(st.next_pose_t, st.next_cloud_t, st.next_ellipsoid_t, st.next_send_t)
+
+    def _flush_soon(self) -> None:
+        self._rec.flush(timeout_sec=0.0)
 
     def _guarded(self, what: str, fn, *args) -> None:
         try:

@@ -360,3 +360,23 @@ def test_connect_streams_to_a_loopback_server(tmp_path):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=10)
+
+
+def test_what_is_sent_reaches_the_file_while_the_sink_runs(tmp_path):
+    """Issue 10, item 9: the SDK held what the sink sent until close (memory grew by about
+    3 MB per sensor-minute with a file sink). The sink now starts a flush at every column
+    send, so most of the recording is on disk before close."""
+    import time
+
+    path = tmp_path / "live.rrd"
+    sink = RerunSink(f"save:{path}", settings=RerunSettings(series_send_period_s=1.0, ellipsoid_period_s=1.0,
+                                                            cloud_max_points=500, cloud_rate_hz=50.0))
+    feed(sink, OutputPipeline("imu0"), synthetic(30.0, 200.0))
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 50_000):
+        time.sleep(0.05)
+    before_close = path.stat().st_size if path.exists() else 0
+    sink.close()
+    after = path.stat().st_size
+    assert sink.errors == 0
+    assert before_close >= 0.8 * after, (before_close, after)
