@@ -10,7 +10,22 @@ import os
 import tempfile
 from typing import Iterator, TextIO
 
-__all__ = ["atomic_text_writer"]
+__all__ = ["atomic_text_writer", "same_file", "temp_file_pattern"]
+
+
+def temp_file_pattern(path: str | os.PathLike) -> str:
+    """The glob (in the target's directory) of the temp files :func:`atomic_text_writer`
+    makes for ``path``: what a killed write leaves behind."""
+    return f".{os.path.basename(os.fspath(path))}.*.tmp"
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """``a`` and ``b`` name the same file (the same inode when both exist, else the same
+    resolved path): writing one would overwrite the other."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 @contextlib.contextmanager
@@ -21,6 +36,7 @@ def atomic_text_writer(path: str | os.PathLike, newline: str | None = None) -> I
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
+    # named as temp_file_pattern() says
     fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", newline=newline, encoding="utf-8") as f:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import sys
 from datetime import datetime, timezone
 
 import numpy as np
 
-from calib.atomicfile import atomic_text_writer
+from calib.atomicfile import atomic_text_writer, same_file
 from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from calib.quality import Quality, quality_report
@@ -181,11 +180,7 @@ def _read_mag(path: str) -> tuple[np.ndarray, float | None]:
 def _not_an_input(out: str, *inputs: str) -> None:
     """Refuse an output path that is one of the inputs: it would be overwritten."""
     for inp in inputs:
-        try:
-            same = os.path.samefile(out, inp)
-        except OSError:
-            same = os.path.realpath(out) == os.path.realpath(inp)
-        if same:
+        if same_file(out, inp):
             raise _UsageError(f"-o {out}: is the input file {inp}; it would be overwritten")
 
 

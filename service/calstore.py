@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from calib.atomicfile import temp_file_pattern
 from calib.persistence import (
     CalibrationFileError,
     CalibrationFileUnreadable,
@@ -92,7 +93,7 @@ class CalibrationStore:
         d = self.path.parent
         if not d.is_dir():
             return
-        for p in (*d.glob(f".{self.path.name}.*.tmp"), *d.glob(f".{self.bak.name}.*.tmp"),
+        for p in (*d.glob(temp_file_pattern(self.path)), *d.glob(temp_file_pattern(self.bak)),
                   self.bak.with_name(self.bak.name + ".tmp")):
             try:
                 if p.is_file():

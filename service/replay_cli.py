@@ -42,7 +42,7 @@ from ahrs.field import wmm_reference
 from ahrs.filter import AhrsFilter
 from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting, profile_settings
 from ahrs.types import FilterSettings, Location
-from calib.atomicfile import atomic_text_writer
+from calib.atomicfile import atomic_text_writer, same_file
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from drivers.base import DEFAULT_LIMITS
 from drivers.recording import RecordingError, RecordingReader
@@ -128,24 +128,17 @@ def _covered(loc: Location) -> Location:
     return loc
 
 
-def _same_file(a: str, b: str) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
-
-
 def check_paths(args: argparse.Namespace) -> None:
     """Refuse, before anything is written, an output that would overwrite the input (or
     the other output) and an output whose directory does not exist."""
     outs = [("-o", args.output)] + ([("--calibration-out", args.calibration_out)] if args.calibration_out else [])
     for flag, path in outs:
-        if _same_file(path, args.input):
+        if same_file(path, args.input):
             raise _UsageError(f"{flag} {path}: is the input file; it would be overwritten")
         d = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(d):
             raise _UsageError(f"{flag} {path}: directory {d} does not exist")
-    if args.calibration_out and _same_file(args.calibration_out, args.output):
+    if args.calibration_out and same_file(args.calibration_out, args.output):
         raise _UsageError(f"--calibration-out {args.calibration_out}: is the -o output file")
 
 
