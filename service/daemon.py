@@ -103,15 +103,8 @@ class Daemon:
             cfg.state_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise StartupError(ExitCode.STATE_DIR, f"state directory {cfg.state_dir} is not usable: {e}") from None
-        probe = cfg.state_dir / f".ahrsd-write-test-{os.getpid()}"
-        try:
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as e:
-            # read-only (a read-only mount, say): the calibrations there still load; the
-            # devices run without saving and say so in status (calibration_save_error)
-            log.warning("state directory %s is not writable (%s): calibrations are loaded but not saved",
-                        cfg.state_dir, e.strerror or e)
+        # a read-only state directory is each device's store's business (probe_writable):
+        # its calibrations load, the device runs without saving and says so in status
         today = self.today or _dt.date.today()
         cfg_dict = config_to_dict(cfg, redact=True)
         common = {k: v for k, v in cfg_dict.items() if k != "devices"}

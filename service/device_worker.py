@@ -141,7 +141,6 @@ class DeviceWorker:
         self._loaded_record = rec
         if self.store.probe_writable() is not None:
             # a read-only state directory: run on what was loaded, without saving
-            self.last_save_error = f"saving off: {self.store.read_only}"
             log.warning("%s: %s; the calibration %s, but nothing will be saved", self.name, self.store.read_only,
                         "was loaded" if rec is not None else "starts from defaults")
         self._saved_revision = self.filter.calibration_revision
@@ -372,9 +371,7 @@ class DeviceWorker:
         """A save finished (saver thread): its error, if any, is shown in status until a
         save succeeds (``calibration_save_error``; failures counted in
         ``calibration_save_errors``)."""
-        if self.store.read_only is not None:
-            self.last_save_error = f"saving off: {self.store.read_only}"
-        elif err is None:
+        if err is None:
             self.last_save_error = None
         else:
             self.last_save_error = str(err)
@@ -678,7 +675,8 @@ class DeviceWorker:
             "calibration_file": str(self.store.path),
             "calibration_saves": self.store.saves,
             "calibration_save_errors": self.store.save_errors,
-            "calibration_save_error": self.last_save_error,
+            "calibration_save_error": (f"saving off: {self.store.read_only}" if self.store.read_only is not None
+                                       else self.last_save_error),
             "open_attempts": self.attempts,
             "last_error": self.last_error,
             "host_unix_s": time.time(),
