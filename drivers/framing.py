@@ -34,16 +34,24 @@ class LineFramer:
         self._buf = b""
         self._discarding = False
 
-    def _cut_overlong(self, rest: bytes) -> bytes:
-        """``rest`` (no LF yet) grew past the limit: count it; keep what may still be a
-        line (from its last ``start``), else discard up to the next LF."""
+    def _keepable_tail(self, line: bytes) -> bytes | None:
+        """An overlong ``line``: counted; what may still be a line in it (from its last
+        ``start`` on, if that fits), or None."""
         self._c.inc("drops_overlong")
         if self._start is not None:
-            i = rest.rfind(self._start, 1)
-            if i > 0 and len(rest) - i <= self._max:
-                return rest[i:]
-        self._discarding = True
-        return b""
+            i = line.rfind(self._start, 1)
+            if i > 0 and len(line) - i <= self._max:
+                return line[i:]
+        return None
+
+    def _cut_overlong(self, rest: bytes) -> bytes:
+        """``rest`` (no LF yet) grew past the limit: keep its keepable tail, else discard
+        up to the next LF."""
+        tail = self._keepable_tail(rest)
+        if tail is None:
+            self._discarding = True
+            return b""
+        return tail
 
     def feed(self, data: bytes) -> list[bytes]:
         if self._discarding:
@@ -72,11 +80,9 @@ class LineFramer:
             if not p:
                 continue
             if len(p) > self._max:
-                self._c.inc("drops_overlong")
-                if self._start is not None:
-                    i = p.rfind(self._start, 1)
-                    if i > 0 and len(p) - i <= self._max:
-                        out.append(p[i:])  # noise, then a sentence: keep the sentence
+                tail = self._keepable_tail(p)
+                if tail is not None:
+                    out.append(tail)  # noise, then a sentence: keep the sentence
                 continue
             out.append(p)
         if len(rest) > self._max:
