@@ -179,6 +179,14 @@ class SanityLimits:
     min_temp_C: float = -80.0
     max_temp_C: float = 200.0
 
+    def max_norm(self, attr: str) -> float:
+        """The largest norm a reading of :class:`Sample` attribute ``attr`` (``gyro_rad_s``,
+        ``accel_m_s2``, ``mag_uT``) may have."""
+        return {"gyro_rad_s": self.max_gyro_rad_s, "accel_m_s2": self.max_accel_m_s2, "mag_uT": self.max_mag_uT}[attr]
+
+    def temp_ok(self, temp_C: float) -> bool:
+        return self.min_temp_C <= temp_C <= self.max_temp_C
+
 
 DEFAULT_LIMITS = SanityLimits()
 
@@ -192,14 +200,11 @@ def check_values(s: Sample, limits: SanityLimits = DEFAULT_LIMITS) -> None:
 
     Checks the sensor fields only; the time is the caller's business.
     """
-    checks = (
-        (s.gyro_rad_s, limits.max_gyro_rad_s, "gyro", "rad/s"),
-        (s.accel_m_s2, limits.max_accel_m_s2, "accel", "m/s^2"),
-        (s.mag_uT, limits.max_mag_uT, "mag", "uT"),
-    )
-    for v, lim, what, unit in checks:
+    for attr, what, unit in (("gyro_rad_s", "gyro", "rad/s"), ("accel_m_s2", "accel", "m/s^2"), ("mag_uT", "mag", "uT")):
+        v = getattr(s, attr)
         if v is None:
             continue
+        lim = limits.max_norm(attr)
         if not _finite3(v):
             raise ParseError("nonfinite", f"{what} {v.tolist()}")
         n = math.hypot(float(v[0]), float(v[1]), float(v[2]))  # no overflow for values near 1e308
@@ -208,7 +213,7 @@ def check_values(s: Sample, limits: SanityLimits = DEFAULT_LIMITS) -> None:
     for x, what in ((s.temp_C, "temperature"), (s.pressure_kPa, "pressure")):
         if x is not None and not math.isfinite(x):
             raise ParseError("nonfinite", f"{what} {x}")
-    if s.temp_C is not None and not limits.min_temp_C <= s.temp_C <= limits.max_temp_C:
+    if s.temp_C is not None and not limits.temp_ok(s.temp_C):
         raise ParseError("absurd", f"temperature {s.temp_C:.4g} C")
     if s.quat_device is not None and not np.all(np.isfinite(s.quat_device)):
         raise ParseError("nonfinite", f"quaternion {s.quat_device.tolist()}")

@@ -125,8 +125,6 @@ class RecordingReader:
             raise RecordingError(f"{self.name}:1: header names no complete sensor triple "
                                  f"(gx,gy,gz / ax,ay,az / mx,my,mz; got {header!r})")
         lim = self.limits
-        limits = None if lim is None else {"gyro_rad_s": lim.max_gyro_rad_s, "accel_m_s2": lim.max_accel_m_s2,
-                                           "mag_uT": lim.max_mag_uT}
         for row in reader:
             line = self._line
             if not row or all(not c.strip() for c in row):
@@ -141,14 +139,14 @@ class RecordingReader:
                 cells = [self._cell(row, cols, n, line) for n in names]
                 present = [c is not None for c in cells]
                 if all(present):
-                    if limits is not None and math.hypot(*cells) > limits[attr]:  # type: ignore[arg-type]
+                    if lim is not None and math.hypot(*cells) > lim.max_norm(attr):  # type: ignore[arg-type]
                         self.stats.absurd_triples += 1
                     else:
                         values[attr] = np.array(cells, dtype=float)
                 elif any(present):
                     self.stats.partial_triples += 1
             temp = self._cell(row, cols, "temp", line)
-            if temp is not None and lim is not None and not lim.min_temp_C <= temp <= lim.max_temp_C:
+            if temp is not None and lim is not None and not lim.temp_ok(temp):
                 temp = None
             self.stats.rows += 1
             yield Sample(t_s=t, temp_C=temp, device_time=True, source="file", **values)
