@@ -34,7 +34,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from metrics import cpu_model  # noqa: E402
+from metrics import cpu_model, percentile  # noqa: E402
 
 import zenoh  # noqa: E402
 
@@ -59,12 +59,6 @@ def _zenoh_version() -> str:
         return version("eclipse-zenoh")
     except PackageNotFoundError:
         return "?"
-
-
-def _pct(xs: list[float], p: float) -> float:
-    xs = sorted(xs)
-    k = min(len(xs) - 1, max(0, int(round(p / 100.0 * (len(xs) - 1)))))
-    return xs[k]
 
 
 def bench_rate(rate: float, seconds: float, warmup: float, encoding: str, state_dir: Path) -> dict:
@@ -122,7 +116,7 @@ def bench_rate(rate: float, seconds: float, warmup: float, encoding: str, state_
     pub = status.get("publish", {})
     return {
         "rate_hz": rate, "received": len(rows), "expected": int(rate * (t1 - t0)), "lost": lost,
-        "median_ms": statistics.median(lats_ms), "p90_ms": _pct(lats_ms, 90), "p99_ms": _pct(lats_ms, 99),
+        "median_ms": statistics.median(lats_ms), "p90_ms": percentile(lats_ms, 90), "p99_ms": percentile(lats_ms, 99),
         "max_ms": max(lats_ms), "first_third_median_ms": statistics.median(lats_ms[:third]),
         "last_third_median_ms": statistics.median(lats_ms[-third:]),
         "queue_high_water": pub.get("queue_high_water"), "queue_dropped": pub.get("dropped_oldest"),

@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from metrics import header  # noqa: E402
+from metrics import header, percentile  # noqa: E402
 
 from service.payloads import decode_binary, is_binary  # noqa: E402
 from service.testing import free_port, query_json  # noqa: E402
@@ -73,11 +73,6 @@ def write_recording(path: Path, hours: float, rate_hz: float, seed: int) -> int:
                                mag_uT=None if np.isnan(m[0]) else m, temp_C=float(ch.temp_C[i])))
             done += len(ch.t_s)
     return n_total
-
-
-def _pct(xs: list[float], p: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, max(0, int(round(p / 100.0 * (len(xs) - 1)))))]
 
 
 def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path) -> dict:
@@ -164,7 +159,7 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
         "sim_hours": hours if proc.returncode == 0 else (mem[-1][0] if mem else 0.0),
         "rss_warm_mb": warm[0][1] if warm else None, "rss_end_mb": mem[-1][1] if mem else None,
         "growth_mb_per_h": slope, "published": published, "received": received,
-        "p99_first_ms": _pct(lats[:third], 99) if lats else None, "p99_last_ms": _pct(lats[-third:], 99) if lats else None,
+        "p99_first_ms": percentile(lats[:third], 99) if lats else None, "p99_last_ms": percentile(lats[-third:], 99) if lats else None,
         "attitude_received": len(lats), "rrd_mb": rrd.stat().st_size / 1e6 if rerun and rrd.exists() else None,
         "stderr_tail": err.strip().splitlines()[-3:],
     }

@@ -35,6 +35,12 @@ def rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
+def percentile(xs: list[float], p: float) -> float:
+    """The ``p``-th percentile of ``xs`` as the nearest sample (no interpolation)."""
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, max(0, int(round(p / 100.0 * (len(xs) - 1)))))]
+
+
 def cpu_model() -> str:
     """The CPU's model name (from /proc/cpuinfo where there is one)."""
     try:
