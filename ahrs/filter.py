@@ -32,7 +32,6 @@ from filterpy.kalman import ExtendedKalmanFilter
 from ahrs.aiding import accel_fuse, mag_fuse
 from ahrs.aiding.accel_control import AccelControl
 from ahrs.aiding.accel_fuse import AccelLowPass
-from ahrs.aiding.accel_fuse import rotate_back as _rotate_back  # noqa: F401  (tests import it from here)
 from ahrs.aiding.mag_control import MagControl
 from ahrs.aiding.mag_delay import MagDelayEstimator
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
@@ -719,10 +718,6 @@ class AhrsFilter:
             self._motion_deg = self._motion_deg * math.exp(-dt / _MOTION_TAU_S) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
             self._pend_w = self._pend_w + wdt
         self._pend_dt += dt
-
-    def _accel_lowpass(self, accel: np.ndarray, t_s: float) -> np.ndarray:
-        """The accelerometer source's low-pass (:class:`ahrs.aiding.accel_fuse.AccelLowPass`)."""
-        return self._accel_lp.update(accel, t_s)
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
         """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""

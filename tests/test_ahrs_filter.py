@@ -263,10 +263,12 @@ def test_rate_proportional_gyro_noise_opens_the_attitude_uncertainty_while_turni
 @pytest.mark.parametrize("order, expected", [(1, 1.0 - math.exp(-1.0)), (2, 1.0 - 2.0 * math.exp(-1.0))])
 def test_accel_low_pass_step_response_first_and_second_order(order, expected):
     # one first-order stage reaches 63 % of a step after one time constant; two in series 26 %
-    f = AhrsFilter(FilterSettings(accel_lp_tau_s=1.0, accel_lp_order=order))
-    f._accel_lowpass(np.array([0.0, 0.0, -9.8]), 0.0)  # initialises (gyro frame at rest)
+    from ahrs.aiding.accel_fuse import AccelLowPass
+
+    lp = AccelLowPass(FilterSettings(accel_lp_tau_s=1.0, accel_lp_order=order))
+    lp.update(np.array([0.0, 0.0, -9.8]), 0.0)  # initialises (gyro frame at rest)
     for i in range(1, 1001):
-        out = f._accel_lowpass(np.array([1.0, 0.0, -9.8]), i * 0.001)
+        out = lp.update(np.array([1.0, 0.0, -9.8]), i * 0.001)
     assert out[0] == pytest.approx(expected, abs=0.005)
 
 
@@ -300,7 +302,7 @@ def test_step_takes_no_temperature():
 
 
 def test_rotate_back_is_the_transposed_rotation_of_the_gyro_increment():
-    from ahrs.filter import _rotate_back
+    from ahrs.aiding.accel_fuse import rotate_back as _rotate_back
     from ahrs.quat import quat_from_rotvec, quat_to_rotmat
 
     rng = np.random.default_rng(11)
