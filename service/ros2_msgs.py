@@ -1,0 +1,244 @@
+"""ROS 2 messages from an :class:`service.output.OutputRecord`: frames, units, CDR bytes.
+
+ROS uses an ENU world and an FLU body (REP 103, REP 145); this project uses NED and FRD.
+The conversion is made here, once, at the edge:
+
+* body vectors FRD -> FLU: ``(x, y, z) -> (x, -y, -z)`` (a half turn about forward);
+* world NED -> ENU: ``(n, e, d) -> (e, n, -d)``;
+* the attitude: ``q_enu_flu = q_M * q_ned_frd * q_X`` with ``q_M = (0, 1/sqrt2, 1/sqrt2, 0)``
+  (the NED -> ENU swap, a half turn about the north-east bisector) and ``q_X = (0, 1, 0,
+  0)`` (FLU -> FRD, a half turn about forward). In closed form (:func:`quat_ned_frd_to_enu_flu`):
+  ``q_enu_flu = (w + z, x + y, x - y, w - z) / sqrt2``. Level and facing north is a yaw
+  of +90 deg in ENU; facing east is the identity.
+* the attitude sigma (1-sigma about the world's north, east, down axes) becomes the
+  orientation covariance about the ENU axes: ``diag(sigma_e^2, sigma_n^2, sigma_d^2)`` in
+  rad^2 (the filter gives no cross terms to the sinks).
+
+Messages (``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField``), CDR little-endian
+with the encapsulation header ``00 01 00 00``, packed here with ``struct``
+(:class:`ImuPacker`, :class:`MagPacker`): the layout is fixed but for ``frame_id``, and
+a packer costs about a third of ``rosbags``' serialiser; the tests decode our bytes with
+``rosbags``' type store and compare them byte for byte with what it serialises.
+
+* ``Imu``: orientation (ENU/FLU), its covariance as above; angular velocity with the
+  filter's gyro bias removed, its covariance ``diag(gyro_var)``; linear acceleration (the
+  specific force, as IMUs report it: level and at rest ``+9.81`` up), ``diag(accel_var)``.
+  A quantity not in the sample (no gyro reading in it, say) is zeros with ``-1`` in element
+  0 of its covariance, as the message's documentation asks.
+* ``MagneticField``: the compensated field ``M = C (H - b)``, FLU, in tesla (uT x 1e-6);
+  covariance ``diag(mag_var_T2)``.
+
+Type hashes (RIHS01, REP 2011) of the Jazzy/Kilted/Rolling definitions are kept as
+constants (:data:`IMU_TYPE_HASH`, :data:`MAG_TYPE_HASH`) and tested against ``rosbags``'
+``hash_rihs01``.
+
+Only ``ahrs.types``/``ahrs.quat`` of the estimation core are used (the sinks' rule,
+``tests/test_ros2_sink.py``).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+__all__ = [
+    "IMU_TYPE",
+    "MAG_TYPE",
+    "IMU_TYPE_HASH",
+    "MAG_TYPE_HASH",
+    "CDR_LE_HEADER",
+    "dds_type_name",
+    "quat_ned_frd_to_enu_flu",
+    "quat_enu_flu_to_ned_frd",
+    "vec_frd_to_flu",
+    "stamp_sec_nanosec",
+    "ImuPacker",
+    "MagPacker",
+    "ImuValues",
+    "StampMapper",
+]
+
+IMU_TYPE = "sensor_msgs/msg/Imu"
+MAG_TYPE = "sensor_msgs/msg/MagneticField"
+# RIHS01 of the type descriptions (REP 2011); equal to rosbags' hash_rihs01 (tested)
+IMU_TYPE_HASH = "RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b"
+MAG_TYPE_HASH = "RIHS01_e80f32f56a20486c9923008fc1a1db07bbb273cbbf6a5b3bfa00835ee00e4dff"
+CDR_LE_HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian, no options
+
+_S = 1.0 / math.sqrt(2.0)
+_NOT_PROVIDED = (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def dds_type_name(ros_type: str) -> str:
+    """``sensor_msgs/msg/Imu`` -> ``sensor_msgs::msg::dds_::Imu_`` (the name rmw_zenoh keys carry)."""
+    parts = ros_type.split("/")
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f"{ros_type!r} is not a ROS 2 type name (pkg/msg/Name)")
+    pkg, kind, name = parts
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def quat_ned_frd_to_enu_flu(q_wxyz) -> tuple[float, float, float, float]:
+    """Body FRD -> world NED ``[w, x, y, z]`` to body FLU -> world ENU, as ``(x, y, z, w)``
+    (geometry_msgs' field order); scalar part kept >= 0."""
+    w, x, y, z = (float(c) for c in q_wxyz)
+    qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
+    if qw < 0.0:
+        qw, qx, qy, qz = -qw, -qx, -qy, -qz
+    return qx, qy, qz, qw
+
+
+def quat_enu_flu_to_ned_frd(q_xyzw) -> tuple[float, float, float, float]:
+    """The inverse of :func:`quat_ned_frd_to_enu_flu`: geometry_msgs ``(x, y, z, w)`` (FLU ->
+    ENU) to ``[w, x, y, z]`` FRD -> NED, scalar part >= 0."""
+    qx, qy, qz, qw = (float(c) for c in q_xyzw)
+    # q_ned = conj(q_M) q_enu conj(q_X); the half turns are their own inverse up to sign
+    w, x, y, z = (qw + qz) * _S, (qx + qy) * _S, (qx - qy) * _S, (qw - qz) * _S
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    return w, x, y, z
+
+
+def vec_frd_to_flu(v) -> tuple[float, float, float]:
+    """A body vector FRD -> FLU (its own inverse)."""
+    return float(v[0]), -float(v[1]), -float(v[2])
+
+
+def stamp_sec_nanosec(t_s: float) -> tuple[int, int]:
+    """Seconds to ``builtin_interfaces/Time`` (sec, nanosec), nanosec in [0, 1e9)."""
+    ns = int(round(t_s * 1e9))
+    sec, nsec = divmod(ns, 1_000_000_000)
+    return sec, nsec
+
+
+def _string_cdr(s: str) -> bytes:
+    """A CDR string (at a 4-aligned offset): uint32 length with the NUL, the bytes,
+    the NUL."""
+    raw = s.encode("utf-8")
+    if b"\x00" in raw:
+        raise ValueError("frame_id may not hold a NUL character")
+    return struct.pack("<I", len(raw) + 1) + raw + b"\x00"
+
+
+def _header_tail(frame_id: str) -> tuple[bytes, int]:
+    """The header's frame_id after the 8 stamp bytes, padded so that the next double is
+    8-aligned (alignment counts from after the encapsulation header); its length."""
+    s = _string_cdr(frame_id)
+    end = 8 + len(s)
+    pad = (-end) % 8
+    return s + b"\x00" * pad, end + pad
+
+
+_STAMP = struct.Struct("<iI")
+_IMU_BODY = struct.Struct("<4d9d3d9d3d9d")
+_MAG_BODY = struct.Struct("<3d9d")
+
+
+@dataclass(frozen=True, slots=True)
+class ImuValues:
+    """One Imu message's content in ROS frames (ENU/FLU), for tests and the bag reader."""
+
+    stamp_s: float
+    frame_id: str
+    orientation_xyzw: tuple[float, float, float, float]
+    orientation_covariance: tuple[float, ...]
+    angular_velocity: tuple[float, float, float]
+    angular_velocity_covariance: tuple[float, ...]
+    linear_acceleration: tuple[float, float, float]
+    linear_acceleration_covariance: tuple[float, ...]
+
+
+class ImuPacker:
+    """``sensor_msgs/msg/Imu`` CDR bytes for one frame id.
+
+    ``gyro_var_rad2_s2`` and ``accel_var_m2_s4`` are the diagonal variances put in the
+    angular velocity and linear acceleration covariances (None: unknown, all zeros, as the
+    message documentation says for an unknown covariance).
+    """
+
+    def __init__(self, frame_id: str, gyro_var_rad2_s2: float | None = None, accel_var_m2_s4: float | None = None):
+        self.frame_id = frame_id
+        self._tail, _ = _header_tail(frame_id)
+        gv = 0.0 if gyro_var_rad2_s2 is None else float(gyro_var_rad2_s2)
+        av = 0.0 if accel_var_m2_s4 is None else float(accel_var_m2_s4)
+        self._gyro_cov = (gv, 0.0, 0.0, 0.0, gv, 0.0, 0.0, 0.0, gv)
+        self._accel_cov = (av, 0.0, 0.0, 0.0, av, 0.0, 0.0, 0.0, av)
+
+    def pack(self, stamp_s: float, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
+        """The message from the project's frames: attitude FRD -> NED ``[w, x, y, z]``,
+        its 1-sigma about north, east, down (deg), body rate (bias removed) and specific
+        force in FRD, each None when not provided."""
+        sec, nsec = stamp_sec_nanosec(stamp_s)
+        if quat_wxyz_ned_frd is None:
+            q = (0.0, 0.0, 0.0, 1.0)
+            qcov = _NOT_PROVIDED
+        else:
+            q = quat_ned_frd_to_enu_flu(quat_wxyz_ned_frd)
+            if sigma_ned_deg is None:
+                qcov = (0.0,) * 9
+            else:
+                r = math.pi / 180.0
+                vn = (float(sigma_ned_deg[0]) * r) ** 2
+                ve = (float(sigma_ned_deg[1]) * r) ** 2
+                vd = (float(sigma_ned_deg[2]) * r) ** 2
+                qcov = (ve, 0.0, 0.0, 0.0, vn, 0.0, 0.0, 0.0, vd)
+        if gyro_frd_rad_s is None:
+            w, wcov = _ZERO3, _NOT_PROVIDED
+        else:
+            w, wcov = (float(gyro_frd_rad_s[0]), -float(gyro_frd_rad_s[1]), -float(gyro_frd_rad_s[2])), self._gyro_cov
+        if accel_frd_m_s2 is None:
+            a, acov = _ZERO3, _NOT_PROVIDED
+        else:
+            a, acov = (float(accel_frd_m_s2[0]), -float(accel_frd_m_s2[1]), -float(accel_frd_m_s2[2])), self._accel_cov
+        return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail,
+                         _IMU_BODY.pack(*q, *qcov, *w, *wcov, *a, *acov)))
+
+
+class MagPacker:
+    """``sensor_msgs/msg/MagneticField`` CDR bytes for one frame id; ``mag_var_T2`` the
+    diagonal variance (None: unknown, zeros)."""
+
+    def __init__(self, frame_id: str, mag_var_T2: float | None = None):
+        self.frame_id = frame_id
+        self._tail, _ = _header_tail(frame_id)
+        v = 0.0 if mag_var_T2 is None else float(mag_var_T2)
+        self._cov = (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
+
+    def pack(self, stamp_s: float, mag_frd_uT) -> bytes:
+        sec, nsec = stamp_sec_nanosec(stamp_s)
+        m = (float(mag_frd_uT[0]) * 1e-6, -float(mag_frd_uT[1]) * 1e-6, -float(mag_frd_uT[2]) * 1e-6)
+        return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail, _MAG_BODY.pack(*m, *self._cov)))
+
+
+class StampMapper:
+    """Sample time to wall-clock time for ``header.stamp``.
+
+    ``offset = host_unix_s - t_s`` is smallest for the sample read with the least delay,
+    so the mapping keeps the smallest offset seen, let up by ``drift_per_s`` (200 ppm) per
+    second of sample time so that a device clock running slow against the host is
+    followed, and starts again from the current sample when the two disagree by more than
+    ``resync_s`` (a device reset, a time jump). Without a host time (offline replays) the
+    stamp is the sample time itself. No clock is read here: the record carries its host time.
+    """
+
+    __slots__ = ("drift_per_s", "resync_s", "_offset", "_t_prev")
+
+    def __init__(self, drift_per_s: float = 2e-4, resync_s: float = 1.0):
+        self.drift_per_s = float(drift_per_s)
+        self.resync_s = float(resync_s)
+        self._offset: float | None = None
+        self._t_prev: float | None = None
+
+    def stamp(self, t_s: float, host_unix_s: float | None) -> float:
+        if host_unix_s is None:
+            return float(t_s)
+        d = float(host_unix_s) - float(t_s)
+        off = self._offset
+        if off is None or self._t_prev is None or t_s < self._t_prev or abs(d - off) > self.resync_s:
+            off = d
+        else:
+            off = min(off + self.drift_per_s * (t_s - self._t_prev), d)
+        self._offset, self._t_prev = off, float(t_s)
+        return float(t_s) + off
