@@ -45,6 +45,7 @@ from ahrs.profiles import DEFAULT_PROFILE, get_profile, profile_settings, settin
 from ahrs.quat import euler_deg_to_quat, quat_normalize
 from ahrs.types import FilterSettings, Location, SettingError, check_bool, check_choice, check_int, check_number
 from drivers.url import DeviceUrlError, parse_device_url
+from service.ros2_graph import validate_namespace, validate_node_name, validate_topic_name
 
 __all__ = [
     "ConfigError",
@@ -54,6 +55,9 @@ __all__ = [
     "ZenohConfig",
     "RerunConfig",
     "CommandsConfig",
+    "Ros2QosConfig",
+    "Ros2Config",
+    "DeviceRos2Config",
     "DaemonConfig",
     "DEFAULT_DEVICE_URL",
     "DEFAULT_ZENOH_LISTEN",
@@ -72,6 +76,9 @@ DEFAULT_ZENOH_LISTEN = ("tcp/127.0.0.1:7447",)
 LOG_LEVELS = ("debug", "info", "warning", "error")
 ENCODINGS = ("json", "binary")
 ZENOH_MODES = ("peer", "client", "router")
+ROS2_MODES = ("rmw_zenoh", "bridge", "both")
+ROS2_RELIABILITY = ("best_effort", "reliable")
+ROS2_DURABILITY = ("volatile",)
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 _KEY_CHUNK_RE = re.compile(r"^[^*$?#/]+$")
 
@@ -181,6 +188,50 @@ class LocationConfig:
         return Location(self.lat_deg, self.lon_deg, self.alt_m, self.date if self.date is not None else today)
 
 
+def _ros_token(name: str) -> str:
+    """A device name as a ROS name token: characters other than letters, digits and '_'
+    become '_' (``vn100-0123`` -> ``vn100_0123``), a leading digit gets a '_' before it."""
+    t = re.sub(r"[^A-Za-z0-9_]", "_", name)
+    t = re.sub(r"__+", "_", t)
+    return f"_{t}" if t[:1].isdigit() else t
+
+
+@dataclass(frozen=True)
+class DeviceRos2Config:
+    """A device's ROS 2 topics (``[devices.ros2]``), used when ``[ros2] enabled``.
+
+    None (absent) means the default derived from the device's name (made a ROS name token,
+    :func:`_ros_token`): ``topic`` ``<name>/imu/data``, ``mag_topic`` ``<name>/imu/mag``,
+    ``frame_id`` ``<name>_imu``. Topics are relative to ``ros2.namespace`` unless they start
+    with ``/``. ``rate_hz`` decimates on sample time (None: every filter step, ``"full"``).
+    """
+
+    topic: str | None = None
+    mag_topic: str | None = None
+    frame_id: str | None = None
+    rate_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("topic", "mag_topic"):
+            v = getattr(self, name)
+            if v is not None:
+                try:
+                    validate_topic_name(v)
+                except ValueError as e:
+                    raise SettingError(name, str(e)) from None
+        f = self.frame_id
+        if f is not None and (not isinstance(f, str) or not f or any(c.isspace() or c == "\x00" for c in f)):
+            raise SettingError("frame_id", f"must be a non-empty string without spaces, got {f!r}")
+        check_number(self, "rate_hz", 0.0, 10_000.0, lo_open=True, optional=True)
+
+    def resolved(self, device_name: str) -> "DeviceRos2Config":
+        t = _ros_token(device_name)
+        return DeviceRos2Config(topic=self.topic if self.topic is not None else f"{t}/imu/data",
+                                mag_topic=self.mag_topic if self.mag_topic is not None else f"{t}/imu/mag",
+                                frame_id=self.frame_id if self.frame_id is not None else f"{t}_imu",
+                                rate_hz=self.rate_hz)
+
+
 @dataclass(frozen=True)
 class DeviceConfig:
     """One device: where it is, what to publish, how to mount, tune and calibrate it.
@@ -207,6 +258,7 @@ class DeviceConfig:
     retry_max_attempts: int | None = None  # None: retry forever
     status_interval_s: float = 1.0
     rerun: bool = True
+    ros2: DeviceRos2Config = field(default_factory=DeviceRos2Config)  # names resolved from ``name`` below
 
     def __post_init__(self) -> None:
         for name in ("name", "url", "encoding"):
@@ -255,6 +307,9 @@ class DeviceConfig:
         check_int(self, "retry_max_attempts", 1, 10**9, optional=True)
         check_number(self, "status_interval_s", 0.05, 3600.0)
         check_bool(self, "rerun")
+        if not isinstance(self.ros2, DeviceRos2Config):
+            raise SettingError("ros2", f"must be a DeviceRos2Config, got {type(self.ros2).__name__}")
+        object.__setattr__(self, "ros2", self.ros2.resolved(self.name))
 
     def filter_settings(self, today: _dt.date) -> FilterSettings:
         """Defaults < the profile's values < the explicit filter keys; the location."""
@@ -349,12 +404,67 @@ class CommandsConfig:
 
 
 @dataclass(frozen=True)
+class Ros2QosConfig:
+    """The QoS of the ROS 2 publishers (history keep-last). Only ``volatile`` durability:
+    a late subscriber gets the next sample, which at sensor rates is milliseconds away."""
+
+    reliability: str = "best_effort"
+    depth: int = 10
+    durability: str = "volatile"
+
+    def __post_init__(self) -> None:
+        check_choice(self, "reliability", ROS2_RELIABILITY)
+        check_int(self, "depth", 1, 10_000)
+        check_choice(self, "durability", ROS2_DURABILITY)
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """``[ros2]``: the daemon's output as ROS 2 topics over Zenoh (:mod:`service.ros2_sink`).
+
+    ``mode``: ``rmw_zenoh`` (keys, liveliness tokens and attachments of rmw_zenoh, so ROS 2
+    nodes with ``RMW_IMPLEMENTATION=rmw_zenoh_cpp`` see the topics), ``bridge`` (plain keys
+    for zenoh-bridge-ros2dds) or ``both``. One ROS node, ``node_name`` in ``namespace``
+    (empty: the root), holds every device's publishers.
+    """
+
+    enabled: bool = False
+    mode: str = "rmw_zenoh"
+    domain_id: int = 0
+    node_name: str = "ahrsd"
+    namespace: str = ""
+    qos: Ros2QosConfig = field(default_factory=Ros2QosConfig)
+
+    def __post_init__(self) -> None:
+        check_bool(self, "enabled")
+        check_choice(self, "mode", ROS2_MODES)
+        check_int(self, "domain_id", 0, 232)
+        if not isinstance(self.node_name, str):
+            raise SettingError("node_name", f"must be a string, got {self.node_name!r}")
+        try:
+            validate_node_name(self.node_name)
+        except ValueError as e:
+            raise SettingError("node_name", str(e)) from None
+        if not isinstance(self.namespace, str):
+            raise SettingError("namespace", f"must be a string, got {self.namespace!r}")
+        try:
+            validate_namespace(self.namespace)
+        except ValueError as e:
+            raise SettingError("namespace", str(e)) from None
+        if self.namespace == "/":
+            object.__setattr__(self, "namespace", "")
+        if not isinstance(self.qos, Ros2QosConfig):
+            raise SettingError("qos", f"must be a Ros2QosConfig, got {type(self.qos).__name__}")
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     devices: tuple[DeviceConfig, ...]
     state_dir: Path  # in the file: default $STATE_DIRECTORY, $XDG_STATE_HOME/ahrsd, ~/.local/state/ahrsd
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
     commands: CommandsConfig = field(default_factory=CommandsConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
     log_level: str = "info"
     source: str = field(default="<embedded default>", metadata=_NOT_IN_FILE)
 
@@ -362,7 +472,8 @@ class DaemonConfig:
         check_choice(self, "log_level", LOG_LEVELS)
         object.__setattr__(self, "devices", tuple(self.devices))
         object.__setattr__(self, "state_dir", Path(self.state_dir))
-        for name, cls in (("zenoh", ZenohConfig), ("rerun", RerunConfig), ("commands", CommandsConfig)):
+        for name, cls in (("zenoh", ZenohConfig), ("rerun", RerunConfig), ("commands", CommandsConfig),
+                          ("ros2", Ros2Config)):
             if not isinstance(getattr(self, name), cls):
                 raise SettingError(name, f"must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
 
@@ -613,6 +724,9 @@ def _file_device(ctx: _Ctx, path: tuple, d: Any, index: int) -> Any:
     d.setdefault("name", f"imu{index}")
     if d.get("attitude_rate_hz") == "full":
         del d["attitude_rate_hz"]
+    r2 = d.get("ros2")
+    if isinstance(r2, dict) and r2.get("rate_hz") == "full":
+        d["ros2"] = {k: v for k, v in r2.items() if k != "rate_hz"}
     m = d.get("mounting")
     if isinstance(m, dict) and "quat_wxyz" in m:
         d["mounting"] = {**m, "given_as": "quat"}
@@ -727,6 +841,14 @@ def _check_unique(ctx: _Ctx, devices: tuple[DeviceConfig, ...]) -> None:
         if d.key_prefix in prefixes:
             raise ctx.error(("devices", i, "key_prefix"), f"key prefix {d.key_prefix!r} is used twice")
         prefixes[d.key_prefix] = i
+    topics: dict[str, tuple[int, str]] = {}
+    for i, d in enumerate(devices):
+        for key in ("topic", "mag_topic"):
+            t = getattr(d.ros2, key)
+            if t in topics:
+                j, other = topics[t]
+                raise ctx.error(("devices", i, "ros2", key), f"ROS 2 topic {t!r} is used twice (also devices[{j}].ros2.{other})")
+            topics[t] = (i, key)
 
 
 def load_config(path: str | os.PathLike, env: Mapping[str, str] | None = None) -> DaemonConfig:
@@ -823,6 +945,10 @@ def config_to_dict(cfg: DaemonConfig, redact: bool = False) -> dict[str, Any]:
         "commands": {"enabled": cfg.commands.enabled},
     }
     out["rerun"] = {"spec": cfg.rerun.spec if cfg.rerun.spec is not None else "off", "app_id": cfg.rerun.app_id}
+    r2 = cfg.ros2
+    out["ros2"] = {"enabled": r2.enabled, "mode": r2.mode, "domain_id": r2.domain_id, "node_name": r2.node_name,
+                   "namespace": r2.namespace, "qos": {"reliability": r2.qos.reliability, "depth": r2.qos.depth,
+                                                      "durability": r2.qos.durability}}
     out["devices"] = [device_to_dict(d, cfg.state_dir) for d in cfg.devices]
     return out
 
@@ -841,6 +967,8 @@ def device_to_dict(d: DeviceConfig, state_dir: Path) -> dict[str, Any]:
         "retry_delay_s": d.retry_delay_s,
         "retry_max_delay_s": d.retry_max_delay_s,
         "rerun": d.rerun,
+        "ros2": {"topic": d.ros2.topic, "mag_topic": d.ros2.mag_topic, "frame_id": d.ros2.frame_id,
+                 "rate_hz": d.ros2.rate_hz if d.ros2.rate_hz is not None else "full"},
     }
     if d.retry_max_attempts is not None:
         dev["retry_max_attempts"] = d.retry_max_attempts

@@ -75,6 +75,8 @@ class Daemon:
         self.channels: dict[str, DeviceChannel] = {}
         self.session: Any = None
         self.rerun: Any = None
+        self.ros2_node: Any = None
+        self.ros2_sinks: dict[str, Any] = {}
         self.saver = BackgroundSaver()
         self._stop = threading.Event()
         self._started = False
@@ -143,9 +145,25 @@ class Daemon:
                                attitude_rate_hz=w.cfg.attitude_rate_hz)
             self.channels[name] = ch
             w.attach(ch)
+        if cfg.ros2.enabled:
+            self._mount_ros2(cfg)
         self.saver.start()
         for w in self.workers.values():
             w.start()
+
+    def _mount_ros2(self, cfg: DaemonConfig) -> None:
+        """``[ros2] enabled``: one ROS 2 node on the session, and per device a sink after the
+        Zenoh channel (and Rerun) in the worker's sinks (:mod:`service.ros2_sink`)."""
+        from service.ros2_sink import Ros2DeviceSink, Ros2Node
+
+        self.ros2_node = Ros2Node(self.session, cfg.ros2)
+        for name, w in self.workers.items():
+            sink = Ros2DeviceSink(self.ros2_node, name, w.cfg.ros2, settings=w.settings,
+                                  queue_size=cfg.zenoh.queue_size)
+            self.ros2_sinks[name] = sink
+            w.sinks = (*w.sinks, sink)  # read by the device thread when it starts streaming
+        log.info("ROS 2 (%s, domain %d): node %s/%s; %s", cfg.ros2.mode, cfg.ros2.domain_id, cfg.ros2.namespace,
+                 cfg.ros2.node_name, ", ".join(f"{s.imu.name} {s.mag.name}" for s in self.ros2_sinks.values()))
 
     # -- running ----------------------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -229,6 +247,11 @@ class Daemon:
                 log.error("%s: not saving at shutdown: its thread is still running", w.name)
         for ch in self.channels.values():
             ch.close(timeout_s=max(0.05, min(0.3, t_end - 0.2 - time.monotonic())))
+        for sink in self.ros2_sinks.values():
+            sink.close(timeout_s=max(0.05, min(0.2, t_end - 0.15 - time.monotonic())))
+        if self.ros2_node is not None:
+            self.ros2_node.close()
+            self.ros2_node = None
         if self.rerun is not None:
             self._close_rerun(max(0.05, t_end - 0.1 - time.monotonic()))
         if self.session is not None:
