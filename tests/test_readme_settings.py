@@ -17,9 +17,12 @@ from service.config import (
     CommandsConfig,
     DaemonConfig,
     DeviceConfig,
+    DeviceRos2Config,
     LocationConfig,
     MountingConfig,
     RerunConfig,
+    Ros2Config,
+    Ros2QosConfig,
     ZenohConfig,
     config_to_dict,
     parse_config,
@@ -29,9 +32,11 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 # the table prefix of a key -> the dataclass it is a field of (longest first)
 PREFIXES = [("devices[].mounting.", MountingConfig), ("devices[].location.", LocationConfig),
-            ("devices[].", DeviceConfig), ("zenoh.", ZenohConfig), ("rerun.", RerunConfig),
-            ("commands.", CommandsConfig), ("", DaemonConfig)]
-TABLES = {DaemonConfig: ("devices", "zenoh", "rerun", "commands"), DeviceConfig: ("mounting", "location")}
+            ("devices[].ros2.", DeviceRos2Config), ("devices[].", DeviceConfig), ("zenoh.", ZenohConfig),
+            ("rerun.", RerunConfig), ("commands.", CommandsConfig), ("ros2.qos.", Ros2QosConfig),
+            ("ros2.", Ros2Config), ("", DaemonConfig)]
+TABLES = {DaemonConfig: ("devices", "zenoh", "rerun", "commands", "ros2"),
+          DeviceConfig: ("mounting", "location", "ros2"), Ros2Config: ("qos",)}
 
 
 def _split_row(line: str) -> list[str]:
