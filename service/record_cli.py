@@ -1,7 +1,11 @@
 """``ahrs-record DEVICE_URL -o FILE.csv [--duration S]``: record what a device sends.
 
 Writes the replay format of :mod:`drivers.recording` (readable by ``file://`` and
-``ahrs-replay``).  Ctrl-C or SIGTERM end the recording cleanly: the file is flushed and
+``ahrs-replay``), or with ``-o FILE.mcap`` (one MCAP file) or ``-o DIR/`` (a rosbag2
+directory) a rosbag2 bag: ``sensor_msgs/Imu`` on ``/imu/data`` (gyro, accelerometer, no
+orientation) and ``sensor_msgs/MagneticField`` on ``/imu/mag`` (raw, tesla), ENU/FLU,
+stamped with the sample time (the CSV's ``t``), readable by ``ahrs-replay`` and ROS 2
+(:class:`service.ros2_bag.SampleBagWriter`).  Ctrl-C or SIGTERM end the recording cleanly: the file is flushed and
 fsynced, its last row whole.  A summary (rows, drops by reason, time flags, reconnects)
 goes to stderr.  Exit status: 0 done, 1 device or file error, 2 bad arguments or URL.
 """
@@ -60,6 +64,10 @@ def record(url: str, path: str, duration_s: float | None = None, stop: threading
     """
     stop = stop or threading.Event()
     summary = RecordSummary(url, path)
+    from service.ros2_bag import is_bag_output
+
+    if is_bag_output(path):
+        return _record_bag(url, path, duration_s, stop, force, summary)
     dev = open_device(url)
     try:
         mode = "w" if force else "x"
@@ -72,6 +80,41 @@ def record(url: str, path: str, duration_s: float | None = None, stop: threading
         dev.close()
         summary.stats = dev.stats
     return summary
+
+
+def _record_bag(url: str, path: str, duration_s: float | None, stop: threading.Event, force: bool,
+                summary: RecordSummary) -> RecordSummary:
+    """The bag form of :func:`record` (a bag is never overwritten: ``force`` is refused)."""
+    from service.ros2_bag import BagError, BagWriter, SampleBagWriter
+
+    if os.path.exists(path.rstrip("/").rstrip(os.sep) or path):
+        raise FileExistsError(path)
+    if force:
+        raise BagError(f"{path}: --force does not apply to bags: a bag is never overwritten")
+    dev = open_device(url)
+    try:
+        bag = BagWriter(path)
+        writer = _StampedBag(SampleBagWriter(bag))
+        try:
+            summary.ended_by = _loop(dev, writer, duration_s, stop, summary)
+            bag.close()
+        except BaseException:
+            bag.abort()
+            raise
+    finally:
+        dev.close()
+        summary.stats = dev.stats
+    return summary
+
+
+class _StampedBag:
+    """``writer.write(sample)`` of :func:`_loop` for a bag: the sample time as the stamp."""
+
+    def __init__(self, w):
+        self._w = w
+
+    def write(self, s) -> None:
+        self._w.write(s, s.t_s)
 
 
 def _loop(dev: Device, writer: RecordingWriter, duration_s: float | None, stop: threading.Event,
@@ -104,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         "m/s^2, uT, deg C). Ctrl-C or SIGTERM end it cleanly.",
     )
     ap.add_argument("url", metavar="DEVICE_URL", help="device URL, e.g. vn100:///dev/ttyUSB0 or sim://?realtime=0")
-    ap.add_argument("-o", "--output", required=True, metavar="FILE.csv", help="recording to write")
+    ap.add_argument("-o", "--output", required=True, metavar="FILE.csv",
+                    help="recording to write (FILE.mcap or DIR/: a rosbag2 bag)")
     ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of data")
     ap.add_argument("--force", action="store_true", help="overwrite FILE.csv if it exists")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -123,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceUrlError as e:
         print(f"ahrs-record: {e}", file=sys.stderr)
         return 2
+    except ValueError as e:  # service.ros2_bag.BagError: a bag that cannot be written
+        print(f"ahrs-record: {e}", file=sys.stderr)
+        return 1
     except FileExistsError:
         print(f"ahrs-record: {args.output} exists (use --force to overwrite)", file=sys.stderr)
         return 1

@@ -6,7 +6,13 @@
                 [--location LAT,LON,ALT_M] [--date YYYY-MM-DD]
     ahrs-replay --list-profiles
 
-INPUT is the replay format (``drivers.recording``). OUTPUT has one row per input row:
+INPUT is the replay format (``drivers.recording``), or a rosbag2 recording (a directory,
+or a ``.mcap`` / ``.db3`` file) whose ``sensor_msgs/Imu`` and ``sensor_msgs/MagneticField``
+topics are read (``--imu-topic``, ``--mag-topic``; by default the bag's only topic of each
+type), converted from ENU/FLU and tesla (:mod:`service.ros2_bag`). OUTPUT ``X.mcap`` (one
+MCAP file) or ``X/`` (a rosbag2 directory) is a bag with the filter's output as ``Imu`` on
+``/imu/data`` and the compensated field on ``/imu/mag`` (:class:`service.ros2_bag.RecordBagSink`);
+any other OUTPUT is a CSV with one row per input row:
 ``t,qw,qx,qy,qz,yaw_deg,pitch_deg,roll_deg,heading_deg,cal_status,mag_disturbed,
 sigma_n_deg,sigma_e_deg,sigma_d_deg``; the attitude cells are empty before the filter is
 initialised. ``heading_deg`` is the true heading when a location is known, else the
@@ -32,6 +38,7 @@ it).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import os
 import sys
@@ -49,6 +56,7 @@ from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
 from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
 from service.output import Mounting, OutputPipeline
+from service.ros2_bag import BagError, BagSampleReader, BagWriter, RecordBagSink, is_bag_output, is_bag_path
 
 __all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
 
@@ -238,20 +246,41 @@ def replay(args: argparse.Namespace) -> int:
     if start is not None:
         f.load_calibration(start.calibration, field_uT=start.field_uT, bank=start.bank)
     pipeline = OutputPipeline(setup.device.name if setup.device is not None else "replay", mounting)
-    with open(args.input, "rb") as fin, \
-            atomic_text_writer(args.output, newline="") as fout:
-        reader = RecordingReader(fin, name=args.input, limits=DEFAULT_LIMITS)
-        sink = ReplayCsvWriter(fout)
-        for s in reader:
-            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
-            sink.write(pipeline.step(s, out))
-        sink.close()
+    with contextlib.ExitStack() as stack:
+        if is_bag_path(args.input):  # rosbag2 input: Imu / MagneticField topics
+            reader = BagSampleReader(args.input, imu_topic=args.imu_topic, mag_topic=args.mag_topic)
+            print(f"ahrs-replay: bag {args.input}: Imu from {reader.imu_topic}, MagneticField from "
+                  f"{reader.mag_topic or '(none)'}", file=sys.stderr)
+        else:
+            if args.imu_topic or args.mag_topic:
+                raise _UsageError("--imu-topic/--mag-topic are for rosbag2 input (a directory, .mcap or .db3)")
+            reader = RecordingReader(stack.enter_context(open(args.input, "rb")), name=args.input,
+                                     limits=DEFAULT_LIMITS)
+        bag = BagWriter(args.output) if is_bag_output(args.output) else None
+        if bag is not None:
+            sink = RecordBagSink(bag, settings=setup.settings)
+        else:
+            sink = ReplayCsvWriter(stack.enter_context(atomic_text_writer(args.output, newline="")))
+        try:
+            for s in reader:
+                out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
+                sink.write(pipeline.step(s, out))
+            sink.close()
+        except BaseException:
+            if bag is not None:
+                bag.abort()  # no partial bag is left
+            raise
     rows = sink.rows
     st = reader.stats
     est = f.calibration_estimate()
-    print(f"ahrs-replay: {rows} rows -> {args.output}; non-finite cells treated as not sampled: "
-          f"{st.nonfinite_cells}; partial sensor triples: {st.partial_triples}; absurd readings treated as not "
-          f"sampled: {st.absurd_triples}; filter: {f.stats}", file=sys.stderr)
+    if isinstance(reader, BagSampleReader):
+        inputs = (f"Imu messages {st.imu_messages}, MagneticField messages {st.mag_messages}; quantities not "
+                  f"provided: {st.not_provided}; non-finite readings: {st.nonfinite_triples}; absurd readings: "
+                  f"{st.absurd_triples}; undecodable messages: {st.undecodable}")
+    else:
+        inputs = (f"non-finite cells treated as not sampled: {st.nonfinite_cells}; partial sensor triples: "
+                  f"{st.partial_triples}; absurd readings treated as not sampled: {st.absurd_triples}")
+    print(f"ahrs-replay: {rows} rows -> {args.output}; {inputs}; filter: {f.stats}", file=sys.stderr)
     print(f"ahrs-replay: calibration status {est.status.name} ({est.learning}: {est.status_reason}), b = "
           f"{[round(float(x), 3) for x in est.b_uT]} uT, field {est.field_uT} uT, magnetometer lag "
           f"{1000.0 * f.mag_delay_s:.1f} ms, {len(f.calibration_bank)} stored calibration(s)", file=sys.stderr)
@@ -283,8 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ahrs-replay", description="Run the AHRS filter offline over a recording.",
                 epilog="Settings: FilterSettings defaults < profile < the config device's filter keys < --set. "
                        "Exit codes: 0 done, 2 bad arguments, config or input, 3 calibration file error.")
-    p.add_argument("input", nargs="?", help="recording CSV (t,gx,gy,gz,ax,ay,az,mx,my,mz[,temp])")
-    p.add_argument("-o", "--output", help="output CSV, one row per input row (required)")
+    p.add_argument("input", nargs="?", help="recording CSV (t,gx,gy,gz,ax,ay,az,mx,my,mz[,temp]), or a rosbag2 "
+                                            "directory, .mcap or .db3")
+    p.add_argument("-o", "--output", help="output CSV, one row per input row (required); X.mcap or X/ writes a bag")
+    p.add_argument("--imu-topic", help="rosbag2 input: the sensor_msgs/Imu topic (default: the only one)")
+    p.add_argument("--mag-topic", help="rosbag2 input: the sensor_msgs/MagneticField topic (default: the only one)")
     p.add_argument("--config", help="the daemon's TOML: filter settings, location and calibration of one device")
     p.add_argument("--device-name", help="the config's device to take (default: the first)")
     p.add_argument("--profile", help=f"filter profile ({', '.join(PROFILES)}; see --list-profiles)")
@@ -310,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.input is None or args.output is None:
             raise _UsageError("INPUT and -o OUTPUT are required")
         return replay(args)
-    except (_UsageError, ConfigError, RecordingError, OSError) as e:
+    except (_UsageError, ConfigError, RecordingError, BagError, OSError) as e:
         print(f"ahrs-replay: {e}", file=sys.stderr)
         return 2
 
