@@ -16,9 +16,10 @@ The conversion is made here, once, at the edge:
 
 Messages (``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField``), CDR little-endian
 with the encapsulation header ``00 01 00 00``, packed here with ``struct``
-(:class:`ImuPacker`, :class:`MagPacker`): the layout is fixed but for ``frame_id``, and
-a packer costs about a third of ``rosbags``' serialiser; the tests decode our bytes with
-``rosbags``' type store and compare them byte for byte with what it serialises.
+(:class:`ImuPacker`, :class:`MagPacker`): the layout is fixed but for ``frame_id``, so the
+constant parts are packed once and no message objects are built per sample; the tests
+decode our bytes with ``rosbags``' type store and compare them byte for byte with what it
+serialises.
 
 * ``Imu``: orientation (ENU/FLU), its covariance as above; angular velocity with the
   filter's gyro bias removed, its covariance ``diag(gyro_var)``; linear acceleration (the
@@ -40,7 +41,6 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
 
 __all__ = [
     "IMU_TYPE",
@@ -55,7 +55,6 @@ __all__ = [
     "stamp_sec_nanosec",
     "ImuPacker",
     "MagPacker",
-    "ImuValues",
     "StampMapper",
 ]
 
@@ -67,8 +66,17 @@ MAG_TYPE_HASH = "RIHS01_e80f32f56a20486c9923008fc1a1db07bbb273cbbf6a5b3bfa00835e
 CDR_LE_HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian, no options
 
 _S = 1.0 / math.sqrt(2.0)
+_RAD = math.pi / 180.0
 _NOT_PROVIDED = (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 _ZERO3 = (0.0, 0.0, 0.0)
+_ZERO9 = (0.0,) * 9
+
+
+def _floats(v) -> list:
+    """A numpy array's or a sequence's values as Python numbers (``tolist`` is the fast path;
+    ``struct`` refuses what is not a number)."""
+    tl = getattr(v, "tolist", None)
+    return tl() if tl is not None else [float(c) for c in v]
 
 
 def dds_type_name(ros_type: str) -> str:
@@ -83,7 +91,7 @@ def dds_type_name(ros_type: str) -> str:
 def quat_ned_frd_to_enu_flu(q_wxyz) -> tuple[float, float, float, float]:
     """Body FRD -> world NED ``[w, x, y, z]`` to body FLU -> world ENU, as ``(x, y, z, w)``
     (geometry_msgs' field order); scalar part kept >= 0."""
-    w, x, y, z = (float(c) for c in q_wxyz)
+    w, x, y, z = _floats(q_wxyz)
     qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
     if qw < 0.0:
         qw, qx, qy, qz = -qw, -qx, -qy, -qz
@@ -132,22 +140,14 @@ def _header_tail(frame_id: str) -> tuple[bytes, int]:
 
 
 _STAMP = struct.Struct("<iI")
-_IMU_BODY = struct.Struct("<4d9d3d9d3d9d")
+_V3 = struct.Struct("<3d")
+_Q = struct.Struct("<4d")
+_COV9 = struct.Struct("<9d")
+_QCOV = struct.Struct("<4dd24xd24xd")  # the quaternion, then a diagonal 3x3 (24 zero bytes: three 0.0 between)
 _MAG_BODY = struct.Struct("<3d9d")
-
-
-@dataclass(frozen=True, slots=True)
-class ImuValues:
-    """One Imu message's content in ROS frames (ENU/FLU), for tests and the bag reader."""
-
-    stamp_s: float
-    frame_id: str
-    orientation_xyzw: tuple[float, float, float, float]
-    orientation_covariance: tuple[float, ...]
-    angular_velocity: tuple[float, float, float]
-    angular_velocity_covariance: tuple[float, ...]
-    linear_acceleration: tuple[float, float, float]
-    linear_acceleration_covariance: tuple[float, ...]
+_ZERO_COV = _COV9.pack(*_ZERO9)
+_NOT_PROVIDED_VEC = _V3.pack(*_ZERO3) + _COV9.pack(*_NOT_PROVIDED)
+_NO_ORIENTATION = _Q.pack(0.0, 0.0, 0.0, 1.0) + _COV9.pack(*_NOT_PROVIDED)
 
 
 class ImuPacker:
@@ -155,7 +155,8 @@ class ImuPacker:
 
     ``gyro_var_rad2_s2`` and ``accel_var_m2_s4`` are the diagonal variances put in the
     angular velocity and linear acceleration covariances (None: unknown, all zeros, as the
-    message documentation says for an unknown covariance).
+    message documentation says for an unknown covariance). The constant parts (header
+    tail, those covariances) are packed once.
     """
 
     def __init__(self, frame_id: str, gyro_var_rad2_s2: float | None = None, accel_var_m2_s4: float | None = None):
@@ -163,37 +164,34 @@ class ImuPacker:
         self._tail, _ = _header_tail(frame_id)
         gv = 0.0 if gyro_var_rad2_s2 is None else float(gyro_var_rad2_s2)
         av = 0.0 if accel_var_m2_s4 is None else float(accel_var_m2_s4)
-        self._gyro_cov = (gv, 0.0, 0.0, 0.0, gv, 0.0, 0.0, 0.0, gv)
-        self._accel_cov = (av, 0.0, 0.0, 0.0, av, 0.0, 0.0, 0.0, av)
+        self._gyro_cov = _COV9.pack(gv, 0.0, 0.0, 0.0, gv, 0.0, 0.0, 0.0, gv)
+        self._accel_cov = _COV9.pack(av, 0.0, 0.0, 0.0, av, 0.0, 0.0, 0.0, av)
 
     def pack(self, stamp_s: float, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
         """The message from the project's frames: attitude FRD -> NED ``[w, x, y, z]``,
         its 1-sigma about north, east, down (deg), body rate (bias removed) and specific
-        force in FRD, each None when not provided."""
+        force in FRD, each None when not provided (arrays or sequences of 3 or 4 floats)."""
         sec, nsec = stamp_sec_nanosec(stamp_s)
         if quat_wxyz_ned_frd is None:
-            q = (0.0, 0.0, 0.0, 1.0)
-            qcov = _NOT_PROVIDED
+            orient = _NO_ORIENTATION
         else:
             q = quat_ned_frd_to_enu_flu(quat_wxyz_ned_frd)
             if sigma_ned_deg is None:
-                qcov = (0.0,) * 9
+                orient = _Q.pack(*q) + _ZERO_COV
             else:
-                r = math.pi / 180.0
-                vn = (float(sigma_ned_deg[0]) * r) ** 2
-                ve = (float(sigma_ned_deg[1]) * r) ** 2
-                vd = (float(sigma_ned_deg[2]) * r) ** 2
-                qcov = (ve, 0.0, 0.0, 0.0, vn, 0.0, 0.0, 0.0, vd)
+                sn, se, sd = _floats(sigma_ned_deg)
+                orient = _QCOV.pack(*q, (se * _RAD) ** 2, (sn * _RAD) ** 2, (sd * _RAD) ** 2)
         if gyro_frd_rad_s is None:
-            w, wcov = _ZERO3, _NOT_PROVIDED
+            w = _NOT_PROVIDED_VEC
         else:
-            w, wcov = (float(gyro_frd_rad_s[0]), -float(gyro_frd_rad_s[1]), -float(gyro_frd_rad_s[2])), self._gyro_cov
+            gx, gy, gz = _floats(gyro_frd_rad_s)
+            w = _V3.pack(gx, -gy, -gz) + self._gyro_cov
         if accel_frd_m_s2 is None:
-            a, acov = _ZERO3, _NOT_PROVIDED
+            a = _NOT_PROVIDED_VEC
         else:
-            a, acov = (float(accel_frd_m_s2[0]), -float(accel_frd_m_s2[1]), -float(accel_frd_m_s2[2])), self._accel_cov
-        return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail,
-                         _IMU_BODY.pack(*q, *qcov, *w, *wcov, *a, *acov)))
+            ax, ay, az = _floats(accel_frd_m_s2)
+            a = _V3.pack(ax, -ay, -az) + self._accel_cov
+        return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail, orient, w, a))
 
 
 class MagPacker:
@@ -208,7 +206,8 @@ class MagPacker:
 
     def pack(self, stamp_s: float, mag_frd_uT) -> bytes:
         sec, nsec = stamp_sec_nanosec(stamp_s)
-        m = (float(mag_frd_uT[0]) * 1e-6, -float(mag_frd_uT[1]) * 1e-6, -float(mag_frd_uT[2]) * 1e-6)
+        mx, my, mz = _floats(mag_frd_uT)
+        m = (mx * 1e-6, -my * 1e-6, -mz * 1e-6)
         return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail, _MAG_BODY.pack(*m, *self._cov)))
 
 

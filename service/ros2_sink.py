@@ -217,6 +217,9 @@ class Ros2DeviceSink:
         t = record.t_s
         if self._rate_n < RATE_SAMPLES and self._settings is not None:
             self._gyro_rate(t)
+        if self._period is None:  # every record: the fast path
+            self.queue.put((record, True, record.sample.mag_uT is not None))
+            return
         due, self._next_t = self._due(t, self._next_t)
         mag_due = False
         if record.sample.mag_uT is not None:
