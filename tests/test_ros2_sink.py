@@ -175,3 +175,41 @@ def test_the_ros2_modules_take_only_the_types_and_quaternions_of_the_core():
             for n in names:
                 if n.split(".")[0] == "ahrs":
                     assert n in ("ahrs.types", "ahrs.quat"), f"{path.name} imports {n}"
+
+
+def _zsession(mode: str, listen: list[str], connect: list[str]) -> zenoh.Session:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    return zenoh.open(c)
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_through_a_router_as_rmw_zenohd_runs_it(tmp_path, mode):
+    # a Zenoh router in the role of rmw_zenohd, a ROS-node-like peer connected to it (as
+    # rmw_zenoh's sessions are), and ahrsd connected to the router as a client or a peer
+    rport, dport = free_port(), free_port()
+    text = daemon_config_text(dport, str(tmp_path / "state"),
+                              [{"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=1"}],
+                              extra="\n[ros2]\nenabled = true\n")
+    listen = f'listen = ["tcp/127.0.0.1:{dport}"]' if mode == "peer" else "listen = []"
+    text = text.replace('mode = "peer"', f'mode = "{mode}"\nconnect = ["tcp/127.0.0.1:{rport}"]').replace(
+        f'listen = ["tcp/127.0.0.1:{dport}"]', listen)
+    (tmp_path / "ahrs.toml").write_text(text)
+    cfg = load_config(tmp_path / "ahrs.toml")
+    got: list[bytes] = []
+    with _zsession("router", [f"tcp/127.0.0.1:{rport}"], []) as router, \
+            _zsession("peer", [], [f"tcp/127.0.0.1:{rport}"]) as node:
+        sub = node.declare_subscriber(IMU_KEY, lambda s: got.append(s.attachment.to_bytes()))
+        tokens: list[str] = []
+        lsub = node.liveliness().declare_subscriber("@ros2_lv/0/**", lambda s: tokens.append(str(s.key_expr)),
+                                                    history=True)
+        with running(cfg):
+            assert wait_until(lambda: len(got) >= 50, 8.0)
+            assert wait_until(lambda: any("/MP/" in t and "%imu0%imu%data" in t for t in tokens), 3.0)
+        sub.undeclare()
+        lsub.undeclare()
+        assert router is not None
+    assert all(len(a) == 33 for a in got)
