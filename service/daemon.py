@@ -2,9 +2,10 @@
 
 :class:`Daemon` composes, per device, a driver and the filter (:class:`DeviceWorker`, one
 thread each), the Zenoh entities (:class:`DeviceChannel`, one publisher thread each), the
-calibration files (:class:`CalibrationStore`, written by one :class:`BackgroundSaver`) and
-optionally a Rerun sink; the Zenoh channel and the Rerun sink are both
-:class:`service.output.Sink` s, fed by the worker's one output pipeline. :func:`run` is the
+calibration files (:class:`CalibrationStore`, written by one :class:`BackgroundSaver`),
+optionally a Rerun sink and, with ``[ros2] enabled``, a ROS 2 sink on the same Zenoh
+session (:mod:`service.ros2_sink`); the Zenoh channel, the Rerun sink and the ROS 2 sink are
+all :class:`service.output.Sink` s, fed by the worker's one output pipeline. :func:`run` is the
 whole life of the daemon, callable from tests; :mod:`service.daemon_cli` only parses
 arguments and installs signal handlers.
 
