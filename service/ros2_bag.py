@@ -30,9 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import functools
+
 import numpy as np
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.typesys import Stores, get_typestore
 
 from drivers.base import DEFAULT_LIMITS, SanityLimits
 from drivers.sample import Sample
@@ -43,8 +43,22 @@ from service.ros2_msgs import IMU_TYPE, MAG_TYPE, ImuPacker, MagPacker
 __all__ = ["BagError", "BagStats", "BagSampleReader", "BagWriter", "RecordBagSink", "SampleBagWriter", "is_bag_path",
            "is_bag_output", "bag_topics"]
 
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 SAME_STAMP_S = 1e-6
+
+
+@functools.cache
+def typestore():
+    """rosbags' ROS 2 Jazzy type store (imported on first use: rosbags takes about a second
+    to import, which a CSV replay does not pay)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _reader_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.rosbag2 import ReaderError
+
+    return (ReaderError, FileNotFoundError, OSError)
 
 
 class BagError(ValueError):
@@ -74,11 +88,13 @@ class BagStats:
     undecodable: int = 0  # messages rosbags could not decode
 
 
-def _open(path: str | os.PathLike) -> Reader:
+def _open(path: str | os.PathLike):
+    from rosbags.rosbag2 import Reader
+
     try:
         r = Reader(Path(path))
         r.open()
-    except (ReaderError, FileNotFoundError, OSError) as e:
+    except _reader_errors() as e:
         raise BagError(f"{path}: not a readable rosbag2 recording: {e}") from None
     except Exception as e:  # noqa: BLE001 - a damaged file: one clear error, not a traceback
         raise BagError(f"{path}: not a readable rosbag2 recording: {type(e).__name__}: {e}") from None
@@ -139,11 +155,12 @@ class BagSampleReader:
 
     def _messages(self) -> Iterator[tuple[float, dict]]:
         r = _open(self.path)
+        ts = typestore()
         try:
             conns = [c for c in r.connections if c.topic in (self.imu_topic, self.mag_topic)]
             for conn, log_ns, raw in r.messages(connections=conns):
                 try:
-                    m = TYPESTORE.deserialize_cdr(raw, conn.msgtype)
+                    m = ts.deserialize_cdr(raw, conn.msgtype)
                 except Exception:  # noqa: BLE001 - a damaged message is a counted drop
                     self.stats.undecodable += 1
                     continue
@@ -158,7 +175,7 @@ class BagSampleReader:
                 else:
                     self.stats.mag_messages += 1
                     yield t, {"mag_uT": self._vec(m.magnetic_field, "mag_uT", 1e6, m.magnetic_field_covariance)}
-        except ReaderError as e:
+        except _reader_errors() as e:
             raise BagError(f"{self.path}: {e}") from None
         finally:
             r.close()
@@ -185,6 +202,9 @@ class BagWriter:
     """Write Imu and MagneticField CDR messages (already packed) into a new bag."""
 
     def __init__(self, path: str | os.PathLike, imu_topic: str = "/imu/data", mag_topic: str | None = "/imu/mag"):
+        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+
+        self._writer_error = WriterError
         self.target = Path(path)
         if self.target.exists():
             raise BagError(f"{path}: exists; a bag is never overwritten")
@@ -201,8 +221,8 @@ class BagWriter:
         try:
             self.writer = Writer(bag_dir, version=9, storage_plugin=StoragePlugin.MCAP)
             self.writer.open()
-            self.imu = self.writer.add_connection(imu_topic, IMU_TYPE, typestore=TYPESTORE)
-            self.mag = (self.writer.add_connection(mag_topic, MAG_TYPE, typestore=TYPESTORE)
+            self.imu = self.writer.add_connection(imu_topic, IMU_TYPE, typestore=typestore())
+            self.mag = (self.writer.add_connection(mag_topic, MAG_TYPE, typestore=typestore())
                         if mag_topic is not None else None)
         except (WriterError, OSError) as e:
             self._cleanup()
@@ -230,7 +250,7 @@ class BagWriter:
             if self.single_file:
                 inner = self._bag_dir / f"{self._bag_dir.name}.mcap"
                 os.replace(inner, self.target)
-        except (WriterError, OSError) as e:
+        except (self._writer_error, OSError) as e:
             self._cleanup()
             raise BagError(f"{self.target}: cannot write a bag: {e}") from None
         finally:
