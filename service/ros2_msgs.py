@@ -144,7 +144,6 @@ _V3 = struct.Struct("<3d")
 _Q = struct.Struct("<4d")
 _COV9 = struct.Struct("<9d")
 _QCOV = struct.Struct("<4dd24xd24xd")  # the quaternion, then a diagonal 3x3 (24 zero bytes: three 0.0 between)
-_MAG_BODY = struct.Struct("<3d9d")
 _ZERO_COV = _COV9.pack(*_ZERO9)
 _NOT_PROVIDED_VEC = _V3.pack(*_ZERO3) + _COV9.pack(*_NOT_PROVIDED)
 _NO_ORIENTATION = _Q.pack(0.0, 0.0, 0.0, 1.0) + _COV9.pack(*_NOT_PROVIDED)
@@ -155,8 +154,9 @@ class ImuPacker:
 
     ``gyro_var_rad2_s2`` and ``accel_var_m2_s4`` are the diagonal variances put in the
     angular velocity and linear acceleration covariances (None: unknown, all zeros, as the
-    message documentation says for an unknown covariance). The constant parts (header
-    tail, those covariances) are packed once.
+    message documentation says for an unknown covariance). One ``struct`` per frame id
+    packs a whole message in one call, the constant parts (encapsulation, frame id, those
+    covariances) given as bytes.
     """
 
     def __init__(self, frame_id: str, gyro_var_rad2_s2: float | None = None, accel_var_m2_s4: float | None = None):
@@ -166,11 +166,27 @@ class ImuPacker:
         av = 0.0 if accel_var_m2_s4 is None else float(accel_var_m2_s4)
         self._gyro_cov = _COV9.pack(gv, 0.0, 0.0, 0.0, gv, 0.0, 0.0, 0.0, gv)
         self._accel_cov = _COV9.pack(av, 0.0, 0.0, 0.0, av, 0.0, 0.0, 0.0, av)
+        # encapsulation, stamp, frame id; quaternion and diagonal covariance; rate and its
+        # covariance; acceleration and its covariance
+        self._full = struct.Struct(f"<4siI{len(self._tail)}s4dd24xd24xd3d72s3d72s")
 
     def pack(self, stamp_s: float, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
         """The message from the project's frames: attitude FRD -> NED ``[w, x, y, z]``,
         its 1-sigma about north, east, down (deg), body rate (bias removed) and specific
         force in FRD, each None when not provided (arrays or sequences of 3 or 4 floats)."""
+        if quat_wxyz_ned_frd is None or sigma_ned_deg is None or gyro_frd_rad_s is None or accel_frd_m_s2 is None:
+            return self._pack_partial(stamp_s, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2)
+        sec, nsec = stamp_sec_nanosec(stamp_s)
+        qx, qy, qz, qw = quat_ned_frd_to_enu_flu(quat_wxyz_ned_frd)
+        sn, se, sd = _floats(sigma_ned_deg)
+        gx, gy, gz = _floats(gyro_frd_rad_s)
+        ax, ay, az = _floats(accel_frd_m_s2)
+        return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
+                               (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, self._gyro_cov, ax, -ay, -az,
+                               self._accel_cov)
+
+    def _pack_partial(self, stamp_s, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
+        """A message with some quantity not provided (or an orientation without sigma)."""
         sec, nsec = stamp_sec_nanosec(stamp_s)
         if quat_wxyz_ned_frd is None:
             orient = _NO_ORIENTATION
@@ -202,13 +218,13 @@ class MagPacker:
         self.frame_id = frame_id
         self._tail, _ = _header_tail(frame_id)
         v = 0.0 if mag_var_T2 is None else float(mag_var_T2)
-        self._cov = (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
+        self._cov = _COV9.pack(v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
+        self._full = struct.Struct(f"<4siI{len(self._tail)}s3d72s")
 
     def pack(self, stamp_s: float, mag_frd_uT) -> bytes:
         sec, nsec = stamp_sec_nanosec(stamp_s)
         mx, my, mz = _floats(mag_frd_uT)
-        m = (mx * 1e-6, -my * 1e-6, -mz * 1e-6)
-        return b"".join((CDR_LE_HEADER, _STAMP.pack(sec, nsec), self._tail, _MAG_BODY.pack(*m, *self._cov)))
+        return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, mx * 1e-6, -my * 1e-6, -mz * 1e-6, self._cov)
 
 
 class StampMapper:
