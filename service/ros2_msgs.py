@@ -231,11 +231,14 @@ class StampMapper:
     """Sample time to wall-clock time for ``header.stamp``.
 
     ``offset = host_unix_s - t_s`` is smallest for the sample read with the least delay,
-    so the mapping keeps the smallest offset seen, let up by ``drift_per_s`` (200 ppm) per
-    second of sample time so that a device clock running slow against the host is
-    followed, and starts again from the current sample when the two disagree by more than
-    ``resync_s`` (a device reset, a time jump). Without a host time (offline replays) the
-    stamp is the sample time itself. No clock is read here: the record carries its host time.
+    so the mapping follows the smallest offset seen: it rises by at most ``drift_per_s``
+    (200 ppm) per second of sample time (a device clock running slow against the host is
+    followed), and falls by at most half a sample interval per sample, so that stamps keep
+    increasing even through a batch of samples read at once (which share one host time:
+    the last of them carries the least delay). When the two disagree by more than
+    ``resync_s`` (a device reset, a time jump) it starts again from the current sample.
+    Without a host time (offline replays) the stamp is the sample time itself. No clock is
+    read here: the record carries its host time.
     """
 
     __slots__ = ("drift_per_s", "resync_s", "_offset", "_t_prev")
@@ -249,11 +252,13 @@ class StampMapper:
     def stamp(self, t_s: float, host_unix_s: float | None) -> float:
         if host_unix_s is None:
             return float(t_s)
-        d = float(host_unix_s) - float(t_s)
-        off = self._offset
-        if off is None or self._t_prev is None or t_s < self._t_prev or abs(d - off) > self.resync_s:
+        t = float(t_s)
+        d = float(host_unix_s) - t
+        off, tp = self._offset, self._t_prev
+        if off is None or tp is None or t <= tp or abs(d - off) > self.resync_s:
             off = d
         else:
-            off = min(off + self.drift_per_s * (t_s - self._t_prev), d)
-        self._offset, self._t_prev = off, float(t_s)
-        return float(t_s) + off
+            dt = t - tp
+            off = max(min(off + self.drift_per_s * dt, d), off - 0.5 * dt)
+        self._offset, self._t_prev = off, t
+        return t + off

@@ -120,10 +120,14 @@ class Ros2Topic:
                                           node.qos)
         self.gid = gid_of(self.token_key)
         self.seq = 0
-        cc = zenoh.CongestionControl.DROP  # keep-last history: rmw_zenoh drops under congestion too
+        # as rmw_zenoh maps the QoS: keep-last history drops under congestion (never blocks),
+        # best effort uses Zenoh's best-effort reliability (a reliable link still delivers)
+        opts = {"congestion_control": zenoh.CongestionControl.DROP,
+                "reliability": (zenoh.Reliability.BEST_EFFORT if node.cfg.qos.reliability == "best_effort"
+                                else zenoh.Reliability.RELIABLE)}
         s = node.session
-        self.pub = s.declare_publisher(self.key, congestion_control=cc) if node.rmw else None
-        self.bridge_pub = s.declare_publisher(self.bridge_key, congestion_control=cc) if node.bridge else None
+        self.pub = s.declare_publisher(self.key, **opts) if node.rmw else None
+        self.bridge_pub = s.declare_publisher(self.bridge_key, **opts) if node.bridge else None
         self.token: Any = None
 
     def put(self, payload: bytes) -> None:

@@ -153,3 +153,18 @@ def test_stamp_mapping_keeps_the_least_delayed_offset_and_resyncs():
         assert s - (base + t) == pytest.approx(0.001, abs=1e-5)
     # a device reset (time back to 0) starts over from the current sample
     assert sm.stamp(0.0, base + 100.0) == pytest.approx(base + 100.0)
+
+
+def test_stamps_increase_through_batches_read_at_once():
+    sm = StampMapper()
+    base = 1.7e9
+    stamps, ts = [], []
+    for k in range(40):  # 200 Hz, read in batches of 8 (one host time each, 2 ms after the last)
+        t = k * 0.005
+        host = base + (k // 8 * 8 + 7) * 0.005 + 0.002
+        stamps.append(sm.stamp(t, host))
+        ts.append(t)
+    steps = np.diff(stamps)
+    assert np.all(steps >= 0.0025 - 1e-6)  # at least half the sample interval (doubles near 1.7e9 s: 0.24 us)
+    # after a few batches the offset is the least delayed sample's: the batch's last, 2 ms
+    assert stamps[-1] - (base + ts[-1]) == pytest.approx(0.002, abs=1e-6)

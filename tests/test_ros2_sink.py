@@ -128,8 +128,12 @@ def test_liveliness_tokens_pass_rmw_zenohs_validation_and_leave_when_streaming_s
         assert all(p.qos.reliability == 2 and p.qos.depth == 10 and p.qos.durability == 2 for p in pubs.values())
         assert len({p.entity_id for p in pubs.values()}) == 4 and all(p.node_id == "0" for p in pubs.values())
         # imu0 ends after 2 s of data: its publisher tokens go, imu1's and the node's stay
-        gone = wait_until(lambda: {parse_liveliness_token(k).topic for k, e in events if e == "DELETE"}, 8.0)
-        assert gone == {"/robot1/imu0/imu/data", "/robot1/imu0/imu/mag"}
+        def gone() -> set:
+            return {parse_liveliness_token(k).topic for k, e in events if e == "DELETE"}
+
+        assert wait_until(lambda: len(gone()) >= 2, 8.0)
+        time.sleep(0.3)  # nothing else goes
+        assert gone() == {"/robot1/imu0/imu/data", "/robot1/imu0/imu/mag"}
         replies = [str(r.ok.key_expr) for r in sess.liveliness().get("@ros2_lv/3/**", timeout=2.0) if r.ok]
         live = {parse_liveliness_token(k).topic for k in replies}
         assert live == {None, "/robot1/imu1/imu/data", "/robot1/imu1/imu/mag"}
