@@ -322,6 +322,8 @@ class ZenohConfig:
 class RerunConfig:
     spec: str | None = None  # None: off ("off" in the file); "save:FILE.rrd" | "connect[:URL]" | "spawn[:PORT]"
     app_id: str = "ahrsd"
+    segment_mb: float = 32.0  # save: a new file each time the current one reaches this size
+    keep_segments: int = 16  # save: files kept (the current one included)
 
     def __post_init__(self) -> None:
         if self.spec is not None:
@@ -338,6 +340,8 @@ class RerunConfig:
                                            "(off, save:FILE.rrd, connect[:URL], spawn[:PORT])")
         if not isinstance(self.app_id, str) or not self.app_id:
             raise SettingError("app_id", f"must be a non-empty string, got {self.app_id!r}")
+        check_number(self, "segment_mb", 1.0, 100_000.0)
+        check_int(self, "keep_segments", 1, 10_000)
 
 
 @dataclass(frozen=True)
@@ -822,7 +826,8 @@ def config_to_dict(cfg: DaemonConfig, redact: bool = False) -> dict[str, Any]:
         "zenoh": zen,
         "commands": {"enabled": cfg.commands.enabled},
     }
-    out["rerun"] = {"spec": cfg.rerun.spec if cfg.rerun.spec is not None else "off", "app_id": cfg.rerun.app_id}
+    out["rerun"] = {"spec": cfg.rerun.spec if cfg.rerun.spec is not None else "off", "app_id": cfg.rerun.app_id,
+                    "segment_mb": cfg.rerun.segment_mb, "keep_segments": cfg.rerun.keep_segments}
     out["devices"] = [device_to_dict(d, cfg.state_dir) for d in cfg.devices]
     return out
 

@@ -111,9 +111,10 @@ class Daemon:
         rerun_text_fn = None
         if cfg.rerun.spec is not None:
             try:
-                from service.rerun_sink import RerunSink
+                from service.rerun_sink import RerunSettings, RerunSink
 
-                self.rerun = RerunSink(cfg.rerun.spec, app_id=cfg.rerun.app_id)
+                self.rerun = RerunSink(cfg.rerun.spec, app_id=cfg.rerun.app_id, settings=RerunSettings(
+                    segment_mb=cfg.rerun.segment_mb, keep_segments=cfg.rerun.keep_segments))
                 rerun_text_fn = self.rerun.log_text
             except ValueError as e:
                 raise StartupError(ExitCode.CONFIG, f"key 'rerun.spec': {e}") from None

@@ -76,6 +76,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import re
 import shutil
 import socket
@@ -131,6 +132,14 @@ class RerunSettings:
             logged this often.
         series_send_period_s: buffered rows are sent to Rerun this often (what a live
             viewer lags by at most; longer is cheaper).
+        segment_mb: a ``save:`` file is closed and a new one started when it reaches this
+            size (MB, 10^6 bytes); None: one file for the whole run. The Rerun SDK holds
+            about a third of what it has written to a file until that file is closed
+            (measured: 0.4 MB of resident memory per MB written), so this bounds the
+            daemon's memory as well as the disk.
+        keep_segments: files kept, the one being written included: ``PATH`` is the
+            current one, ``PATH.1`` (``NAME.1.rrd`` for ``NAME.rrd``) the previous, up to
+            ``keep_segments - 1``; older ones are deleted.
     """
 
     pose_rate_hz: float = 30.0
@@ -138,6 +147,8 @@ class RerunSettings:
     cloud_max_points: int = 2000
     ellipsoid_period_s: float = 2.0
     series_send_period_s: float = 2.0
+    segment_mb: float | None = 32.0
+    keep_segments: int = 16
 
     def __post_init__(self) -> None:
         for name in ("pose_rate_hz", "cloud_rate_hz", "ellipsoid_period_s", "series_send_period_s"):
@@ -147,6 +158,13 @@ class RerunSettings:
         n = self.cloud_max_points
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1_000_000:
             raise ValueError(f"RerunSettings.cloud_max_points must be an integer in [1, 1000000], got {n!r}")
+        mb = self.segment_mb
+        if mb is not None and (isinstance(mb, bool) or not isinstance(mb, (int, float)) or not math.isfinite(mb)
+                               or not 1.0 <= mb <= 100_000.0):
+            raise ValueError(f"RerunSettings.segment_mb must be None or a number in [1, 100000], got {mb!r}")
+        k = self.keep_segments
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 10_000:
+            raise ValueError(f"RerunSettings.keep_segments must be an integer in [1, 10000], got {k!r}")
 
 
 @dataclass(frozen=True)
@@ -425,7 +443,11 @@ class RerunSink:
         self._drops = Drops(Counters(("drops_nonfinite",)), log, "rerun")
         self.rows_sent = 0
         self._viewer: subprocess.Popen | None = None  # a viewer this sink started (spawn)
+        self.segments_started = 1  # files started (save: only; more than 1 once rotation began)
+        self._closers: list[threading.Thread] = []  # closing rotated-out segments
         self._rec = rr.RecordingStream(application_id=app_id, recording_id=recording_id)
+        # segments of one run share the recording id, so that the viewer merges them
+        self._app_id, self._recording_id = app_id, self._rec.get_recording_id()
         if self.spec.kind == "save":
             self._rec.save(self.spec.path)
         elif self.spec.kind == "connect":
@@ -478,6 +500,8 @@ class RerunSink:
                 self._rec.disconnect()
             except Exception as exc:
                 self._error("disconnect", exc)
+            for th in self._closers:
+                th.join(timeout=_FLUSH_TIMEOUT_S)
             if self._viewer is not None:
                 self._viewer.poll()  # reap it if the user closed it already; it is left running otherwise
 
@@ -548,11 +572,79 @@ class RerunSink:
                 # start a flush, without waiting: left to itself the SDK held what it had
                 # been sent (about 3 MB per sensor-minute with a file sink) until close
                 self._guarded("flush", self._flush_soon)
+                self._guarded("rotate", self._maybe_rotate)
             st.t_lo = t
             st.t_next = min(st.next_pose_t, st.next_cloud_t, st.next_ellipsoid_t, st.next_send_t)
 
     def _flush_soon(self) -> None:
         self._rec.flush(timeout_sec=0.0)
+
+    # -- segments (save: only) -------------------------------------------------------------
+    def segment_path(self, k: int) -> Path:
+        """The file of the k-th previous segment (0: the one being written)."""
+        path = self.spec.path
+        if k == 0:
+            return path
+        if path.suffix == ".rrd":
+            return path.with_name(f"{path.stem}.{k}.rrd")
+        return path.with_name(f"{path.name}.{k}")
+
+    def _maybe_rotate(self) -> None:
+        mb = self.settings.segment_mb
+        if self.spec.kind != "save" or mb is None:
+            return
+        try:
+            size = self.spec.path.stat().st_size
+        except OSError:
+            return
+        if size >= mb * 1e6:
+            self._rotate()
+
+    def _rotate(self) -> None:
+        """Close the current file and start a new one at the same path (older segments
+        shifted up by one, the oldest beyond ``keep_segments`` deleted). The new file
+        starts with the static entities and the blueprint, so each file opens alone; all
+        share the recording id, so the viewer merges the files it is given."""
+        keep = self.settings.keep_segments
+        for k in range(keep - 1, 0, -1):  # keep 1: no previous files at all
+            src = self.segment_path(k)
+            if k == keep - 1:
+                src.unlink(missing_ok=True)
+                continue
+            if src.exists():
+                os.replace(src, self.segment_path(k + 1))
+        old = self._rec
+        if keep > 1:
+            os.replace(self.spec.path, self.segment_path(1))  # the old stream writes on to the renamed file
+        else:
+            self.spec.path.unlink(missing_ok=True)
+        self._rec = rr.RecordingStream(application_id=self._app_id, recording_id=self._recording_id)
+        self._rec.save(self.spec.path)
+        self.segments_started += 1
+        for st in self._devices.values():
+            try:
+                self._log_static(st)
+            except Exception as exc:
+                self._error("static entities", exc)
+            st.last_expected = None  # its row is sent on change only: send it again in this file
+        try:
+            self._rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
+        except Exception as exc:
+            self._error("blueprint", exc)
+        # closing writes the old file's footer; off the device's thread
+        self._closers = [th for th in self._closers if th.is_alive()]
+        th = threading.Thread(target=self._close_stream, args=(old,), name="rerun-segment-close", daemon=True)
+        th.start()
+        self._closers.append(th)
+        log.info("Rerun sink: %s reached %.0f MB; segment %d started (previous in %s)", self.spec.path,
+                 self.settings.segment_mb, self.segments_started, self.segment_path(1) if keep > 1 else "none")
+
+    def _close_stream(self, rec: rr.RecordingStream) -> None:
+        try:
+            rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+            rec.disconnect()
+        except Exception as exc:
+            self._error("segment close", exc)
 
     def _guarded(self, what: str, fn, *args) -> None:
         try:

@@ -380,3 +380,50 @@ def test_what_is_sent_reaches_the_file_while_the_sink_runs(tmp_path):
     after = path.stat().st_size
     assert sink.errors == 0
     assert before_close >= 0.8 * after, (before_close, after)
+
+
+def test_save_rotates_into_segments_that_each_open_alone(tmp_path):
+    """Issue 10 item 9: the SDK holds about 0.4 MB of memory per MB written to a file until
+    that file is closed, so a long run's memory (and disk) is bounded by closing the file at
+    segment_mb and starting the next; keep_segments files are kept; each file has the static
+    entities and together they hold every pose row without a gap."""
+    path = tmp_path / "run.rrd"
+    settings = RerunSettings(pose_rate_hz=30.0, cloud_rate_hz=200.0, cloud_max_points=2000,
+                             ellipsoid_period_s=0.25, series_send_period_s=0.5, segment_mb=1.0, keep_segments=3)
+    sink = RerunSink(f"save:{path}", settings=settings)
+    feed(sink, OutputPipeline("imu0"), synthetic(40.0, 200.0))
+    sink.close()
+    assert sink.errors == 0
+    assert sink.segments_started >= 4  # so that the oldest were deleted
+    files = [path, tmp_path / "run.1.rrd", tmp_path / "run.2.rrd"]
+    assert all(f.exists() for f in files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f.name for f in files)
+    spans = []
+    for f in files:
+        assert f.stat().st_size < 3e6  # about segment_mb, plus what one send period adds
+        rows, static, _ = read_rrd(f)
+        assert static["/imu0/world"] >= 1 and static["/imu0/mag/raw"] >= 1  # each file opens alone
+        body = [t for t, _ in rows["/imu0/world/body"]]
+        assert body, f"{f.name} has no pose rows"
+        spans.append((min(body), max(body), body))
+    # oldest kept first: run.2, run.1, run; no pose rows lost between consecutive files
+    (a0, a1, ta), (b0, b1, tb), (c0, c1, tc) = spans[2], spans[1], spans[0]
+    assert a1 < b0 + 1e-9 and b1 < c0 + 1e-9
+    assert b0 - a1 < 2.5 / 30.0 and c0 - b1 < 2.5 / 30.0
+    assert c1 > 39.0
+
+
+def test_no_rotation_when_segment_mb_is_none(tmp_path):
+    path = tmp_path / "run.rrd"
+    settings = RerunSettings(cloud_rate_hz=200.0, ellipsoid_period_s=0.25, series_send_period_s=0.5, segment_mb=None)
+    with RerunSink(f"save:{path}", settings=settings) as sink:
+        feed(sink, OutputPipeline("imu0"), synthetic(20.0, 200.0))
+    assert sink.segments_started == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["run.rrd"]
+
+
+@pytest.mark.parametrize("bad", [{"segment_mb": 0.5}, {"segment_mb": math.inf}, {"segment_mb": True},
+                                 {"keep_segments": 0}, {"keep_segments": 2.0}])
+def test_segment_settings_are_checked(bad):
+    with pytest.raises(ValueError):
+        RerunSettings(**bad)
