@@ -444,10 +444,7 @@ class RerunSink:
         self.rows_sent = 0
         self._viewer: subprocess.Popen | None = None  # a viewer this sink started (spawn)
         self.segments_started = 1  # files started (save: only; more than 1 once rotation began)
-        self._closers: list[threading.Thread] = []  # closing rotated-out segments
         self._rec = rr.RecordingStream(application_id=app_id, recording_id=recording_id)
-        # segments of one run share the recording id, so that the viewer merges them
-        self._app_id, self._recording_id = app_id, self._rec.get_recording_id()
         if self.spec.kind == "save":
             self._rec.save(self.spec.path)
         elif self.spec.kind == "connect":
@@ -500,8 +497,6 @@ class RerunSink:
                 self._rec.disconnect()
             except Exception as exc:
                 self._error("disconnect", exc)
-            for th in self._closers:
-                th.join(timeout=_FLUSH_TIMEOUT_S)
             if self._viewer is not None:
                 self._viewer.poll()  # reap it if the user closed it already; it is left running otherwise
 
@@ -604,7 +599,8 @@ class RerunSink:
         """Close the current file and start a new one at the same path (older segments
         shifted up by one, the oldest beyond ``keep_segments`` deleted). The new file
         starts with the static entities and the blueprint, so each file opens alone; all
-        share the recording id, so the viewer merges the files it is given."""
+        are one recording (one stream, one recording id), so the viewer merges the files
+        it is given."""
         keep = self.settings.keep_segments
         for k in range(keep - 1, 0, -1):  # keep 1: no previous files at all
             src = self.segment_path(k)
@@ -613,12 +609,13 @@ class RerunSink:
                 continue
             if src.exists():
                 os.replace(src, self.segment_path(k + 1))
-        old = self._rec
         if keep > 1:
-            os.replace(self.spec.path, self.segment_path(1))  # the old stream writes on to the renamed file
+            os.replace(self.spec.path, self.segment_path(1))  # the file sink writes on to the renamed file
         else:
             self.spec.path.unlink(missing_ok=True)
-        self._rec = rr.RecordingStream(application_id=self._app_id, recording_id=self._recording_id)
+        # A new file sink on the same stream: the SDK flushes and closes the old one (its
+        # footer written) and frees what it held; a new RecordingStream per segment did
+        # not free everything (about 1 MB per segment stayed).
         self._rec.save(self.spec.path)
         self.segments_started += 1
         for st in self._devices.values():
@@ -631,20 +628,8 @@ class RerunSink:
             self._rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
         except Exception as exc:
             self._error("blueprint", exc)
-        # closing writes the old file's footer; off the device's thread
-        self._closers = [th for th in self._closers if th.is_alive()]
-        th = threading.Thread(target=self._close_stream, args=(old,), name="rerun-segment-close", daemon=True)
-        th.start()
-        self._closers.append(th)
         log.info("Rerun sink: %s reached %.0f MB; segment %d started (previous in %s)", self.spec.path,
                  self.settings.segment_mb, self.segments_started, self.segment_path(1) if keep > 1 else "none")
-
-    def _close_stream(self, rec: rr.RecordingStream) -> None:
-        try:
-            rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
-            rec.disconnect()
-        except Exception as exc:
-            self._error("segment close", exc)
 
     def _guarded(self, what: str, fn, *args) -> None:
         try:

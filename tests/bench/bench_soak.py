@@ -160,7 +160,10 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
         "rss_warm_mb": warm[0][1] if warm else None, "rss_end_mb": mem[-1][1] if mem else None,
         "growth_mb_per_h": slope, "published": published, "received": received,
         "p99_first_ms": percentile(lats[:third], 99) if lats else None, "p99_last_ms": percentile(lats[-third:], 99) if lats else None,
-        "attitude_received": len(lats), "rrd_mb": rrd.stat().st_size / 1e6 if rerun and rrd.exists() else None,
+        "attitude_received": len(lats),
+        # the file being written and the earlier segments kept beside it (rerun.segment_mb)
+        "rrd_mb": sum(f.stat().st_size for f in tmp.glob("soak*.rrd")) / 1e6 if rerun and rrd.exists() else None,
+        "rrd_files": len(list(tmp.glob("soak*.rrd"))) if rerun else None,
         "stderr_tail": err.strip().splitlines()[-3:],
     }
 
@@ -184,13 +187,14 @@ def main(argv=None) -> int:
             recs.append(p)
         print(f"recordings written in {time.monotonic() - t0:.0f} s ({sum(p.stat().st_size for p in recs) / 1e6:.0f} MB)\n")
         print("| Rerun | exit | simulated h per device | wall s | RSS after warm-up / end (MB) | growth (MB per simulated h) "
-              "| status pub / recv | calibration pub / recv | attitude recv | latency p99 first / last third (ms) | .rrd MB |")
+              "| status pub / recv | calibration pub / recv | attitude recv | latency p99 first / last third (ms) "
+              "| .rrd MB kept (files) |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for rerun in {"on": (True,), "off": (False,), "both": (False, True)}[args.rerun]:
             r = soak(recs, args.hours, args.rate, rerun, tmp)
             growth = "n/a" if r["growth_mb_per_h"] is None else f"{r['growth_mb_per_h']:+.2f}"
             lost = {k: r["published"][k] - r["received"][k] for k in r["published"]}
-            rrd = "-" if r["rrd_mb"] is None else f"{r['rrd_mb']:.0f}"
+            rrd = "-" if r["rrd_mb"] is None else f"{r['rrd_mb']:.0f} ({r['rrd_files']})"
             print(f"| {'on' if rerun else 'off'} | {r['exit']} | {r['sim_hours']:.2f} | {r['wall_s']:.0f} | "
                   f"{r['rss_warm_mb']:.0f} / {r['rss_end_mb']:.0f} | {growth} | "
                   f"{r['published']['status']} / {r['received']['status']} | "
