@@ -205,10 +205,11 @@ class AhrsFilter:
         qd[IDX.hard_iron] = settings.hard_iron_walk_uT_sqrt_s**2
         qd[IDX.soft_iron] = settings.soft_iron_walk_per_sqrt_s**2
         qd[IDX.field_dip] = math.radians(settings.field_dip_walk_deg_sqrt_s) ** 2
+        qd[IDX.hard_iron_tempco] = settings.hard_iron_tempco_walk_uT_per_C_sqrt_s**2
         self._q_diag_learning = qd
         self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
                       "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
-                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0}
+                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0}
         self.calibration_revision = 0
         self._health = CalibrationHealth()
         self._memory = CalibrationMemory()
@@ -242,6 +243,10 @@ class AhrsFilter:
         self._ref_t0: float | None = None
         self._estimate_cache: CalibrationEstimate | None = None
         self._estimate_t = -math.inf
+        # temperature: the latest reading, and its change not yet applied to b (k dT)
+        self._temp: float | None = None
+        self._pend_dT = 0.0
+        self._kT = np.zeros(3)  # the hard iron's temperature slope, uT/C
         P = np.zeros((IDX.dim, IDX.dim))
         P[IDX.attitude, IDX.attitude] = np.eye(3) * _INIT_ATTITUDE_SIGMA_RAD**2
         P[IDX.gyro_bias, IDX.gyro_bias] = np.eye(3) * self.settings.gyro_bias_init_sigma_rad_s**2
@@ -269,8 +274,16 @@ class AhrsFilter:
             self._status = CalStatus.GOOD if loaded else CalStatus.COARSE
         self._C = np.linalg.inv(self._D)
         P = self._ekf.P
+        k = IDX.hard_iron_tempco
+        # the slope is the sensor's: a new fit keeps it; a reset or a loaded calibration
+        # (whose own temperature model the daemon applies before the filter) starts anew
+        Pkk = P[k, k].copy()
         P[IDX.calibration, :] = 0.0
         P[:, IDX.calibration] = 0.0
+        if loaded or cal is None or not Pkk.any():
+            self._kT = np.zeros(3)
+            Pkk = np.eye(3) * self.settings.hard_iron_tempco_sigma_uT_per_C**2
+        P[k, k] = Pkk
         P[IDX.hard_iron, IDX.hard_iron] = np.eye(3) * b_sigma_uT**2
         P[IDX.soft_iron, IDX.soft_iron] = np.eye(6) * D_sigma**2
         dip_sigma_deg = _DIP_SIGMA_KNOWN_DEG if self._dip_known else _DIP_SIGMA_UNKNOWN_DEG
@@ -491,10 +504,14 @@ class AhrsFilter:
         gyro_rad_s=None,
         accel_m_s2=None,
         mag_uT=None,
+        temp_C: float | None = None,
     ) -> AhrsOutput | None:
         """Process one sample (any sensor may be None). Returns None until initialised.
 
         Non-finite sensor vectors count as "not sampled". ``t_s`` must be finite.
+        ``temp_C`` (the sensor's temperature, deg C, or None): its changes move the hard
+        iron by the learned slope (a non-finite one, or a jump beyond
+        ``max_temp_step_C``, moves nothing).
 
         Integrate the gyro; run the rest source (its own zero-rate update); when an update
         is due, predict the covariance, stack the rows of the accelerometer and
@@ -507,6 +524,8 @@ class AhrsFilter:
         accel = self._vec(accel_m_s2)
         mag = self._vec(mag_uT)
         self.stats["steps"] += 1
+        if temp_C is not None:
+            self._temperature(temp_C)
         mag_repeated = False
         if mag is not None and self._mag.is_repeat(mag):
             self.stats["mag_repeats"] += 1
@@ -708,6 +727,22 @@ class AhrsFilter:
         self._rest.fused(y, S, ekf.nis)
 
     # ------------------------------------------------------------------ pieces
+    def _temperature(self, temp_C: float) -> None:
+        try:
+            T = float(temp_C)
+        except (TypeError, ValueError):
+            T = math.nan
+        if not math.isfinite(T):
+            self.stats["nonfinite_inputs"] += 1
+            return
+        if self._temp is not None:
+            d = T - self._temp
+            if abs(d) <= self.settings.max_temp_step_C:
+                self._pend_dT += d
+            else:
+                self.stats["temp_jumps"] += 1
+        self._temp = T
+
     def _integrate(self, dt: float) -> None:
         """Nominal attitude over one sample interval; the rotation is kept for the next
         covariance prediction."""
@@ -731,6 +766,14 @@ class AhrsFilter:
         P[a, :] = A
         P[:, a] = A.T
         P[a, a] = Aa
+        dT = self._pend_dT
+        if dT:
+            # b moves with the temperature by its slope: F = I + dT E(hard iron, slope)
+            self._pend_dT = 0.0
+            h, k = IDX.hard_iron, IDX.hard_iron_tempco
+            self._b = self._b + self._kT * dT
+            P[h, :] += dT * P[k, :]
+            P[:, h] += dT * P[:, k]
         # process noise on the diagonal
         learning = self._learning_enabled and self._cal.state is _LEARNING
         qd = self._q_diag_learning if learning else self._q_diag_fixed
@@ -776,6 +819,7 @@ class AhrsFilter:
             if ddip:
                 self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
             self._b = self._b + dx[IDX.hard_iron]
+            self._kT = self._kT + dx[IDX.hard_iron_tempco]
             D = self._D + sym6_to_mat(dx[IDX.soft_iron])
             self._D = D
             self._C = _inv3(D)
@@ -839,10 +883,14 @@ class AhrsFilter:
                   and float(np.max(b_sig)) < STATUS_POLICY.excellent_max_hard_iron_sigma_uT):
                 status = CalStatus.EXCELLENT
         learning = self._cal.state
+        seen = self._temp is not None
+        k_sig = np.sqrt(np.maximum(np.diag(P)[IDX.hard_iron_tempco], 0.0)) if seen else None
         return CalibrationEstimate(
             C=self._C.copy(), b_uT=self._b.copy(), b_sigma_uT=b_sig, C_sigma=Csig, status=status,
             learning=learning, field_uT=self._ref.strength_uT if self._ref else None,
             dip_deg=self._dip_deg() if self._ref else None, coverage=cov, residual_pct=resid, status_reason=why,
+            temp_C=self._temp, hard_iron_tempco_uT_per_C=self._kT.copy() if seen else None,
+            hard_iron_tempco_sigma_uT_per_C=k_sig,
         )
 
     def _output(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> AhrsOutput:

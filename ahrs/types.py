@@ -165,7 +165,10 @@ class FilterSettings:
     mag_strength_tolerance: float = 0.12  # |M| outside (1 +- tol) * reference: disturbed
     mag_strength_tolerance_min: float = 0.04  # ... tightened down to this with a small residual
     mag_dip_tolerance_deg: float = 6.0  # dip outside reference +- tol: disturbed
-    hard_iron_walk_uT_sqrt_s: float = 0.02  # slow drift allowed for b (temperature)
+    hard_iron_walk_uT_sqrt_s: float = 0.02  # slow drift allowed for b (beyond its temperature slope)
+    hard_iron_tempco_sigma_uT_per_C: float = 0.3  # prior 1-sigma of the hard iron's temperature slope (learned when samples carry a temperature)
+    hard_iron_tempco_walk_uT_per_C_sqrt_s: float = 1.0e-4  # slow change allowed for that slope
+    max_temp_step_C: float = 2.0  # a temperature change larger than this between two samples is a jump: b is not moved by it
     soft_iron_walk_per_sqrt_s: float = 2.0e-5  # slow drift allowed for C
     field_dip_walk_deg_sqrt_s: float = 0.005  # slow change allowed for the reference dip
     uncalibrated_hard_iron_sigma_uT: float = 30.0  # prior 1-sigma of b when no calibration is given
@@ -189,12 +192,14 @@ class FilterSettings:
             "mag_noise_uT", "mag_delay_window_s", "mag_gate_nis", "mag_gate_timeout_s", "mag_disturbance_timeout_s",
             "mag_strength_tolerance", "mag_strength_tolerance_min", "mag_dip_tolerance_deg",
             "uncalibrated_hard_iron_sigma_uT", "loaded_hard_iron_sigma_uT", "rest_gyro_rad_s", "rest_accel_m_s2",
-            "rest_min_s", "gravity_m_s2", "update_rate_hz", "max_dt_s",
+            "rest_min_s", "gravity_m_s2", "update_rate_hz", "max_dt_s", "hard_iron_tempco_sigma_uT_per_C",
+            "max_temp_step_C",
         ):
             check_number(self, name, 0.0, lo_open=True)
         for name in (
             "gyro_scale_noise_sqrt_s", "gyro_bias_walk_rad_s2_sqrt_hz", "accel_motion_gain", "accel_lp_tau_s",
             "hard_iron_walk_uT_sqrt_s", "soft_iron_walk_per_sqrt_s", "field_dip_walk_deg_sqrt_s",
+            "hard_iron_tempco_walk_uT_per_C_sqrt_s",
         ):
             check_number(self, name, 0.0)
         check_number(self, "mag_delay_s", 0.0, optional=True)
@@ -222,6 +227,9 @@ class CalibrationEstimate:
     coverage: float  # share of direction bins visited, 0-1
     residual_pct: float | None  # RMS of |M| - field, percent of field, recent samples
     status_reason: str = ""  # why the status is what it is (e.g. "readings no longer fit: ...")
+    temp_C: float | None = None  # the temperature b_uT holds at (the latest sample's); None: no temperature seen
+    hard_iron_tempco_uT_per_C: np.ndarray | None = None  # (3,) db/dT learned online; None without temperatures
+    hard_iron_tempco_sigma_uT_per_C: np.ndarray | None = None  # (3,) its 1-sigma
 
 
 @dataclass(frozen=True)

@@ -293,12 +293,52 @@ def test_accel_low_pass_order_is_validated():
         FilterSettings(update_rate_hz=0.0)
 
 
-def test_step_takes_no_temperature():
-    """The filter has no temperature model: step() takes time, gyro, accel and mag only."""
+def test_temperature_is_optional_and_bad_values_move_nothing():
+    """step() takes the sensor temperature; without one the slope is not reported; a NaN
+    is counted, a jump beyond max_temp_step_C is counted and does not move b."""
+    ch = simulate(SimSettings(scenario="tumble", seed=4, rate_hz=100.0), 60.0)
     f = AhrsFilter()
-    with pytest.raises(TypeError):
-        f.step(0.0, np.zeros(3), np.array([0.0, 0.0, -9.81]), None, 25.0)
-    assert f.step(0.0, np.zeros(3), np.array([0.0, 0.0, -9.81]), None) is not None
+    _run(ch, f)
+    est = f.calibration_estimate()
+    assert est.temp_C is None and est.hard_iron_tempco_uT_per_C is None
+    g = AhrsFilter()
+    n = len(ch.t_s)
+    for i in range(n):
+        m = ch.mag_uT[i]
+        T = 25.0 if i < n - 50 else (math.nan if i == n - 50 else 60.0)  # a NaN, then a 35 C jump
+        g.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], None if math.isnan(m[0]) else m, temp_C=T)
+    est = g.calibration_estimate()
+    assert g.stats["nonfinite_inputs"] >= 1 and g.stats["temp_jumps"] == 1
+    assert est.temp_C == 60.0
+    np.testing.assert_allclose(est.hard_iron_tempco_uT_per_C, 0.0, atol=0.05)  # nothing to learn at 25 C
+    assert float(np.linalg.norm(est.b_uT - ch.hard_iron_true_uT[-1])) < 1.0  # the jump did not drag b
+
+
+@pytest.mark.slow
+def test_hard_iron_temperature_slope_is_learned_online_while_mostly_yawing():
+    """Issue 11 item 4: a 5 -> 45 C ramp after a calibration dance, then driving (mostly
+    yaw); the hard iron moves 0.3, -0.2, 0.4 uT/C. Given the temperature, the filter
+    learns the slope and its b follows the truth; withheld, b lags."""
+    sim = SimSettings(scenario="tumble_then_drive", seed=2, rate_hz=100.0, temp_start_C=5.0,
+                      temp_ramp_C_per_s=40.0 / 400.0, hard_iron_tempco_uT_per_C=(0.3, -0.2, 0.4))
+    ch = simulate(sim, 400.0)
+    errs = {}
+    for with_temp in (True, False):
+        f = AhrsFilter()
+        n = len(ch.t_s)
+        e = np.zeros(n)
+        for i in range(n):
+            m = ch.mag_uT[i]
+            out = f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], None if math.isnan(m[0]) else m,
+                         temp_C=float(ch.temp_C[i]) if with_temp else None)
+            e[i] = np.linalg.norm(out.calibration.b_uT - ch.hard_iron_true_uT[i]) if out is not None else np.nan
+        errs[with_temp] = e
+        if with_temp:
+            k = f.calibration_estimate().hard_iron_tempco_uT_per_C
+            np.testing.assert_allclose(k, [0.3, -0.2, 0.4], atol=0.03)
+    late = slice(int(len(ch.t_s) * 0.5), None)  # the second half: 25 -> 45 C while driving
+    assert float(np.max(errs[True][late])) < 0.5
+    assert float(np.max(errs[False][late])) > 2.0 * float(np.max(errs[True][late]))
 
 
 def test_rotate_back_is_the_transposed_rotation_of_the_gyro_increment():

@@ -97,4 +97,5 @@ def test_replay_reproduces_the_stored_output(name):
     assert not mismatches, f"{name}: output differs from the golden fixture:\n" + "\n".join(mismatches[:20])
     assert compared == len(expected)
     assert none_rows == case["none_rows"]
-    assert f.stats == case["stats"]
+    # counters added after the fixtures were made must read 0 on them
+    assert {k: v for k, v in f.stats.items() if k in case["stats"] or v} == case["stats"]

@@ -76,6 +76,7 @@ SCENARIOS: dict[str, str] = {
     "mixed": "repeating 130 s program: 60 s tumble, 30 s drive, 20 s rest, 20 s tumble with a passing magnet",
     "fast_tumble": "tumble at high rates: about 5-10 rad/s typical, peaks near 1000 deg/s (17 rad/s)",
     "clip_magnet": "tumble; a sensor-fixed extra hard iron of (25, -15, 10) uT appears at t = 60 s and is removed at t = 120 s",
+    "tumble_then_drive": "60 s tumble (a calibration dance), then drive (mostly yaw) for the rest of the run",
     "carried_past_magnet": "tumble while carried back and forth past a world-fixed dipole (closest every 40 s from 20 s, a few to ~30 uT)",
 }
 
@@ -137,6 +138,7 @@ PROGRAMS: dict[str, Program] = {
     "fast_tumble": Program((("fast_tumble", math.inf),), "random"),
     "clip_magnet": Program((("tumble", math.inf),), "random", attached_at_s=_CLIP_MAGNET_S[0], attached_until_s=_CLIP_MAGNET_S[1]),
     "carried_past_magnet": Program((("tumble", math.inf),), "random", carried=True),
+    "tumble_then_drive": Program((("tumble", 60.0), ("level", 4.0), ("drive", math.inf)), "random"),
 }
 
 
