@@ -8,8 +8,9 @@ hard iron that moves ``--tempco`` uT/C (default 0.3, -0.2, 0.4), nothing loaded 
 uncalibrated start, default FilterSettings, as ``ahrs-replay`` runs it). Each sample is
 given to the filter with its temperature, exactly as the daemon does.
 
-Printed per seed, counted from the first accepted calibration (status >= 1) to the end:
-the worst and the 95th-percentile |b - b_true(T)| (uT), the hard iron's error at the end,
+Printed per seed, counted from the first accepted calibration (status >= 1, often a
+sphere fit during the dance) and from the first GOOD one (status >= 2) to the end: the
+worst and the 95th-percentile |b - b_true(T)| (uT), the hard iron's error at the end,
 the learned slope against the true one, and the heading RMSE against VQF fed the true
 calibration (VQF* = VQF 2.x with every sample compensated by the truth at its temperature).
 Targets (issue 11): |b - b_true(T)| within 1 uT for every sample after the first accepted
@@ -75,33 +76,39 @@ def main(argv=None) -> int:
     print(header("Online hard-iron temperature slope: 5 -> 45 C ramp, mostly yaw, uncalibrated start"))
     print(f"scenario {args.scenario}, {args.duration:g} s at 100 Hz, ramp {40.0 / args.duration:.4f} C/s, "
           f"true slope {tempco} uT/C, temperature {'withheld' if args.no_temp else 'given'} to the filter\n")
-    print("| seed | first accepted (s) | max / p95 abs(b - b_true(T)) after it (uT) | abs(b - b_true) at end (uT) "
-          "| learned slope (uT/C) | heading RMSE ours / VQF* (deg) | ratio |")
-    print("|---|---|---|---|---|---|---|")
-    worst, ratios = [], []
+    print("| seed | first accepted / GOOD (s) | max / p95 abs(b - b_true(T)) after accepted (uT) "
+          "| max abs(b - b_true(T)) after GOOD (uT) | at end (uT) | learned slope (uT/C) "
+          "| heading RMSE ours / VQF* after accepted (deg) | ratio | after GOOD (deg) | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    worst, worst_good, ratios, ratios_good = [], [], [], []
     for seed in (int(s) for s in args.seeds.split(",")):
         sim = SimSettings(scenario=args.scenario, seed=seed, rate_hz=100.0, temp_start_C=5.0,
                           temp_ramp_C_per_s=40.0 / args.duration, hard_iron_tempco_uT_per_C=tempco)
         ch = simulate(sim, args.duration)
         q, b, status, slope = run(ch, not args.no_temp)
-        acc = np.flatnonzero(status >= 1)
-        if acc.size == 0:
-            print(f"| {seed} | never | - | - | - | - | - |")
+        acc, good = np.flatnonzero(status >= 1), np.flatnonzero(status >= 2)
+        if acc.size == 0 or good.size == 0:
+            print(f"| {seed} | {'never' if acc.size == 0 else ch.t_s[acc[0]]} | - | - | - | - | - | - | - | - |")
             continue
-        i0 = int(acc[0])
-        err = np.linalg.norm(b[i0:] - ch.hard_iron_true_uT[i0:], axis=1)
+        i0, i1 = int(acc[0]), int(good[0])
+        err = np.linalg.norm(b - ch.hard_iron_true_uT, axis=1)
         vq = run_vqf(ch)
-        _, h_ours, _ = errors_deg(q[i0:], ch.quat_true[i0:])
-        _, h_vqf, _ = errors_deg(vq[i0:], ch.quat_true[i0:])
-        r_ours, r_vqf = rmse(h_ours), rmse(h_vqf)
-        worst.append(float(np.max(err)))
-        ratios.append(r_ours / r_vqf)
+        _, h_ours, _ = errors_deg(q, ch.quat_true)
+        _, h_vqf, _ = errors_deg(vq, ch.quat_true)
+        r0, v0 = rmse(h_ours[i0:]), rmse(h_vqf[i0:])
+        r1, v1 = rmse(h_ours[i1:]), rmse(h_vqf[i1:])
+        worst.append(float(np.max(err[i0:])))
+        worst_good.append(float(np.max(err[i1:])))
+        ratios.append(r0 / v0)
+        ratios_good.append(r1 / v1)
         sl = "-" if slope is None else ", ".join(f"{v:+.3f}" for v in slope)
-        print(f"| {seed} | {ch.t_s[i0]:.1f} | {np.max(err):.2f} / {np.percentile(err, 95):.2f} | {err[-1]:.2f} | {sl} "
-              f"| {r_ours:.3f} / {r_vqf:.3f} | {r_ours / r_vqf:.2f} |")
+        print(f"| {seed} | {ch.t_s[i0]:.1f} / {ch.t_s[i1]:.1f} | {np.max(err[i0:]):.2f} / {np.percentile(err[i0:], 95):.2f} "
+              f"| {np.max(err[i1:]):.2f} | {err[-1]:.2f} | {sl} | {r0:.3f} / {v0:.3f} | {r0 / v0:.2f} "
+              f"| {r1:.3f} / {v1:.3f} | {r1 / v1:.2f} |")
     if worst:
-        print(f"\nworst abs(b - b_true(T)) after the first accepted calibration: {max(worst):.2f} uT (target 1.0); "
-              f"worst heading ratio {max(ratios):.2f} (target 1.2)")
+        print(f"\nworst abs(b - b_true(T)): {max(worst):.2f} uT after the first accepted calibration, "
+              f"{max(worst_good):.2f} uT after the first GOOD one (target 1.0 after the first accepted); "
+              f"worst heading ratio {max(ratios):.2f} after accepted, {max(ratios_good):.2f} after GOOD (target 1.2)")
     return 0
 
 
