@@ -2,11 +2,13 @@
 
 Nominal state: unit quaternion ``q`` (body FRD to world NED, world north = magnetic north
 inside the filter), gyro bias, hard iron ``b`` and the symmetric soft-iron distortion
-``D = C^-1`` of the VectorNav model ``M = C (H - b)``. The covariance lives on the 15-dof
-error state of :mod:`ahrs.index`. Built on filterpy's ``ExtendedKalmanFilter`` (its ``x``,
-``P``, ``Q`` and diagnostics ``y``, ``S``, ``K``); the update is filterpy's Joseph form,
-extended with a gain mask so that calibration states which the motion does not excite are
-*considered* but not moved (Schmidt-Kalman filter).
+``D = C^-1`` of the VectorNav model ``M = C (H - b)``. The covariance lives on the error
+state of :mod:`ahrs.index`. The update is filterpy's Joseph form (its
+``ExtendedKalmanFilter.update``, against which ``tests/test_ahrs_filter.py`` checks it;
+the same ``x``, ``P`` and diagnostics ``y``, ``S``, ``SI``, ``K``), extended with a gain mask
+so that calibration states which the motion does not excite are *considered* but not
+moved (Schmidt-Kalman filter). filterpy itself is not imported here: importing it takes
+over a second (it loads scipy.stats), a third of what a replay of a minute costs.
 
 The measurements come from aiding sources (:mod:`ahrs.aiding`, after PX4 EKF2's
 ``aid_sources/``): accelerometer, magnetometer and rest (zero-rate). Each source's control
@@ -27,7 +29,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from ahrs.aiding import accel_fuse, mag_fuse
 from ahrs.aiding.accel_control import AccelControl
@@ -129,11 +130,17 @@ def _nis3(S: np.ndarray, y: np.ndarray) -> float:
     return (y0 * (A * y0 + B * y1 + Cc * y2) + y1 * (B * y0 + D * y1 + E * y2) + y2 * (Cc * y0 + E * y1 + F * y2)) / det
 
 
-class _ErrorStateEKF(ExtendedKalmanFilter):
-    """filterpy's EKF holding the error state, with a masked Joseph-form update."""
+class _ErrorStateEKF:
+    """The error state and its covariance, with filterpy's Joseph-form update extended by
+    a gain mask; the last update's diagnostics as filterpy keeps them."""
 
     def __init__(self) -> None:
-        super().__init__(dim_x=IDX.dim, dim_z=3)
+        self.x = np.zeros(IDX.dim)
+        self.P = np.eye(IDX.dim)
+        self.y = np.zeros(3)
+        self.S = np.zeros((3, 3))
+        self.SI = np.zeros((3, 3))
+        self.K = np.zeros((IDX.dim, 3))
         self.nis = 0.0
 
     def innovation_cov(self, H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

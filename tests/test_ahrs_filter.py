@@ -381,3 +381,30 @@ def test_the_masked_update_is_the_joseph_form_for_any_gain(seed):
     np.testing.assert_allclose(ekf.x, K @ y, atol=1e-12)
     np.testing.assert_allclose(ekf.P, P_ref, rtol=1e-10, atol=1e-10)
     assert np.all(np.linalg.eigvalsh(ekf.P) > 0.0)
+
+
+def test_the_update_with_every_gain_is_filterpys_ekf_update():
+    """With no mask, update_masked is filterpy's ExtendedKalmanFilter.update (Joseph form)."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    from ahrs.filter import _ErrorStateEKF
+    from ahrs.index import IDX
+
+    rng = np.random.default_rng(7)
+    n, m = IDX.dim, 3
+    A = rng.normal(size=(n, n))
+    P0 = A @ A.T + n * np.eye(n)
+    H = rng.normal(size=(m, n))
+    R = rng.uniform(0.5, 2.0, m)
+    z = rng.normal(size=m)
+    ref = ExtendedKalmanFilter(dim_x=n, dim_z=m)
+    ref.x = np.zeros((n, 1))
+    ref.P = P0.copy()
+    ref.update(z.reshape(m, 1), lambda x: H, lambda x: H @ x, R=np.diag(R))
+    ekf = _ErrorStateEKF()
+    ekf.P = P0.copy()
+    PHT, S = ekf.innovation_cov(H, np.diag(R))
+    ekf.update_masked(z, H, R, PHT, S, None)
+    np.testing.assert_allclose(ekf.x, ref.x.reshape(-1), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(ekf.P, ref.P, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(ekf.S, ref.S, rtol=1e-12)
