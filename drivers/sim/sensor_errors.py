@@ -9,7 +9,8 @@
   :mod:`drivers.sim.disturbances`).  The ``strong_iron`` scenario replaces ``b0`` and
   ``C``.  With ``mag_rate_hz`` below ``rate_hz`` only every ``round(rate_hz /
   mag_rate_hz)``-th sample has a reading (NaN rows otherwise).
-* Temperature: ``T = temp_start_C + ramp t`` (``temp_ramp``: 0.05 C/s unless set).
+* Temperature: ``T = temp_start_C + ramp t`` (``temp_ramp``: 0.05 C/s unless set,
+  ``temp_sweep``: 0.02 C/s unless set).
 * White noise per sample: ``density * sqrt(rate_hz)`` (for the magnetometer, the rate
   of its own samples ``rate_hz / decimation``).  Zero densities switch noise off
   (:meth:`SimSettings.without_noise`).
@@ -33,6 +34,17 @@ Realism terms (each off by default; :meth:`SimSettings.with_realism` switches al
   around ``t - d`` (before t = 0: the initial attitude; error below 1e-5 rad at 200 Hz).
   The hard iron, the noise and the ``SimChunk`` truth are those at t.  Works with any
   ``mag_rate_hz``.
+* Accelerometer bias: ``K f + bias_a + noise`` (``accel_bias_m_s2``, 0 by default).
+* Temperature dependence of every coefficient (``gyro_tempco``, ``accel_tempco``,
+  ``mag_tempco``; off by default): each parameter ``p`` of a sensor's model (gyro and
+  accelerometer: :class:`calib.linear.LinearSensorModel`'s 12, misalignment
+  off-diagonals, scale factors ``s = 1 + e``, bias; magnetometer: the 12 of ``M = C (H -
+  b)``) is ``p(T) = p0 + c1 dT + c2 dT^2 + c3 dT^3``, ``dT = T - 25 C``, with T clamped to
+  :data:`TEMPCO_RANGE_C` for a sensor whose table is set (its linear tempco, for the gyro
+  bias and the hard iron, adds to ``c1``). The readings are ``K(T) omega + b_g(T)``,
+  ``K(T) f + b_a(T)`` with ``K(T) = diag(s(T)) A(T)^-1``, and ``C(T)^-1 field + b(T)``;
+  the exact truth is :class:`TrueModels` (``SimChunk.true_models``), evaluated at any
+  temperature.
 * Quantisation: ``reading = lsb * round(reading / lsb)`` (after clipping, for the gyro at
   ``+-gyro_range_rad_s`` per axis).
 
@@ -45,11 +57,15 @@ one's draws (and everything with the options off) are unchanged bit for bit.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from calib.linear import OFFDIAG_INDEX
+from calib.model import HardSoftIron
+from calib.sensor_model import MagModel, SensorModel
+from calib.temperature import REFERENCE_TEMPERATURE_C, TemperatureModel
 from ahrs.quat import (
     euler_deg_to_quat,
     quat_conj_array,
@@ -63,12 +79,18 @@ from ahrs.quat import (
 if TYPE_CHECKING:
     from drivers.sim.settings import SimSettings
 
-__all__ = ["NOISE_BLOCK", "Noise", "SensorErrors", "response"]
+__all__ = ["NOISE_BLOCK", "Noise", "SensorErrors", "response", "TEMPCO_RANGE_C", "TempcoTables", "TrueModels",
+           "iron_base"]
+
+#: Temperatures (deg C) over which the simulator's cubic temperature coefficients act;
+#: outside it they hold their end values (the industrial range of MEMS IMUs).
+TEMPCO_RANGE_C = (-40.0, 85.0)
+_MAG_SYMMETRIC_PAIRS = ((1, 3), (2, 6), (5, 7))  # C01 = C10, C02 = C20, C12 = C21 in params order
 
 _STRONG_HARD_IRON_UT = (250.0, -120.0, 80.0)
 _STRONG_SOFT_AXES = (1.2, 1.0, 0.8)  # eigenvalues of C (axis ratio 1.5)
 _STRONG_SOFT_FRAME_DEG = (30.0, 20.0, -15.0)  # eigenvector frame of C as yaw, pitch, roll
-_TEMP_RAMP_DEFAULT_C_PER_S = 0.05
+_TEMP_RAMP_DEFAULT_C_PER_S = {"temp_ramp": 0.05, "temp_sweep": 0.02}  # the scenarios' ramp unless set
 _GM_MAX_DECAY = 50.0  # AR(1) evaluated in runs over which the decay is at most e^50
 NOISE_BLOCK = 1024
 _N_STREAMS = 15  # gyro 0-2, accel 3-5, mag 6-8, bias walk 9-11, vibration 12-14
@@ -82,6 +104,105 @@ def response(scale_error, misalignment) -> np.ndarray:
     for (r, c), a in zip(OFFDIAG_INDEX, misalignment):
         A[r, c] = a
     return (1.0 + np.asarray(scale_error, dtype=float))[:, None] * np.linalg.inv(A)
+
+
+def iron_base(settings: "SimSettings") -> tuple[np.ndarray, np.ndarray]:
+    """The soft iron C and hard iron b at 25 C (the ``strong_iron`` scenario's own, else the settings')."""
+    if settings.scenario == "strong_iron":
+        Q = quat_to_rotmat(euler_deg_to_quat(*_STRONG_SOFT_FRAME_DEG))
+        C = Q @ np.diag(_STRONG_SOFT_AXES) @ Q.T
+        return 0.5 * (C + C.T), np.array(_STRONG_HARD_IRON_UT)
+    return np.array(settings.soft_iron_C, dtype=float), np.array(settings.hard_iron_uT, dtype=float)
+
+
+@dataclass(frozen=True)
+class TrueModels:
+    """The simulator's true sensor models as functions of temperature (the calibration
+    that undoes each sensor's deterministic errors exactly): the gyro's and the
+    accelerometer's :class:`calib.sensor_model.SensorModel` (``A diag(1/s) (reading -
+    bias)``; the gyro bias without its random walk and Gauss-Markov terms) and the
+    magnetometer's :class:`calib.sensor_model.MagModel` (without sensor-fixed magnets).
+    A sensor with a temperature table has ``range_C`` = :data:`TEMPCO_RANGE_C` (the
+    simulator holds the end values outside it too), one without has no range (its
+    linear tempco, if any, is not clamped)."""
+
+    gyro: SensorModel
+    accel: SensorModel
+    mag: MagModel
+
+
+class TempcoTables:
+    """The cubic temperature tables of a :class:`SimSettings`, as (12, 4) coefficient arrays
+    ``[p0, c1, c2, c3]`` per parameter (the linear tempcos folded into ``c1``)."""
+
+    def __init__(self, s: "SimSettings") -> None:
+        C0, b0 = iron_base(s)
+        self.tables = {"gyro": s.gyro_tempco, "accel": s.accel_tempco, "mag": s.mag_tempco}
+        self.coeffs = {
+            "gyro": self._coeffs(self._linear_base(s.gyro_misalignment_rad, s.gyro_scale_error, s.gyro_bias_rad_s),
+                                 s.gyro_tempco, s.gyro_bias_tempco_rad_s_per_C),
+            "accel": self._coeffs(self._linear_base(s.accel_misalignment_rad, s.accel_scale_error, s.accel_bias_m_s2),
+                                  s.accel_tempco, None),
+            "mag": self._coeffs(HardSoftIron(C0, b0).params(), s.mag_tempco, s.hard_iron_tempco_uT_per_C),
+        }
+
+    @staticmethod
+    def _linear_base(mis, scale_error, bias) -> np.ndarray:
+        return np.concatenate([np.asarray(mis, float), 1.0 + np.asarray(scale_error, float), np.asarray(bias, float)])
+
+    @staticmethod
+    def _coeffs(base: np.ndarray, table, bias_tempco) -> np.ndarray:
+        c = np.zeros((12, 4))
+        c[:, 0] = base
+        if table is not None:
+            c[:, 1:] = np.asarray(table, float)
+        if bias_tempco is not None:
+            c[9:12, 1] += np.asarray(bias_tempco, float)
+        return c
+
+    def has(self, sensor: str) -> bool:
+        return self.tables[sensor] is not None
+
+    def model(self, sensor: str) -> TemperatureModel:
+        return TemperatureModel(self.coeffs[sensor], REFERENCE_TEMPERATURE_C, TEMPCO_RANGE_C if self.has(sensor) else None)
+
+    def evaluate(self, sensor: str, temp_C: np.ndarray) -> np.ndarray:
+        """(n, 12) parameters at temperatures (n,) (clamped to :data:`TEMPCO_RANGE_C`)."""
+        return self.model(sensor).evaluate(np.asarray(temp_C, float))
+
+    def true_models(self) -> TrueModels:
+        return TrueModels(SensorModel(self.model("gyro")), SensorModel(self.model("accel")), MagModel(self.model("mag")))
+
+    def check(self, s: "SimSettings") -> None:
+        """ValueError unless every table gives a valid model over :data:`TEMPCO_RANGE_C`."""
+        temps = np.linspace(TEMPCO_RANGE_C[0], TEMPCO_RANGE_C[1], 126)
+        for sensor in ("gyro", "accel"):
+            if not self.has(sensor):
+                continue
+            P = self.evaluate(sensor, temps)
+            if np.any(np.abs(P[:, 0:6]) > 0.1):
+                raise ValueError(f"{sensor}_tempco takes a misalignment beyond +-0.1 rad within {TEMPCO_RANGE_C} C")
+            if np.any(P[:, 6:9] < 0.5) or np.any(P[:, 6:9] > 1.5):
+                raise ValueError(f"{sensor}_tempco takes a scale factor outside 0.5-1.5 within {TEMPCO_RANGE_C} C")
+        if self.has("mag"):
+            t = np.asarray(s.mag_tempco, float)
+            for i, j in _MAG_SYMMETRIC_PAIRS:
+                if not np.array_equal(t[i], t[j]):
+                    raise ValueError(f"mag_tempco must keep C symmetric: rows {i} and {j} (C{i // 3}{i % 3}, "
+                                     f"C{j // 3}{j % 3}) differ")
+            P = self.evaluate("mag", temps)
+            eig = np.linalg.eigvalsh(P[:, :9].reshape(-1, 3, 3))
+            if not np.all(eig[:, 0] > 1e-3 * np.maximum(1.0, eig[:, -1])):
+                raise ValueError(f"mag_tempco makes C lose positive definiteness within {TEMPCO_RANGE_C} C")
+
+
+def _response_rows(P: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) ``K = diag(s) A^-1`` from (n, 12) linear-model parameters."""
+    n = P.shape[0]
+    A = np.tile(np.eye(3), (n, 1, 1))
+    for k, (r, c) in enumerate(OFFDIAG_INDEX):
+        A[:, r, c] = P[:, k]
+    return P[:, 6:9, None] * np.linalg.inv(A)
 
 
 def quantise(x: np.ndarray, lsb: float) -> np.ndarray:
@@ -141,19 +262,16 @@ class SensorErrors:
         self._rate = r
         #: magnetometer decimation (1: a reading in every sample)
         self.dec = s.mag_decimation
-        if s.scenario == "strong_iron":
-            Q = quat_to_rotmat(euler_deg_to_quat(*_STRONG_SOFT_FRAME_DEG))
-            C = Q @ np.diag(_STRONG_SOFT_AXES) @ Q.T
-            #: soft iron C of ``M = C (H - b)``
-            self.C = 0.5 * (C + C.T)
-            self._b0 = np.array(_STRONG_HARD_IRON_UT)
-        else:
-            self.C = np.array(s.soft_iron_C, dtype=float)
-            self._b0 = np.array(s.hard_iron_uT)
+        #: soft iron C of ``M = C (H - b)`` (at 25 C)
+        self.C, self._b0 = iron_base(s)
+        #: the temperature tables and the exact truth they give
+        self.tempco = TempcoTables(s)
+        self.true_models = self.tempco.true_models()
+        self._accel_bias = np.array(s.accel_bias_m_s2) if any(s.accel_bias_m_s2) else None
         self._Cinv = np.linalg.inv(self.C)
         self._ramp_C_per_s = float(s.temp_ramp_C_per_s)
-        if s.scenario == "temp_ramp" and self._ramp_C_per_s == 0.0:
-            self._ramp_C_per_s = _TEMP_RAMP_DEFAULT_C_PER_S
+        if s.scenario in _TEMP_RAMP_DEFAULT_C_PER_S and self._ramp_C_per_s == 0.0:
+            self._ramp_C_per_s = _TEMP_RAMP_DEFAULT_C_PER_S[s.scenario]
         sr = math.sqrt(r)
         self._sig_gyro = s.gyro_noise_rad_s_sqrt_hz * sr
         self._sig_acc = s.accel_noise_m_s2_sqrt_hz * sr
@@ -192,7 +310,10 @@ class SensorErrors:
         s = self._s
         walk = self._walk + np.cumsum(self._sig_walk * z[:, 9:12], axis=0)
         self._walk = walk[-1].copy()
-        bias = np.array(s.gyro_bias_rad_s) + np.array(s.gyro_bias_tempco_rad_s_per_C) * dT + walk
+        if self.tempco.has("gyro"):
+            bias = self.tempco.evaluate("gyro", 25.0 + dT[:, 0])[:, 9:12] + walk
+        else:
+            bias = np.array(s.gyro_bias_rad_s) + np.array(s.gyro_bias_tempco_rad_s_per_C) * dT + walk
         if self._gm_sigma > 0.0:
             u = self._gm_sigma * math.sqrt(1.0 - self._gm_phi**2) * zr[:, 0:3]
             if i0 == 0:
@@ -202,22 +323,43 @@ class SensorErrors:
             bias = bias + gm
         return bias
 
-    def gyro(self, omega: np.ndarray, bias: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Gyro reading before vibration, taps, clipping and quantisation: ``K omega + bias + noise``."""
+    def gyro(self, omega: np.ndarray, bias: np.ndarray, z: np.ndarray, dT: np.ndarray) -> np.ndarray:
+        """Gyro reading before vibration, taps, clipping and quantisation: ``K(T) omega + bias + noise``."""
+        if self.tempco.has("gyro"):
+            K = _response_rows(self.tempco.evaluate("gyro", 25.0 + dT[:, 0]))
+            return np.einsum("nij,nj->ni", K, omega) + bias + self._sig_gyro * z[:, 0:3]
         return (omega @ self.K_gyro.T if self._scaled_gyro else omega) + bias + self._sig_gyro * z[:, 0:3]
 
-    def accel(self, f_true: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Accelerometer reading before quantisation: ``K f + noise``."""
-        return (f_true @ self.K_acc.T if self._scaled_acc else f_true) + self._sig_acc * z[:, 3:6]
+    def accel(self, f_true: np.ndarray, z: np.ndarray, dT: np.ndarray) -> np.ndarray:
+        """Accelerometer reading before quantisation: ``K(T) f + bias(T) + noise``."""
+        if self.tempco.has("accel"):
+            P = self.tempco.evaluate("accel", 25.0 + dT[:, 0])
+            return np.einsum("nij,nj->ni", _response_rows(P), f_true) + P[:, 9:12] + self._sig_acc * z[:, 3:6]
+        a = (f_true @ self.K_acc.T if self._scaled_acc else f_true) + self._sig_acc * z[:, 3:6]
+        return a if self._accel_bias is None else a + self._accel_bias
 
     def hard_iron(self, dT: np.ndarray) -> np.ndarray:
         """Hard iron b (n, 3) at temperatures 25 C + dT (n, 1), without sensor-fixed magnets."""
+        if self.tempco.has("mag"):
+            return self.tempco.evaluate("mag", 25.0 + dT[:, 0])[:, 9:12]
         return self._b0 + np.array(self._s.hard_iron_tempco_uT_per_C) * dT
 
-    def mag(self, field_body: np.ndarray, hard: np.ndarray, z: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """Magnetometer reading before quantisation, ``C^-1 field + b + noise``, NaN rows
+    def soft_iron(self, dT: np.ndarray) -> np.ndarray | None:
+        """Soft iron C (n, 3, 3) at temperatures 25 C + dT (n, 1); None when it does not
+        depend on temperature (:attr:`C` then)."""
+        if not self.tempco.has("mag"):
+            return None
+        return self.tempco.evaluate("mag", 25.0 + dT[:, 0])[:, :9].reshape(-1, 3, 3)
+
+    def mag(self, field_body: np.ndarray, hard: np.ndarray, z: np.ndarray, idx: np.ndarray,
+            dT: np.ndarray | None = None) -> np.ndarray:
+        """Magnetometer reading before quantisation, ``C(T)^-1 field + b + noise``, NaN rows
         where the magnetometer does not sample."""
-        mag = field_body @ self._Cinv.T + hard + self._sig_mag * z[:, 6:9]
+        C = None if dT is None else self.soft_iron(dT)
+        if C is None:
+            mag = field_body @ self._Cinv.T + hard + self._sig_mag * z[:, 6:9]
+        else:
+            mag = np.linalg.solve(C, field_body[:, :, None])[:, :, 0] + hard + self._sig_mag * z[:, 6:9]
         if self.dec > 1:
             mag[idx % self.dec != 0] = np.nan
         return mag

@@ -12,10 +12,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.sim.sensor_errors import response
+from drivers.sim.sensor_errors import TEMPCO_RANGE_C, TempcoTables, response
 from drivers.sim.trajectory import SCENARIOS
 
-__all__ = ["SimSettings"]
+__all__ = ["SimSettings", "TEMPCO_RANGE_C"]
 
 
 def _vec3(name: str, v) -> tuple[float, float, float]:
@@ -32,6 +32,16 @@ def _vecn(name: str, v, n: int, bound: float | None = None) -> tuple[float, ...]
     if bound is not None and np.any(np.abs(a) > bound):
         raise ValueError(f"{name} must be within +-{bound}, got {v!r}")
     return tuple(float(x) for x in a)
+
+
+def _tempco_table(name: str, v) -> tuple[tuple[float, float, float], ...]:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be 12 rows of 3 numbers (c1, c2, c3), got {v!r}") from exc
+    if a.shape != (12, 3) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be 12 rows of 3 finite numbers (c1, c2, c3), got shape {a.shape}")
+    return tuple(tuple(float(x) for x in row) for row in a)  # type: ignore[misc]
 
 
 def finite(name: str, x, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> float:
@@ -85,7 +95,7 @@ class SimSettings:
         mag_noise_uT_sqrt_hz: magnetometer white noise density.
         temp_start_C: temperature at t = 0.
         temp_ramp_C_per_s: linear temperature ramp (the "temp_ramp" scenario uses
-            0.05 C/s when this is 0).
+            0.05 C/s when this is 0, "temp_sweep" 0.02 C/s).
         hard_iron_tempco_uT_per_C: ``b(T) = b + tempco (T - 25)``.
         gyro_bias_tempco_rad_s_per_C: ``b_g(T) = b_g + tempco (T - 25)``.
         gravity_m_s2: gravity magnitude.
@@ -127,6 +137,31 @@ class SimSettings:
         tap_peak_m_s2: their peak, m/s^2 (seeded body-frame direction).
         tap_gyro_kick_rad_s: the gyro's peak transient during a tap (same pulse, seeded
             direction), rad/s.
+
+    Temperature dependence of every coefficient (all off by default;
+    :meth:`with_temperature_dependence` switches it on at typical MEMS values; formulas in
+    :mod:`drivers.sim.sensor_errors`):
+
+    Attributes:
+        accel_bias_m_s2: accelerometer bias at 25 C, m/s^2 (reading ``K f + bias``).
+        gyro_tempco: None, or 12 rows ``(c1, c2, c3)``, one per parameter of the gyro's
+            :class:`calib.linear.LinearSensorModel` in its :meth:`params` order (the 6
+            off-diagonals of ``A`` in :data:`calib.linear.OFFDIAG_INDEX` order, rad; the 3
+            scale factors ``s``; the 3 biases, rad/s): the parameter is
+            ``p(T) = p0 + c1 dT + c2 dT^2 + c3 dT^3``, ``dT = T - 25 C``, units of the
+            parameter per C, C^2, C^3. ``p0`` is the value set by the other fields
+            (misalignment, ``1 +`` scale error, ``gyro_bias_rad_s``); the bias keeps
+            ``gyro_bias_tempco_rad_s_per_C`` too (the two slopes add).
+        accel_tempco: as ``gyro_tempco``, accelerometer (biases in m/s^2).
+        mag_tempco: None, or 12 rows ``(c1, c2, c3)`` for the parameters of ``M = C (H - b)``
+            in :meth:`calib.model.HardSoftIron.params` order (C row-major, then b in uT);
+            the C rows must keep C symmetric (entry ij equal to ji). The hard iron keeps
+            ``hard_iron_tempco_uT_per_C`` too (the slopes add).
+
+    The cubic terms are evaluated with ``T`` clamped to :data:`TEMPCO_RANGE_C` (-40 to
+    85 C: outside it they hold their end values), and must give a valid model over it
+    (scale factors above 0.5, misalignment within +-0.1 rad, C positive definite);
+    otherwise ValueError.
     """
 
     rate_hz: float = 200.0
@@ -169,6 +204,11 @@ class SimSettings:
     tap_interval_s: float | None = None
     tap_peak_m_s2: float = 30.0
     tap_gyro_kick_rad_s: float = 0.05
+    # temperature dependence of every coefficient (off by default, see with_temperature_dependence)
+    accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gyro_tempco: tuple[tuple[float, float, float], ...] | None = None
+    accel_tempco: tuple[tuple[float, float, float], ...] | None = None
+    mag_tempco: tuple[tuple[float, float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         finite("rate_hz", self.rate_hz, 1.0, 10_000.0)
@@ -218,6 +258,13 @@ class SimSettings:
             finite("tap_interval_s", self.tap_interval_s, 0.1, 1e6)
         finite("tap_peak_m_s2", self.tap_peak_m_s2, 0.0, 2000.0)
         finite("tap_gyro_kick_rad_s", self.tap_gyro_kick_rad_s, 0.0, 100.0)
+        object.__setattr__(self, "accel_bias_m_s2", _vecn("accel_bias_m_s2", self.accel_bias_m_s2, 3, bound=100.0))
+        for name in ("gyro_tempco", "accel_tempco", "mag_tempco"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, _tempco_table(name, v))
+        if any(getattr(self, n) is not None for n in ("gyro_tempco", "accel_tempco", "mag_tempco")):
+            TempcoTables(self).check(self)  # valid models over TEMPCO_RANGE_C (ValueError)
 
     def without_noise(self) -> "SimSettings":
         """The same settings with every noise density, the bias walk, the bias instability
@@ -268,6 +315,36 @@ class SimSettings:
             tap_interval_s=20.0 if taps else None,
             tap_peak_m_s2=30.0,
         )
+
+    def with_temperature_dependence(self) -> "SimSettings":
+        """The same settings with a cubic temperature dependence of every coefficient of
+        every sensor, at typical consumer-MEMS magnitudes (over 5-45 C):
+
+        * gyro: bias slopes (3, -2, 1.5) x 1e-5 rad/s/C (0.1-0.2 deg/s over 20 C) with
+          curvature; scale factors 80-120 ppm/C; misalignment 1-2e-5 rad/C;
+        * accelerometer: bias 0.6-1 mm/s^2/C with curvature (about 0.02-0.04 m/s^2 over
+          20 C); scale factors 40-60 ppm/C; misalignment 1e-5 rad/C;
+        * magnetometer: hard iron 0.2-0.4 uT/C in total (with the default linear
+          tempco) plus curvature; soft iron diagonal 3-5e-4 /C, off-diagonals 1e-4 /C.
+
+        Every other field is kept (the base values at 25 C come from them).
+        """
+        gyro = ((2e-5, 1e-7, -2e-9), (-1e-5, 0.0, 1e-9), (1.5e-5, -1e-7, 0.0), (1e-5, 1e-7, 0.0), (-1e-5, 0.0, 0.0),
+                (2e-5, -1e-7, 1e-9),  # misalignment, rad
+                (1e-4, 2e-6, -2e-8), (-8e-5, 1e-6, 1e-8), (1.2e-4, -1e-6, -1e-8),  # scale
+                (3e-5, 4e-7, -1e-8), (-2e-5, -3e-7, 8e-9), (1.5e-5, 5e-7, -5e-9))  # bias, rad/s
+        accel = ((1e-5, 0.0, 0.0), (-1e-5, 1e-7, 0.0), (1e-5, 0.0, -1e-9), (-1e-5, 0.0, 0.0), (1e-5, -1e-7, 0.0),
+                 (1e-5, 0.0, 1e-9),
+                 (5e-5, 1e-6, -1e-8), (-4e-5, -1e-6, 1e-8), (6e-5, 5e-7, -5e-9),
+                 (1e-3, 2e-5, -5e-7), (-6e-4, -2e-5, 4e-7), (8e-4, 1.5e-5, -3e-7))  # m/s^2
+        c_diag, c_off = (5e-4, 5e-6, -1e-7), (1e-4, -2e-6, 0.0)
+        c_diag2, c_off2 = (-3e-4, 4e-6, 1e-7), (-1e-4, 1e-6, 0.0)
+        mag = (c_diag, c_off, c_off2,
+               c_off, c_diag2, (5e-5, 0.0, 0.0),
+               c_off2, (5e-5, 0.0, 0.0), (4e-4, -3e-6, 0.0),
+               (0.25, 4e-3, -1e-4), (-0.3, -3e-3, 8e-5), (0.2, 5e-3, -5e-5))  # uT
+        return replace(self, accel_bias_m_s2=(0.05, -0.08, 0.12) if not any(self.accel_bias_m_s2) else self.accel_bias_m_s2,
+                       gyro_tempco=gyro, accel_tempco=accel, mag_tempco=mag)
 
     @property
     def gyro_response(self) -> np.ndarray:

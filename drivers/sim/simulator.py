@@ -30,7 +30,7 @@ import numpy as np
 from calib.model import HardSoftIron
 from ahrs.quat import quat_to_rotmat_array, rotmat_transpose_apply
 from drivers.sim.disturbances import DISTURBED_THRESHOLD_UT, Magnets, RoomField, Taps, Vibration, earth_field_world, room_field_on
-from drivers.sim.sensor_errors import Noise, SensorErrors
+from drivers.sim.sensor_errors import Noise, SensorErrors, TrueModels
 from drivers.sim.settings import SimSettings, finite
 from drivers.sim.trajectory import PHASE_CODE, PHASES, PROGRAMS, SCENARIOS, Path, Trajectory
 
@@ -52,7 +52,8 @@ class SimChunk:
         quat_true: (N, 4) attitude body -> true-north NED.
         gyro_bias_true: (N, 3) gyro bias including temperature and walk.
         hard_iron_true_uT: (N, 3) hard iron b (temperature, sensor-fixed magnets).
-        soft_iron_C_true: (3, 3) compensation matrix C.
+        soft_iron_C_true: (3, 3) compensation matrix C at 25 C (with ``mag_tempco``, C at
+            temperature T is ``true_models.mag.at(T).C``; :meth:`true_calibration` uses it).
         field_world_uT: (3,) undisturbed Earth field, true-north NED.
         mag_disturbed_true: (N,) an external disturbance exceeds 2 uT.
         phase: (N,) phase code, see :data:`PHASES`.
@@ -66,7 +67,11 @@ class SimChunk:
             dipoles), true-north NED; the reading sees ``ambient + disturbance``.
         tap_true: (N,) a tap pulse is under way.
         gyro_response_true: (3, 3) ``K`` of ``gyro = K omega + bias + ...`` (identity without
-            scale and misalignment errors); ``accel_response_true`` likewise for the specific force.
+            scale and misalignment errors) at 25 C; ``accel_response_true`` likewise for the
+            specific force.
+        true_models: the exact sensor models as functions of temperature
+            (:class:`drivers.sim.sensor_errors.TrueModels`: gyro, accelerometer and
+            magnetometer; evaluate them at ``temp_C[i]`` for sample i's truth).
     """
 
     t_s: np.ndarray
@@ -89,20 +94,23 @@ class SimChunk:
     tap_true: np.ndarray
     gyro_response_true: np.ndarray
     accel_response_true: np.ndarray
+    true_models: TrueModels
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
 
     def true_calibration(self, i: int) -> HardSoftIron:
-        """The true ``M = C (H - b)`` calibration at sample ``i``."""
-        return HardSoftIron(self.soft_iron_C_true, self.hard_iron_true_uT[i])
+        """The true ``M = C (H - b)`` calibration at sample ``i`` (C at its temperature)."""
+        mag = self.true_models.mag
+        C = mag.at(float(self.temp_C[i])).C if mag.depends_on_temperature else self.soft_iron_C_true
+        return HardSoftIron(C, self.hard_iron_true_uT[i])
 
     @staticmethod
     def concatenate(chunks: "list[SimChunk]") -> "SimChunk":
         """One chunk from consecutive chunks of the same simulator."""
         if not chunks:
             raise ValueError("nothing to concatenate")
-        per_chunk = {"soft_iron_C_true", "field_world_uT", "gyro_response_true", "accel_response_true"}
+        per_chunk = {"soft_iron_C_true", "field_world_uT", "gyro_response_true", "accel_response_true", "true_models"}
         kw = {}
         for f in fields(SimChunk):
             if f.name in per_chunk:
@@ -169,7 +177,8 @@ class Simulator:
             arrays = self._empty()
         e = self._errors
         return SimChunk(soft_iron_C_true=e.C.copy(), field_world_uT=self._m_world.copy(),
-                        gyro_response_true=e.K_gyro.copy(), accel_response_true=e.K_acc.copy(), **arrays)
+                        gyro_response_true=e.K_gyro.copy(), accel_response_true=e.K_acc.copy(),
+                        true_models=e.true_models, **arrays)
 
     # -- one block inside one segment ----------------------------------------------------
     def _block(self, i0: int, n: int) -> dict[str, np.ndarray]:
@@ -182,7 +191,7 @@ class Simulator:
         dT = (temp - 25.0)[:, None]
         zr = self._noise.draws(i0, n, realism=True) if self._realism_noise else None
         bias = e.gyro_bias(i0, dT, z, zr)
-        gyro = e.gyro(omega, bias, z)
+        gyro = e.gyro(omega, bias, z, dT)
 
         f_true = self._traj.specific_force(tau, q, R, z[:, 12:15])
         f_true, gyro = self._vibration.apply(t, f_true, gyro, zr)
@@ -190,7 +199,7 @@ class Simulator:
         if s.tap_interval_s is not None:
             f_true = f_true + tap_acc
             gyro = gyro + tap_kick
-        accel = e.accel(f_true, z)
+        accel = e.accel(f_true, z, dT)
 
         hard = self._magnets.sensor_fixed(e.hard_iron(dT), idx)
         pos = self._path.position(t)
@@ -204,7 +213,7 @@ class Simulator:
             field_body = rotmat_transpose_apply(R_d, self._room.ambient(pos_d) + self._magnets.world(t_d, pos_d)[0])
         else:
             field_body = rotmat_transpose_apply(R, ambient + dist_w)
-        mag = e.mag(field_body, hard, z, idx)
+        mag = e.mag(field_body, hard, z, idx, dT)
         disturbed = np.linalg.norm(dist_w, axis=1) > DISTURBED_THRESHOLD_UT
         gyro, accel, mag = e.digitise(gyro, accel, mag)
 

@@ -77,10 +77,14 @@ SCENARIOS: dict[str, str] = {
     "fast_tumble": "tumble at high rates: about 5-10 rad/s typical, peaks near 1000 deg/s (17 rad/s)",
     "clip_magnet": "tumble; a sensor-fixed extra hard iron of (25, -15, 10) uT appears at t = 60 s and is removed at t = 120 s",
     "carried_past_magnet": "tumble while carried back and forth past a world-fixed dipole (closest every 40 s from 20 s, a few to ~30 uT)",
+    "temp_sweep": "calibration sweep, a repeating 108 s program: 12 well-spread static poses (2.5 s turn, 4 s still, "
+                  "each) then 30 s of tumble, with temperature rising 0.02 C/s from temp_start_C (unless "
+                  "temp_ramp_C_per_s is set): static segments for the gyro, poses for the accelerometer, "
+                  "rotation for the magnetometer, at every temperature",
 }
 
 #: Phase code of each kind of motion segment.
-PHASE_CODE = {"rest": 0, "tumble": 1, "fast_tumble": 1, "drive": 2, "yaw": 3, "level": 4, "to_rest": 4}
+PHASE_CODE = {"rest": 0, "tumble": 1, "fast_tumble": 1, "drive": 2, "yaw": 3, "level": 4, "to_rest": 4, "to_pose": 4}
 
 _REST_POSE_DEG = (40.0, -5.0, 10.0)  # yaw, pitch, roll of the "rest" scenario
 _ATTACHED_MAGNET_AT_S = 60.0
@@ -103,6 +107,15 @@ _MAX_STEP_S = 1e-3  # integration step bound
 # Program of each scenario: (motion cycle of (kind, duration_s); inf = forever),
 # first magnet pass (s) and period (s), initial attitude.
 _MIXED_CYCLE = (("tumble", 60.0), ("level", 4.0), ("drive", 26.0), ("to_rest", 3.0), ("rest", 17.0), ("tumble", 20.0))
+# temp_sweep: (yaw, pitch, roll) deg of its 12 static poses: the six faces up and down (the
+# specific force along +-x, +-y, +-z) and six tilts between them, at varied yaw
+SWEEP_POSES_DEG = ((0.0, 0.0, 0.0), (30.0, 0.0, 180.0), (60.0, 0.0, 90.0), (90.0, 0.0, -90.0), (120.0, 90.0, 0.0),
+                   (150.0, -90.0, 0.0), (200.0, 45.0, 45.0), (250.0, -45.0, 135.0), (300.0, 35.0, -60.0),
+                   (340.0, -30.0, -130.0), (20.0, 60.0, 160.0), (70.0, -55.0, 30.0))
+_SWEEP_TURN_S, _SWEEP_HOLD_S, _SWEEP_TUMBLE_S = 2.5, 4.0, 30.0
+_SWEEP_CYCLE = tuple(seg for _ in SWEEP_POSES_DEG for seg in (("to_pose", _SWEEP_TURN_S), ("rest", _SWEEP_HOLD_S))) + (
+    ("tumble", _SWEEP_TUMBLE_S),)
+_SWEEP_POSES = tuple(p for pose in SWEEP_POSES_DEG for p in (pose, None)) + (None,)
 
 
 @dataclass(frozen=True)
@@ -116,6 +129,7 @@ class Program:
     attached_at_s: float | None = None
     attached_until_s: float | None = None  # None: stays
     carried: bool = False  # carried past a world-fixed dipole (carried_past_magnet)
+    poses: tuple = ()  # per cycle entry: the (yaw, pitch, roll) deg a "to_pose" segment turns to, else None
 
     def cumulative_s(self) -> tuple[np.ndarray, float]:
         """Start of each segment within the cycle, s (one more: the cycle's end), and the
@@ -137,6 +151,7 @@ PROGRAMS: dict[str, Program] = {
     "fast_tumble": Program((("fast_tumble", math.inf),), "random"),
     "clip_magnet": Program((("tumble", math.inf),), "random", attached_at_s=_CLIP_MAGNET_S[0], attached_until_s=_CLIP_MAGNET_S[1]),
     "carried_past_magnet": Program((("tumble", math.inf),), "random", carried=True),
+    "temp_sweep": Program(_SWEEP_CYCLE, "level", poses=_SWEEP_POSES),
 }
 
 
@@ -290,6 +305,9 @@ class Trajectory:
             yaw_deg = quat_to_euler_deg(self._q)[0]
             target = euler_deg_to_quat(yaw_deg, 0.0, 0.0) if seg.kind == "level" else euler_deg_to_quat(yaw_deg, _REST_POSE_DEG[1], _REST_POSE_DEG[2])
             p.rotvec = quat_to_rotvec(quat_mul(quat_conj(self._q), target))
+        elif seg.kind == "to_pose":
+            target = euler_deg_to_quat(*self._prog.poses[seg.seg_id % len(self._prog.cycle)])
+            p.rotvec = quat_to_rotvec(quat_mul(quat_conj(self._q), target))
         self._seg_params = p
 
     # -- motion --------------------------------------------------------------------------
@@ -350,7 +368,7 @@ class Trajectory:
             out[:, 0] = ph_d - yaw_rate * np.sin(th)
             out[:, 1] = th_d * np.cos(ph) + yaw_rate * np.cos(th) * np.sin(ph)
             out[:, 2] = -th_d * np.sin(ph) + yaw_rate * np.cos(th) * np.cos(ph)
-        elif seg.kind in ("level", "to_rest"):
+        elif seg.kind in ("level", "to_rest", "to_pose"):
             rate = smoother_d(tau / seg.dur_s) / seg.dur_s
             out[:] = rate[:, None] * p.rotvec[None, :]
         return out
