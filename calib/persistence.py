@@ -1,12 +1,12 @@
 """Calibration files: JSON, written atomically, validated on load.
 
-Format (``schema_version`` 2)::
+Format (``schema_version`` 3): one file for the whole IMU::
 
     {
-      "schema_version": 2,
+      "schema_version": 3,
       "units": {"b": "uT", "C": "1", "temperature": "degC"},
-      "C": [[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]],
-      "b": [b0, b1, b2],
+      "C": [[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]] | null,
+      "b": [b0, b1, b2] | null,
       "quality": {"residual_pct": .., "coverage": .., "condition_number": ..,
                   "status": 0-3, "n_samples": .., "field_uT": ..} | null,
       "device": "vn100-0123" | null,
@@ -19,22 +19,49 @@ Format (``schema_version`` 2)::
                             "range_C": [low, high] | null} | null,
       "bank": [{"C": [[..] x 3], "b_uT": [b0, b1, b2], "field_uT": 49.8 | null,
                 "residual_pct": 0.9 | null, "accepted_s": 1234.5 | null,
-                "source": "fit" | "loaded" | "sensor_fixed" | "file" | ...}, ...]
+                "source": "fit" | "loaded" | "sensor_fixed" | "file" | ...}, ...],
+      "gyro": SENSOR | null,
+      "accel": SENSOR | null
     }
 
-The model is VectorNav's ``M = C (H - b)`` (:class:`calib.model.HardSoftIron`); the
-temperature model has one cubic per parameter in the order of
-:meth:`HardSoftIron.params` (C row-major, then b). Optional keys may be absent or null.
+    SENSOR = {
+      "units": {"bias": "rad/s" (gyro) | "m/s^2" (accel), "scale": "1", "misalignment": "1",
+                "temperature": "degC"},
+      "misalignment": [[1, a01, a02], [a10, 1, a12], [a20, a21, 1]],
+      "scale": [s0, s1, s2],
+      "bias": [b0, b1, b2],
+      "temperature_model": {"reference_C": 25.0, "coeffs": [[c0, c1, c2, c3] x 12],
+                            "range_C": [low, high] | null} | null
+    }
+
+The magnetometer is VectorNav's ``M = C (H - b)`` (:class:`calib.model.HardSoftIron`);
+``C``, ``b`` are its values at the reference temperature (25 C) when a
+``temperature_model`` is given (one cubic per parameter in the order of
+:meth:`HardSoftIron.params`: C row-major, then b; its ``c0`` column equals ``C``, ``b``).
+``C`` and ``b`` may be null (both) in a file that holds only a gyroscope or accelerometer
+model: such a file gives the filter no magnetometer calibration.
+
+A gyroscope or accelerometer (``SENSOR``) is ``corrected = A diag(1/s) (reading - bias)``
+(:class:`calib.linear.LinearSensorModel`): ``misalignment`` ``A`` (unit diagonal),
+``scale`` ``s``, ``bias`` at the reference temperature; its ``temperature_model`` has one
+cubic per parameter in the order of :meth:`LinearSensorModel.params` (the 6 off-diagonals
+of ``A`` row by row, ``s``, ``bias``), its ``c0`` column equal to those values, and
+``range_C`` the range it was fitted over (outside it the end values hold and the sample is
+flagged). Optional keys may be absent or null.
 
 ``bank`` (:mod:`calib.bank`): up to 8 calibrations the filter accepted earlier, most
-recent first; absent or null means empty. Schema 1 (the same layout without ``bank``) is
-still read, with an empty bank; a ``bank`` key in a schema-1 file is ignored, as the
-schema-1 reader did. Files are always written as schema 2.
+recent first; absent or null means empty. Schema 2 (no ``gyro``/``accel``, ``C`` and
+``b`` required) and schema 1 (schema 2 without ``bank``) are still read; a ``bank`` key in
+a schema-1 file is ignored, as the schema-1 reader did, and so are ``gyro``/``accel`` keys
+in a schema-1 or 2 file. Files are always written as schema 3.
 
 Writing: temp file in the same directory, fsync, ``os.replace``, fsync of the directory,
 so that a crash or full disk leaves either the old or the new file, never a torn one.
-Loading: any defect (unreadable, not JSON, NaN/Infinity, wrong schema version or units,
-wrong shapes, singular C, a malformed bank entry...) raises :class:`CalibrationFileError` naming the file.
+Loading: any defect (unreadable, not JSON, NaN/Infinity, a number too large, wrong schema
+version or units, wrong shapes, singular C, a misalignment without a unit diagonal, a
+scale factor or a matrix that crosses zero inside the fitted temperature range, a
+temperature model that disagrees with the values at its reference, a malformed bank
+entry...) raises :class:`CalibrationFileError` naming the file.
 
 This module reads no clock: ``created_utc`` is whatever the caller passes.
 """
@@ -51,14 +78,17 @@ import numpy as np
 
 from calib.atomicfile import atomic_text_writer
 from calib.bank import BANK_MAX_ENTRIES, StoredCalibration, validate_bank
+from calib.linear import LinearSensorModel
 from calib.model import PLAUSIBLE_FIELD_UT, HardSoftIron
 from calib.quality import Quality
+from calib.sensor_model import ImuCalibration, MagModel, SensorModel
 from calib.temperature import TemperatureModel
 
 __all__ = [
     "SCHEMA_VERSION",
     "READABLE_SCHEMA_VERSIONS",
     "UNITS",
+    "SENSOR_UNITS",
     "CalibrationFileError",
     "CalibrationFileUnreadable",
     "check_usable",
@@ -68,13 +98,26 @@ __all__ = [
     "loads_calibration",
     "record_to_dict",
     "record_from_dict",
+    "sensor_to_dict",
 ]
 
 #: The schema version written.
-SCHEMA_VERSION = 2
-#: The schema versions read (1: no bank).
-READABLE_SCHEMA_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+#: The schema versions read (1: no bank; 2: no gyro/accel models, C and b required).
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 UNITS = {"b": "uT", "C": "1", "temperature": "degC"}
+#: The units of a gyroscope's and an accelerometer's model in a schema-3 file.
+SENSOR_UNITS = {
+    "gyro": {"bias": "rad/s", "scale": "1", "misalignment": "1", "temperature": "degC"},
+    "accel": {"bias": "m/s^2", "scale": "1", "misalignment": "1", "temperature": "degC"},
+}
+#: No coefficient of a temperature model comes near this; beyond it a cubic evaluated
+#: inside the temperatures a sensor reports could overflow.
+_MAX_ABS_COEFF = 1e9
+#: Temperatures (deg C) a temperature model's range and reference may take.
+_TEMPERATURE_LIMITS_C = (-100.0, 200.0)
+#: How closely the c0 column of a temperature model must match the values stored beside it.
+_C0_TOLERANCE = 1e-9
 
 
 class CalibrationFileError(ValueError):
@@ -88,23 +131,29 @@ class CalibrationFileUnreadable(CalibrationFileError):
 
 @dataclass(frozen=True)
 class CalibrationRecord:
-    """A calibration with its quality and provenance, as stored in a calibration file.
+    """The calibration of one IMU with its quality and provenance, as stored in a
+    calibration file.
 
     Attributes:
-        calibration: ``M = C (H - b)``.
-        quality: quality report at the time of saving, or None.
+        calibration: the magnetometer's ``M = C (H - b)`` (at the reference temperature
+            when ``temperature_model`` is given), or None (no magnetometer calibration: a
+            file of an accelerometer or gyroscope fit only).
+        quality: quality report of the magnetometer calibration at the time of saving, or None.
         field_uT: field strength the scale of C is tied to, uT, or None.
         b_sigma_uT: (3,) 1-sigma of b, uT, or None.
         device: device name/serial, or None.
         created_utc: ISO 8601 UTC time given by the caller, or None.
         source: what produced it (``"fit:ellipsoid"``, ``"online"``, ``"vn100"``...).
         temperature_C: sensor temperature the calibration holds at, or None.
-        temperature_model: cubic temperature model of the 12 parameters, or None.
+        temperature_model: cubic temperature model of the magnetometer's 12 parameters, or
+            None; needs ``calibration``, which must equal it at its reference temperature.
         bank: calibrations the filter accepted earlier, most recent first, at most
             :data:`calib.bank.BANK_MAX_ENTRIES` (8); a list is stored as a tuple.
+        gyro: the gyroscope's model (rad/s), or None.
+        accel: the accelerometer's model (m/s^2), or None.
     """
 
-    calibration: HardSoftIron
+    calibration: HardSoftIron | None
     quality: Quality | None = None
     field_uT: float | None = None
     b_sigma_uT: np.ndarray | None = None
@@ -114,10 +163,18 @@ class CalibrationRecord:
     temperature_C: float | None = None
     temperature_model: TemperatureModel | None = None
     bank: tuple[StoredCalibration, ...] = ()
+    gyro: SensorModel | None = None
+    accel: SensorModel | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.calibration, HardSoftIron):
-            raise ValueError("calibration must be a HardSoftIron")
+        if self.calibration is not None and not isinstance(self.calibration, HardSoftIron):
+            raise ValueError("calibration must be a HardSoftIron or None")
+        for name in ("gyro", "accel"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, SensorModel):
+                raise ValueError(f"{name} must be a SensorModel or None")
+        if self.calibration is None and self.gyro is None and self.accel is None:
+            raise ValueError("holds no calibration: a magnetometer, gyroscope or accelerometer model is needed")
         if self.quality is not None and not isinstance(self.quality, Quality):
             raise ValueError("quality must be a Quality or None")
         if self.field_uT is not None:
@@ -143,6 +200,10 @@ class CalibrationRecord:
                 raise ValueError(
                     f"temperature_model must cover the 12 calibration parameters, has {self.temperature_model.n_params}"
                 )
+            if self.calibration is None:
+                raise ValueError("a magnetometer temperature_model needs the calibration (C, b) at its reference "
+                                 "temperature")
+            MagModel(self.temperature_model)  # valid (non-singular C) over its whole range
         for name in ("device", "created_utc"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, str):
@@ -151,18 +212,42 @@ class CalibrationRecord:
             raise ValueError("source must be a non-empty string")
         object.__setattr__(self, "bank", validate_bank(self.bank))
 
+    @classmethod
+    def from_models(cls, imu: ImuCalibration, **provenance: Any) -> "CalibrationRecord":
+        """A record of ``imu``'s models: the magnetometer's reference calibration as
+        ``calibration`` and, when it depends on temperature, its ``temperature_model``;
+        ``provenance`` are the other fields (``source``, ``device``, ``quality``...)."""
+        mag = imu.mag
+        tm = mag.temperature_model if mag is not None and mag.depends_on_temperature else None
+        return cls(calibration=None if mag is None else mag.reference, temperature_model=tm,
+                   gyro=imu.gyro, accel=imu.accel, **provenance)
+
+    @property
+    def mag_model(self) -> MagModel | None:
+        """The magnetometer's model: the temperature model when there is one, else the
+        calibration as a constant model, else None."""
+        if self.temperature_model is not None:
+            return MagModel(self.temperature_model)
+        if self.calibration is not None:
+            return MagModel.constant(self.calibration)
+        return None
+
+    def imu_calibration(self) -> ImuCalibration:
+        """The sensor models of the file, to apply at the edge (:func:`calib.sensor_model.correct_readings`)."""
+        return ImuCalibration(gyro=self.gyro, accel=self.accel, mag=self.mag_model)
+
 
 # -- dict <-> record -------------------------------------------------------------------------
 
 
 def record_to_dict(record: CalibrationRecord) -> dict:
-    """The JSON-ready dict of a record (schema version 2)."""
+    """The JSON-ready dict of a record (schema version 3)."""
     cal = record.calibration
     return {
         "schema_version": SCHEMA_VERSION,
         "units": dict(UNITS),
-        "C": [[float(v) for v in row] for row in cal.C],
-        "b": [float(v) for v in cal.b_uT],
+        "C": None if cal is None else [[float(v) for v in row] for row in cal.C],
+        "b": None if cal is None else [float(v) for v in cal.b_uT],
         "quality": None if record.quality is None else record.quality.to_dict(),
         "device": record.device,
         "created_utc": record.created_utc,
@@ -170,8 +255,30 @@ def record_to_dict(record: CalibrationRecord) -> dict:
         "field_uT": record.field_uT,
         "b_sigma_uT": None if record.b_sigma_uT is None else [float(v) for v in record.b_sigma_uT],
         "temperature_C": record.temperature_C,
-        "temperature_model": None if record.temperature_model is None else record.temperature_model.to_dict(),
+        "temperature_model": None if record.temperature_model is None else _tm_to_dict(record.temperature_model),
         "bank": [_stored_to_dict(e) for e in record.bank],
+        "gyro": None if record.gyro is None else sensor_to_dict(record.gyro, "gyro"),
+        "accel": None if record.accel is None else sensor_to_dict(record.accel, "accel"),
+    }
+
+
+def _tm_to_dict(tm: TemperatureModel) -> dict:
+    return {"reference_C": float(tm.reference_C), "coeffs": [[float(v) for v in row] for row in tm.coeffs],
+            "range_C": None if tm.range_C is None else [float(v) for v in tm.range_C]}
+
+
+def sensor_to_dict(model: SensorModel, kind: str) -> dict:
+    """A gyroscope's or accelerometer's ``SENSOR`` object (``kind`` ``"gyro"`` or
+    ``"accel"``): the linear model at the reference temperature, and the temperature
+    model when it depends on temperature."""
+    tm = model.temperature_model
+    lin = model.at(tm.reference_C)
+    return {
+        "units": dict(SENSOR_UNITS[kind]),
+        "misalignment": [[float(v) for v in row] for row in lin.misalignment],
+        "scale": [float(v) for v in lin.scale],
+        "bias": [float(v) for v in lin.bias],
+        "temperature_model": _tm_to_dict(tm) if model.depends_on_temperature or tm.range_C is not None else None,
     }
 
 
@@ -228,6 +335,86 @@ def _opt_str(d: dict, key: str, name: str) -> str | None:
     return v
 
 
+def _check_units(units: Any, want: dict[str, str], where: str) -> None:
+    if units is None:
+        return
+    if not isinstance(units, dict):
+        raise CalibrationFileError(f"{where}: 'units' must be an object like {want}")
+    for k, w in want.items():
+        if k in units and units[k] != w:
+            raise CalibrationFileError(f"{where}: units of {k!r} are {units[k]!r}, expected {w!r}")
+
+
+def _tm_from_dict(v: Any, where: str) -> TemperatureModel:
+    """A 12-parameter temperature model, every value checked (shapes, numbers, sizes that
+    cannot overflow, a range of real temperatures)."""
+    key = "temperature_model"
+    if not isinstance(v, dict):
+        raise CalibrationFileError(f"{where}: {key!r} must be an object, got {type(v).__name__}")
+    if "coeffs" not in v:
+        raise CalibrationFileError(f"{where}: {key!r} lacks 'coeffs'")
+    coeffs = v["coeffs"]
+    if not isinstance(coeffs, list) or len(coeffs) != 12:
+        n = len(coeffs) if isinstance(coeffs, list) else type(coeffs).__name__
+        raise CalibrationFileError(f"{where}: {key!r} 'coeffs' must be 12 rows (one per parameter) of "
+                                   f"[c0, c1, c2, c3], got {n}")
+    c = _numbers(coeffs, (12, 4), f"{key}.coeffs", where)
+    if np.max(np.abs(c)) > _MAX_ABS_COEFF:
+        raise CalibrationFileError(f"{where}: {key!r} has a coefficient beyond {_MAX_ABS_COEFF:g}")
+    lo_lim, hi_lim = _TEMPERATURE_LIMITS_C
+    ref = v.get("reference_C", 25.0)
+    if not _is_number(ref) or not lo_lim <= float(ref) <= hi_lim:
+        raise CalibrationFileError(f"{where}: {key!r} 'reference_C' must be a temperature in "
+                                   f"{lo_lim:g}..{hi_lim:g} degC, got {ref!r}"[:200])
+    rng = v.get("range_C")
+    if rng is not None:
+        r = _numbers(rng, (2,), f"{key}.range_C", where)
+        if not (lo_lim <= r[0] <= r[1] <= hi_lim):
+            raise CalibrationFileError(f"{where}: {key!r} 'range_C' must be [low, high] with "
+                                       f"{lo_lim:g} <= low <= high <= {hi_lim:g} degC, got {rng!r}"[:200])
+        rng = (float(r[0]), float(r[1]))
+    try:
+        return TemperatureModel(c, float(ref), rng)
+    except ValueError as e:
+        raise CalibrationFileError(f"{where}: {key!r}: {e}") from None
+
+
+def _check_c0(tm: TemperatureModel, params: np.ndarray, where: str, what: str) -> None:
+    at_ref = tm.coeffs[:, 0]
+    if not np.allclose(at_ref, params, rtol=_C0_TOLERANCE, atol=_C0_TOLERANCE):
+        raise CalibrationFileError(f"{where}: 'temperature_model' disagrees with {what} at its reference "
+                                   f"temperature {tm.reference_C:g} degC (its c0 column must equal them)")
+
+
+def _sensor_from_dict(v: Any, kind: str, name: str) -> SensorModel:
+    where = f"{name}: {kind}"
+    if not isinstance(v, dict):
+        raise CalibrationFileError(f"{where}: expected an object or null, got {type(v).__name__}")
+    _check_units(v.get("units"), SENSOR_UNITS[kind], where)
+    for key in ("misalignment", "scale", "bias"):
+        if key not in v:
+            raise CalibrationFileError(f"{where}: missing {key!r}")
+    A = _numbers(v["misalignment"], (3, 3), "misalignment", where)
+    s = _numbers(v["scale"], (3,), "scale", where)
+    b = _numbers(v["bias"], (3,), "bias", where)
+    if max(np.max(np.abs(A)), np.max(np.abs(s)), np.max(np.abs(b))) > _MAX_ABS_COEFF:
+        raise CalibrationFileError(f"{where}: a value beyond {_MAX_ABS_COEFF:g}")
+    try:
+        lin = LinearSensorModel(A, s, b)
+    except ValueError as e:
+        raise CalibrationFileError(f"{where}: {e}") from None
+    tm_d = v.get("temperature_model")
+    if tm_d is None:
+        tm = TemperatureModel.constant(lin.params())
+    else:
+        tm = _tm_from_dict(tm_d, where)
+        _check_c0(tm, lin.params(), where, "misalignment, scale and bias")
+    try:
+        return SensorModel(tm)
+    except ValueError as e:
+        raise CalibrationFileError(f"{where}: {e}") from None
+
+
 def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
     """Validate a dict (e.g. a Zenoh payload or a parsed file) into a record.
 
@@ -235,28 +422,26 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
     """
     if not isinstance(d, dict):
         raise CalibrationFileError(f"{name}: expected a JSON object, got {type(d).__name__}")
-    readable = " and ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
+    readable = ", ".join(str(v) for v in READABLE_SCHEMA_VERSIONS[:-1]) + f" and {READABLE_SCHEMA_VERSIONS[-1]}"
     if "schema_version" not in d:
         raise CalibrationFileError(f"{name}: no 'schema_version' (expected {readable})")
     ver = d["schema_version"]
     if not (isinstance(ver, int) and not isinstance(ver, bool)) or ver not in READABLE_SCHEMA_VERSIONS:
         raise CalibrationFileError(f"{name}: unsupported schema_version {ver!r} (this version reads {readable})")
-    units = d.get("units")
-    if units is not None:
-        if not isinstance(units, dict):
-            raise CalibrationFileError(f"{name}: 'units' must be an object like {UNITS}")
-        for k, want in UNITS.items():
-            if k in units and units[k] != want:
-                raise CalibrationFileError(f"{name}: units of {k!r} are {units[k]!r}, expected {want!r}")
-    for key in ("C", "b"):
-        if key not in d:
-            raise CalibrationFileError(f"{name}: missing {key!r}")
-    C = _numbers(d["C"], (3, 3), "C", name)
-    b = _numbers(d["b"], (3,), "b", name)
-    try:
-        cal = HardSoftIron(C, b)
-    except ValueError as e:
-        raise CalibrationFileError(f"{name}: invalid calibration: {e}") from None
+    _check_units(d.get("units"), UNITS, name)
+    cal = None
+    if ver >= 3 and d.get("C") is None and d.get("b") is None:
+        pass  # no magnetometer calibration
+    else:
+        for key in ("C", "b"):
+            if key not in d or (ver >= 3 and d[key] is None):
+                raise CalibrationFileError(f"{name}: missing {key!r}" + (" (C and b go together)" if ver >= 3 else ""))
+        C = _numbers(d["C"], (3, 3), "C", name)
+        b = _numbers(d["b"], (3,), "b", name)
+        try:
+            cal = HardSoftIron(C, b)
+        except ValueError as e:
+            raise CalibrationFileError(f"{name}: invalid calibration: {e}") from None
     quality = None
     if d.get("quality") is not None:
         try:
@@ -266,14 +451,24 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
     b_sigma = None if d.get("b_sigma_uT") is None else _numbers(d["b_sigma_uT"], (3,), "b_sigma_uT", name)
     tm = None
     if d.get("temperature_model") is not None:
+        tm = _tm_from_dict(d["temperature_model"], name)
+        if cal is None:
+            raise CalibrationFileError(f"{name}: a magnetometer 'temperature_model' needs 'C' and 'b' (its values "
+                                       "at the reference temperature)")
+        if ver >= 3:
+            _check_c0(tm, cal.params(), name, "C and b")
         try:
-            tm = TemperatureModel.from_dict(d["temperature_model"])
+            MagModel(tm)
         except ValueError as e:
-            raise CalibrationFileError(f"{name}: {e}") from None
+            raise CalibrationFileError(f"{name}: 'temperature_model': {e}") from None
     source = d.get("source", "unknown")
     if not isinstance(source, str) or not source:
         raise CalibrationFileError(f"{name}: 'source' must be a non-empty string, got {source!r}")
     bank = _bank_from_list(d.get("bank"), name) if ver >= 2 else ()
+    gyro = accel = None
+    if ver >= 3:
+        gyro = None if d.get("gyro") is None else _sensor_from_dict(d["gyro"], "gyro", name)
+        accel = None if d.get("accel") is None else _sensor_from_dict(d["accel"], "accel", name)
     try:
         return CalibrationRecord(
             calibration=cal,
@@ -286,6 +481,8 @@ def record_from_dict(d: Any, name: str = "<dict>") -> CalibrationRecord:
             temperature_C=_opt_number(d, "temperature_C", name),
             temperature_model=tm,
             bank=bank,
+            gyro=gyro,
+            accel=accel,
         )
     except ValueError as e:
         raise CalibrationFileError(f"{name}: {e}") from None

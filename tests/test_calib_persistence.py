@@ -1,5 +1,6 @@
 """Calibration files: round trip, atomic writes, every corruption gives a named error;
-schema 2 with the calibration bank, schema-1 files still read."""
+schema 3 with the gyroscope and accelerometer models beside the magnetometer's, schema-1
+and schema-2 files still read."""
 
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ def test_round_trip_full_and_minimal(tmp_path):
     save_calibration(p, rec)
     _same(rec, load_calibration(p))
     d = json.loads(p.read_text())
-    assert d["schema_version"] == SCHEMA_VERSION == 2
+    assert d["schema_version"] == SCHEMA_VERSION == 3
     assert d["units"] == {"b": "uT", "C": "1", "temperature": "degC"}
     assert len(d["C"]) == 3 and all(len(r) == 3 for r in d["C"]) and len(d["b"]) == 3
     assert d["bank"] == [
@@ -98,8 +99,8 @@ def test_round_trip_full_and_minimal(tmp_path):
     save_calibration(p, minimal)
     _same(minimal, load_calibration(p))
     assert json.loads(p.read_text())["bank"] == []
-    # optional keys may be absent altogether, in both schemas
-    for ver in (1, 2):
+    # optional keys may be absent altogether, in every schema
+    for ver in (1, 2, 3):
         p.write_text(json.dumps({"schema_version": ver, "C": np.eye(3).tolist(), "b": [1, 2, 3]}))
         got = load_calibration(p)
         np.testing.assert_array_equal(got.calibration.b_uT, [1, 2, 3])
@@ -172,10 +173,10 @@ def test_schema_1_file_still_loads_with_an_empty_bank(tmp_path):
     got = load_calibration(p)
     _same(_record(source="online", temperature_model=None, bank=()), got)
     assert got.bank == ()
-    # saved again, it becomes a schema-2 file with the same content and an empty bank
+    # saved again, it becomes a schema-3 file with the same content and an empty bank
     save_calibration(p, got)
     d = json.loads(p.read_text())
-    assert d["schema_version"] == 2 and d["bank"] == []
+    assert d["schema_version"] == 3 and d["bank"] == [] and d["gyro"] is None and d["accel"] is None
     _same(got, load_calibration(p))
 
 
@@ -260,7 +261,7 @@ def _corruptions():
         return json.dumps(d).encode()
 
     yield "no version", mod(schema_version=KeyError), "schema_version"
-    yield "version 3", mod(schema_version=3), "schema_version 3 (this version reads 1 and 2)"
+    yield "version 4", mod(schema_version=4), "schema_version 4 (this version reads 1, 2 and 3)"
     yield "version 0", mod(schema_version=0), "schema_version"
     yield "version str", mod(schema_version="1"), "schema_version"
     yield "gauss", mod(units={"b": "Gauss", "C": "1", "temperature": "degC"}), "units"

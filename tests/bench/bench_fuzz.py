@@ -204,6 +204,24 @@ def _calibration():
     rec = CalibrationRecord(HardSoftIron(np.array([[1.01, 0.02, 0.0], [0.02, 0.98, 0.01], [0.0, 0.01, 1.0]]),
                                          np.array([12.5, -3.25, 7.0])), field_uT=48.5, source="online")
     seeds = [json.dumps(record_to_dict(rec), indent=2).encode(), json.dumps(record_to_dict(rec)).encode()]
+    # schema 3: gyro and accelerometer models with temperature models, the magnetometer's too
+    from calib.linear import LinearSensorModel
+    from calib.sensor_model import ImuCalibration, MagModel, SensorModel
+    from calib.temperature import TemperatureModel
+
+    def cubic(p0, slope):
+        c = np.zeros((12, 4))
+        c[:, 0] = p0
+        c[9:12, 1:] = slope
+        return TemperatureModel(c, range_C=(5.0, 45.0))
+
+    lin = LinearSensorModel(np.array([[1, 0.01, 0], [0.002, 1, -0.003], [0, 0.004, 1]]), [1.01, 0.99, 1.0],
+                            [0.01, -0.02, 0.03])
+    imu = ImuCalibration(gyro=SensorModel(cubic(lin.params(), [1e-5, 1e-7, -1e-9])),
+                         accel=SensorModel(cubic(lin.params(), [1e-3, 2e-5, 1e-7])),
+                         mag=MagModel(cubic(rec.calibration.params(), [0.3, 0.002, -1e-5])))
+    rec3 = CalibrationRecord.from_models(imu, field_uT=48.5, source="fit-temperature")
+    seeds.append(json.dumps(record_to_dict(rec3), indent=1).encode())
 
     def run(data: bytes):
         loads_calibration(data, "fuzz")
