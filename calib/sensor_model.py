@@ -25,9 +25,9 @@ import numpy as np
 
 from calib.linear import LinearSensorModel
 from calib.model import HardSoftIron
-from calib.temperature import TemperatureModel
+from calib.temperature import REFERENCE_TEMPERATURE_C, TemperatureModel, fit_temperature_model
 
-__all__ = ["SensorModel", "MagModel", "ImuCalibration", "Corrected", "correct_readings"]
+__all__ = ["SensorModel", "MagModel", "ImuCalibration", "Corrected", "correct_readings", "refine_mag_model"]
 
 
 def _depends_on_temperature(tm: TemperatureModel) -> bool:
@@ -220,3 +220,77 @@ def correct_readings(
             flagged.add("mag")
     return Corrected(g, a, m, frozenset(flagged))
 
+
+
+#: Temperatures at which the refined hard iron is sampled for its cubic fit.
+_REFINE_GRID_POINTS = 81
+#: The span fitted about the reference when a temperature-dependent C has no range.
+_REFINE_DEFAULT_HALF_SPAN_C = 20.0
+
+
+def refine_mag_model(
+    model: MagModel | None,
+    learned: HardSoftIron,
+    hard_iron_slope_uT_per_C: np.ndarray | None = None,
+    range_C: tuple[float, float] | None = None,
+) -> MagModel:
+    """The whole magnetometer model after a filter refined ``model`` online.
+
+    The filter saw the readings mapped to the reference temperature,
+    ``H_ref(T) = b_r + C_r^-1 C(T) (H - b(T))`` (:meth:`MagModel.to_reference`; the
+    identity when ``model`` is None), and learned on them ``learned`` = ``C_L``, ``b_L``
+    and a residual hard-iron slope ``k`` (uT/C, None for none), so that at ``T``
+
+        M = C_L (H_ref(T) - b_L - k (T - 25))
+          = C_tot(T) (H - b_tot(T)),
+        C_tot(T) = C_L C_r^-1 C(T)                           (a cubic, exactly)
+        b_tot(T) = b(T) + C(T)^-1 C_r (b_L - b_r + k (T - 25))
+
+    ``C_tot`` is linear in the entries of ``C(T)``, so its coefficients follow exactly.
+    ``b_tot`` holds ``C(T)^-1``: when ``C`` does not depend on temperature (``model`` None
+    included) it is exactly a cubic, else it is fitted as one (least squares on 81
+    temperatures over the range; ``tests/test_calib_refine.py`` measures the worst error).
+
+    Range of the result: the model's; for a model without one (or ``model`` None),
+    ``range_C`` (None: unknown, no clamp). A temperature-dependent ``C`` without any range
+    is fitted over reference +- 20 C. A pure function.
+    """
+    if not isinstance(learned, HardSoftIron):
+        raise ValueError("learned must be a HardSoftIron")
+    if model is not None and not isinstance(model, MagModel):
+        raise ValueError("model must be a MagModel or None")
+    k = np.zeros(3)
+    if hard_iron_slope_uT_per_C is not None:
+        k = np.array(hard_iron_slope_uT_per_C, dtype=float).reshape(-1)
+        if k.shape != (3,) or not np.all(np.isfinite(k)):
+            raise ValueError(f"hard_iron_slope_uT_per_C must be 3 finite values, got {hard_iron_slope_uT_per_C!r}")
+    if range_C is not None:
+        lo, hi = (float(v) for v in range_C)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise ValueError(f"range_C must be finite with low <= high, got {range_C!r}")
+        range_C = (lo, hi)
+    if model is None:
+        tm = TemperatureModel.constant(HardSoftIron.identity().params())
+    else:
+        tm = model.temperature_model
+    ref_C = tm.reference_C
+    rng = tm.range_C if tm.range_C is not None else range_C
+    ref = HardSoftIron.from_params(tm.evaluate(ref_C))  # C_r, b_r
+    G = learned.C @ np.linalg.inv(ref.C)  # C_tot(T) = G C(T)
+    cC = tm.coeffs[:9].reshape(3, 3, 4)  # C(T)[i, j] = sum_p cC[i, j, p] dT^p
+    C_coeffs = np.einsum("ik,kjp->ijp", G, cC).reshape(9, 4)
+    if not np.any(tm.coeffs[:9, 1:] != 0.0):
+        # C(T) = C_r: b_tot(T) = b(T) + b_L - b_r + k (T - 25), the coefficients about ref_C
+        b_coeffs = tm.coeffs[9:].copy()
+        b_coeffs[:, 0] += learned.b_uT - ref.b_uT + k * (ref_C - REFERENCE_TEMPERATURE_C)
+        b_coeffs[:, 1] += k
+        return MagModel(TemperatureModel(np.vstack([C_coeffs, b_coeffs]), ref_C, rng))
+    lo, hi = rng if rng is not None else (ref_C - _REFINE_DEFAULT_HALF_SPAN_C, ref_C + _REFINE_DEFAULT_HALF_SPAN_C)
+    temps = np.linspace(lo, hi, _REFINE_GRID_POINTS) if hi > lo else np.array([lo])
+    P = tm.evaluate(temps)  # (K, 12)
+    b_tot = np.empty((temps.size, 3))
+    for i, (T, p) in enumerate(zip(temps, P)):
+        b_tot[i] = p[9:] + np.linalg.solve(p[:9].reshape(3, 3),
+                                           ref.C @ (learned.b_uT - ref.b_uT + k * (T - REFERENCE_TEMPERATURE_C)))
+    fit = fit_temperature_model(temps, b_tot, degree=min(3, temps.size - 1), reference_C=ref_C)
+    return MagModel(TemperatureModel(np.vstack([C_coeffs, fit.coeffs]), ref_C, rng))
