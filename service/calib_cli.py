@@ -2,19 +2,29 @@
 
     ahrs-calib fit INPUT.csv --model sphere|ellipsoid|ellipse2d [--normalize MODE] -o CAL.json
                 [--device NAME] [--strict]
+    ahrs-calib fit-temperature INPUT.csv -o CAL.json [--bin-width C] [--normalize field|field=UT]
+    ahrs-calib fit-accel INPUT.csv -o CAL.json [--gravity M_S2] [--bin-width C]
+    ahrs-calib fit-gyro INPUT.csv -o CAL.json [--bin-width C]
     ahrs-calib show CAL.json
     ahrs-calib apply CAL.json IN.csv -o OUT.csv
 
 Exit codes: 0 ok, 2 bad usage or bad input/output file (one-line error naming the file
-and line), 3 fit failed (degenerate data, or refused by the acceptance limits with
-``--strict``).
+and line), and for ``fit-temperature``, ``fit-accel``, ``fit-gyro`` a recording that
+cannot support the fit (the reason on one line); 3 ``fit`` failed (degenerate data, or
+refused by the acceptance limits with ``--strict``).
+
+The ``fit-*`` commands (:mod:`calib.fit_sensors`) write one sensor's model into CAL.json:
+when the file exists, only that sensor's model is replaced and the rest kept (a file that
+is not a calibration is refused, never overwritten); the input is never overwritten.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
+import os
 import sys
 from datetime import datetime, timezone
 
@@ -22,6 +32,7 @@ import numpy as np
 
 from calib.atomicfile import atomic_text_writer, same_file
 from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
+from calib.fit_sensors import STANDARD_GRAVITY_M_S2, SensorFitError, fit_accel, fit_gyro, fit_mag_temperature
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from calib.quality import Quality, quality_report
 from drivers.recording import RecordingError, read_recording
@@ -63,7 +74,7 @@ def parse_normalize(text: str) -> str | float:
 
 def _parser() -> argparse.ArgumentParser:
     p = _ArgParser(prog="ahrs-calib", description="Magnetometer hard/soft-iron calibration (M = C (H - b)).")
-    sub = p.add_subparsers(dest="command", metavar="{fit,show,apply}")
+    sub = p.add_subparsers(dest="command", metavar="{fit,fit-temperature,fit-accel,fit-gyro,show,apply}")
     sub.required = True
     f = sub.add_parser("fit", help="fit a calibration to the mx,my,mz columns of a recording")
     f.add_argument("input", metavar="INPUT.csv")
@@ -77,6 +88,26 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("-o", "--output", required=True, metavar="CAL.json")
     f.add_argument("--device", help="device name stored in the file")
     f.add_argument("--strict", action="store_true", help="refuse (exit 3, nothing saved) a fit outside the acceptance limits")
+    ft = sub.add_parser("fit-temperature", help="fit the magnetometer's hard and soft iron as cubics in temperature "
+                        "(mx,my,mz and temp columns)")
+    ft.add_argument("input", metavar="INPUT.csv")
+    ft.add_argument("-o", "--output", required=True, metavar="CAL.json")
+    ft.add_argument("--bin-width", type=float, default=5.0, metavar="C", help="temperature bin width, deg C (default 5)")
+    ft.add_argument("--normalize", default="field", metavar="MODE",
+                    help="scale of C for all bins: field (the raw field strength near 25 C, default) | field=UT")
+    ft.add_argument("--device", help="device name stored in the file (a new file, or replacing the stored one)")
+    fa = sub.add_parser("fit-accel", help="fit the accelerometer's bias, scale and misalignment from static poses")
+    fa.add_argument("input", metavar="INPUT.csv")
+    fa.add_argument("-o", "--output", required=True, metavar="CAL.json")
+    fa.add_argument("--gravity", type=float, default=STANDARD_GRAVITY_M_S2, metavar="M_S2",
+                    help=f"local gravity, m/s^2 (default {STANDARD_GRAVITY_M_S2})")
+    fa.add_argument("--bin-width", type=float, default=5.0, metavar="C", help="temperature bin width, deg C (default 5)")
+    fa.add_argument("--device", help="device name stored in the file")
+    fg = sub.add_parser("fit-gyro", help="fit the gyro bias (and its temperature cubic) from static segments")
+    fg.add_argument("input", metavar="INPUT.csv")
+    fg.add_argument("-o", "--output", required=True, metavar="CAL.json")
+    fg.add_argument("--bin-width", type=float, default=2.5, metavar="C", help="temperature bin width, deg C (default 2.5)")
+    fg.add_argument("--device", help="device name stored in the file")
     s = sub.add_parser("show", help="print a calibration file")
     s.add_argument("calfile", metavar="CAL.json")
     a = sub.add_parser("apply", help="write a recording with calibrated mx,my,mz")
@@ -235,6 +266,142 @@ def _cmd_fit(args) -> int:
     return EXIT_OK
 
 
+def _read_arrays(path: str) -> dict[str, np.ndarray]:
+    """A recording as arrays: t (N,), gyro, accel, mag (N, 3) and temp (N,), NaN where not sampled."""
+    t, cols = [], {"gyro": [], "accel": [], "mag": []}
+    temp = []
+    nan3 = np.full(3, np.nan)
+    try:
+        for s in read_recording(path):
+            t.append(s.t_s)
+            cols["gyro"].append(nan3 if s.gyro_rad_s is None else s.gyro_rad_s)
+            cols["accel"].append(nan3 if s.accel_m_s2 is None else s.accel_m_s2)
+            cols["mag"].append(nan3 if s.mag_uT is None else s.mag_uT)
+            temp.append(math.nan if s.temp_C is None else s.temp_C)
+    except RecordingError as e:
+        raise _UsageError(str(e)) from None
+    except OSError as e:
+        raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+    if not t:
+        raise _UsageError(f"{path}: no data rows")
+    out = {k: np.array(v, dtype=float).reshape(-1, 3) for k, v in cols.items()}
+    out["t"] = np.array(t, dtype=float)
+    out["temp"] = np.array(temp, dtype=float)
+    return out
+
+
+def _need(arrays: dict[str, np.ndarray], path: str, *what: str) -> None:
+    names = {"gyro": "gx,gy,gz", "accel": "ax,ay,az", "mag": "mx,my,mz", "temp": "temp"}
+    for w in what:
+        v = arrays[w]
+        if not np.any(np.all(np.isfinite(v.reshape(len(v), -1)), axis=1)):
+            raise _UsageError(f"{path}: no rows with {names[w]}")
+
+
+def _existing(path: str) -> CalibrationRecord | None:
+    """The calibration file at ``path`` (its other sensors' models are kept), or None when
+    there is none; a file that is not a valid calibration is refused (never overwritten)."""
+    if not os.path.lexists(path):
+        return None
+    try:
+        return load_calibration(path)
+    except CalibrationFileError as e:
+        raise _UsageError(f"-o {path}: exists and is not a calibration this command can update ({e}); "
+                          f"move it aside or choose another file") from None
+
+
+def _save_sensor(args, sensor: str, **fields) -> None:
+    """Write one sensor's fields into args.output, keeping the rest of an existing file."""
+    old = _existing(args.output)
+    now = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    if old is None:
+        rec = CalibrationRecord(device=args.device, created_utc=now, source=f"fit:{sensor}", **fields)
+    else:
+        extra = {} if args.device is None else {"device": args.device}
+        rec = dataclasses.replace(old, **fields, **extra)
+    try:
+        check_usable(rec, args.output)
+    except CalibrationFileError as e:
+        print(f"ahrs-calib: warning: ahrsd and ahrs-replay will refuse this file: {e}", file=sys.stderr)
+    save_calibration(args.output, rec)
+    kept = "" if old is None else f" (its {sensor} model replaced, the rest kept)"
+    print(f"saved {args.output}{kept}", file=sys.stdout)
+
+
+def _print_rows(title: str, rows: list[tuple[str, str]], out) -> None:
+    print(title, file=out)
+    for k, v in rows:
+        print(f"    {k:<18} {v}", file=out)
+
+
+def _refused(path: str, e: Exception) -> int:
+    print(f"ahrs-calib: refused: {path}: {e}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _cmd_fit_temperature(args) -> int:
+    _not_an_input(args.output, args.input)
+    normalize = parse_normalize(args.normalize)
+    if isinstance(normalize, str) and normalize != "field":
+        raise _UsageError(f"--normalize {args.normalize!r}: fit-temperature takes field or field=UT")
+    arr = _read_arrays(args.input)
+    _need(arr, args.input, "mag", "temp")
+    try:
+        res = fit_mag_temperature(arr["mag"], arr["temp"], bin_width_C=args.bin_width, normalize=normalize)
+    except SensorFitError as e:
+        return _refused(args.input, e)
+    out = sys.stdout
+    print(f"magnetometer temperature fit of {res.quality.n_samples} samples from {args.input}", file=out)
+    _print_rows("model:", res.rows(), out)
+    print("bins:", file=out)
+    for b in res.bins:
+        q = "" if b.quality is None else (f"residual {b.quality.residual_pct:.3f} %  coverage "
+                                          f"{100 * b.quality.coverage:.0f} %  status {b.quality.status}")
+        mean = "-" if b.temp_C is None else f"{b.temp_C:6.2f}"
+        print(f"    {b.low_C:6.2f}-{b.high_C:6.2f} C  mean {mean}  {b.n_samples:7d} samples  "
+              f"{'used' if b.used else 'left out: ' + b.reason}  {q}", file=out)
+    ref = res.reference
+    print("at 25 C:", file=out)
+    for row in ref.C:
+        print("    C " + _vec(row), file=out)
+    print(f"    b {_vec(ref.b_uT, '{:.4f}')} uT", file=out)
+    tm = res.model.temperature_model
+    _save_sensor(args, "temperature", calibration=ref, temperature_model=tm if res.model.depends_on_temperature else None,
+                 quality=res.quality, field_uT=res.field_uT, b_sigma_uT=None, temperature_C=None)
+    return EXIT_OK
+
+
+def _cmd_fit_accel(args) -> int:
+    _not_an_input(args.output, args.input)
+    arr = _read_arrays(args.input)
+    _need(arr, args.input, "gyro", "accel")
+    temp = arr["temp"] if np.any(np.isfinite(arr["temp"])) else None
+    try:
+        res = fit_accel(arr["t"], arr["gyro"], arr["accel"], temp, arr["mag"], gravity_m_s2=args.gravity,
+                        bin_width_C=args.bin_width)
+    except SensorFitError as e:
+        return _refused(args.input, e)
+    _print_rows(f"accelerometer fit from {args.input}:", res.rows(), sys.stdout)
+    _save_sensor(args, "accel", accel=res.model)
+    return EXIT_OK
+
+
+def _cmd_fit_gyro(args) -> int:
+    _not_an_input(args.output, args.input)
+    arr = _read_arrays(args.input)
+    _need(arr, args.input, "gyro", "accel")
+    temp = arr["temp"] if np.any(np.isfinite(arr["temp"])) else None
+    try:
+        res = fit_gyro(arr["t"], arr["gyro"], arr["accel"], temp, arr["mag"], bin_width_C=args.bin_width)
+    except SensorFitError as e:
+        return _refused(args.input, e)
+    _print_rows(f"gyro fit from {args.input}:", res.rows(), sys.stdout)
+    _save_sensor(args, "gyro", gyro=res.model)
+    return EXIT_OK
+
+
 def _cmd_show(args) -> int:
     rec = load_calibration(args.calfile)
     print(f"calibration file {args.calfile}", file=sys.stdout)
@@ -306,7 +473,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0) if isinstance(e.code, int) else EXIT_USAGE
     try:
-        return {"fit": _cmd_fit, "show": _cmd_show, "apply": _cmd_apply}[args.command](args)
+        return {"fit": _cmd_fit, "fit-temperature": _cmd_fit_temperature, "fit-accel": _cmd_fit_accel,
+                "fit-gyro": _cmd_fit_gyro, "show": _cmd_show, "apply": _cmd_apply}[args.command](args)
     except (_UsageError, CalibrationFileError) as e:
         print(f"ahrs-calib: error: {e}", file=sys.stderr)
         return EXIT_USAGE
