@@ -134,7 +134,7 @@ def _scenarios() -> tuple:
 # URL key -> SimSettings field (the simulator's own defaults apply when a key is absent)
 _SIM_FIELDS = {"rate": "rate_hz", "mag_rate": "mag_rate_hz", "seed": "seed", "scenario": "scenario",
                "hard_iron": "hard_iron_uT", "field": "field_strength_uT", "dip": "dip_deg",
-               "declination": "declination_deg", "temp": "temp_start_C"}
+               "declination": "declination_deg", "temp": "temp_start_C", "temp_ramp": "temp_ramp_C_per_s"}
 
 
 def _sim_default(field: str):  # noqa: ANN202
@@ -163,6 +163,8 @@ def _open_sim(spec: DeviceSpec) -> Device:
         raise DeviceUrlError(f"{spec.url!r}: {e}") from None
     if spec.value("realism"):
         settings = settings.with_realism()
+    if spec.value("tempco"):
+        settings = settings.with_temperature_dependence()
     if not spec.value("noise"):
         settings = settings.without_noise()
     return SimDevice(spec.url, settings, realtime=spec.value("realtime"), duration_s=spec.value("duration"))  # type: ignore[arg-type]
@@ -184,6 +186,10 @@ register(Scheme(
         Param("declination", float_range(-180.0, 180.0), "declination, deg",
               default_from=_sim_default("declination_deg")),
         Param("temp", float_range(-100.0, 200.0), "start temperature, deg C", default_from=_sim_default("temp_start_C")),
+        Param("temp_ramp", float_range(-10.0, 10.0), "temperature ramp, deg C per s (default 0; temp_ramp and "
+              "temp_sweep scenarios: their own)"),
+        Param("tempco", boolean, "cubic temperature dependence of every coefficient of every sensor on/off: "
+              "SimSettings.with_temperature_dependence()", default=False),
         Param("noise", boolean, "sensor noise on/off", default=True),
         Param("realism", boolean, "real-sensor errors on/off: SimSettings.with_realism(), i.e. scale/misalignment, "
               "bias instability, 10 ms magnetometer delay at half rate (unless mag_rate is given), quantisation, "

@@ -249,7 +249,7 @@ def test_api_edges():
     cal = simulate(SimSettings(), 0.01).true_calibration(0)
     assert isinstance(cal, HardSoftIron)
     assert set(SCENARIOS) == {"tumble", "drive", "yaw_only", "rest", "magnet", "attached_magnet", "strong_iron", "temp_ramp", "mixed",
-                              "fast_tumble", "clip_magnet", "carried_past_magnet"}
+                              "fast_tumble", "clip_magnet", "carried_past_magnet", "temp_sweep"}
 
 
 @pytest.mark.parametrize(
