@@ -317,6 +317,7 @@ def _save_sensor(args, sensor: str, **fields) -> None:
     old = _existing(args.output)
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
     if old is None:
+        fields.setdefault("calibration", None)  # a gyro- or accelerometer-only file
         rec = CalibrationRecord(device=args.device, created_utc=now, source=f"fit:{sensor}", **fields)
     else:
         extra = {} if args.device is None else {"device": args.device}
