@@ -219,7 +219,8 @@ class CalibrationRecord:
         ``provenance`` are the other fields (``source``, ``device``, ``quality``...)."""
         mag = imu.mag
         tm = mag.temperature_model if mag is not None and mag.depends_on_temperature else None
-        return cls(calibration=None if mag is None else mag.reference, temperature_model=tm,
+        ref = None if mag is None else HardSoftIron.from_params(mag.temperature_model.coeffs[:, 0])  # c0, as sensor_to_dict
+        return cls(calibration=ref, temperature_model=tm,
                    gyro=imu.gyro, accel=imu.accel, **provenance)
 
     @property
@@ -272,7 +273,9 @@ def sensor_to_dict(model: SensorModel, kind: str) -> dict:
     ``"accel"``): the linear model at the reference temperature, and the temperature
     model when it depends on temperature."""
     tm = model.temperature_model
-    lin = model.at(tm.reference_C)
+    # the c0 column (the cubic at the reference, not clamped: the fitted range may exclude
+    # 25 C, and the loader checks c0 against these values)
+    lin = LinearSensorModel.from_params(tm.coeffs[:, 0])
     return {
         "units": dict(SENSOR_UNITS[kind]),
         "misalignment": [[float(v) for v in row] for row in lin.misalignment],
