@@ -545,12 +545,14 @@ class MagTemperatureFit:
     def rows(self) -> list[tuple[str, str]]:
         tm = self.model.temperature_model
         used = [b for b in self.bins if b.used]
-        slope = tm.coeffs[9:12, 1]
+        mid = 0.5 * (tm.range_C[0] + tm.range_C[1])
+        d = mid - tm.reference_C
+        slope = tm.coeffs[9:12, 1] + 2.0 * tm.coeffs[9:12, 2] * d + 3.0 * tm.coeffs[9:12, 3] * d * d
         return [
             ("temperatures", f"{tm.range_C[0]:.2f} to {tm.range_C[1]:.2f} degC, {len(used)} of {len(self.bins)} bins used"),
             ("degree", f"{self.degree}"),
             ("field", f"{self.field_uT:.3f} uT (one normalisation for all bins)"),
-            ("hard iron slope", "[" + ", ".join(f"{v:+.4f}" for v in slope) + "] uT/C at 25 C"),
+            ("hard iron slope", "[" + ", ".join(f"{v:+.4f}" for v in slope) + f"] uT/C at {mid:.1f} C"),
             ("residual RMS", f"{self.quality.residual_pct:.3f} % of field"),
             ("coverage", f"{100 * self.quality.coverage:.0f} % of direction bins"),
             ("status", f"{self.quality.status}"),

@@ -33,6 +33,7 @@ import numpy as np
 from calib.atomicfile import atomic_text_writer, same_file
 from calib.fit import FitError, FitLimits, fit_acceptable, fit_ellipse2d, fit_ellipsoid, fit_sphere
 from calib.fit_sensors import STANDARD_GRAVITY_M_S2, SensorFitError, fit_accel, fit_gyro, fit_mag_temperature
+from calib.model import HardSoftIron
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
 from calib.quality import Quality, quality_report
 from drivers.recording import RecordingError, read_recording
@@ -363,13 +364,16 @@ def _cmd_fit_temperature(args) -> int:
         mean = "-" if b.temp_C is None else f"{b.temp_C:6.2f}"
         print(f"    {b.low_C:6.2f}-{b.high_C:6.2f} C  mean {mean}  {b.n_samples:7d} samples  "
               f"{'used' if b.used else 'left out: ' + b.reason}  {q}", file=out)
-    ref = res.reference
-    print("at 25 C:", file=out)
+    ref = HardSoftIron.from_params(res.model.temperature_model.coeffs[:, 0])
+    rng = res.model.range_C
+    beyond = "" if rng[0] <= 25.0 <= rng[1] else f" (extrapolated: fitted {rng[0]:.1f}-{rng[1]:.1f} C)"
+    print(f"at 25 C{beyond}:", file=out)
     for row in ref.C:
         print("    C " + _vec(row), file=out)
     print(f"    b {_vec(ref.b_uT, '{:.4f}')} uT", file=out)
     tm = res.model.temperature_model
-    _save_sensor(args, "temperature", calibration=ref, temperature_model=tm if res.model.depends_on_temperature else None,
+    c0 = HardSoftIron.from_params(tm.coeffs[:, 0])  # the cubic at 25 C (not clamped to the fitted range)
+    _save_sensor(args, "temperature", calibration=c0, temperature_model=tm if res.model.depends_on_temperature else None,
                  quality=res.quality, field_uT=res.field_uT, b_sigma_uT=None, temperature_C=None)
     return EXIT_OK
 

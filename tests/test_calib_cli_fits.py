@@ -74,6 +74,26 @@ def test_an_accelerometer_only_file(sweep_csv, tmp_path, capsys):
     assert rec.calibration is None and rec.accel is not None and rec.gyro is None and rec.source == "fit:accel"
 
 
+def test_a_range_that_excludes_25_C_round_trips(tmp_path, capsys):
+    """The file stores C, b (and the gyro/accel values) at 25 C as the cubics' c0, not
+    clamped to a fitted range of 30-50 C, so that it loads back and the next fit-* can
+    update it."""
+    hot = tmp_path / "hot.csv"
+    assert record_cli.main(["sim://?realtime=0&scenario=temp_sweep&tempco=1&temp=30&temp_ramp=0.05&rate=50&duration=400",
+                            "-o", str(hot)]) == 0
+    cal = tmp_path / "hot.json"
+    assert main(["fit-temperature", str(hot), "-o", str(cal)]) == 0
+    assert "extrapolated: fitted 30.0-50.0 C" in capsys.readouterr().out
+    assert main(["fit-accel", str(hot), "-o", str(cal)]) == 0
+    assert main(["fit-gyro", str(hot), "-o", str(cal)]) == 0
+    rec = load_calibration(cal)
+    assert rec.temperature_model.range_C[0] == pytest.approx(30.0) and rec.accel.range_C[0] > 30.0
+    np.testing.assert_allclose(rec.calibration.params(), rec.temperature_model.coeffs[:, 0])
+    d = json.loads(cal.read_text())
+    np.testing.assert_allclose(d["accel"]["bias"], rec.accel.temperature_model.coeffs[9:12, 0])
+    np.testing.assert_allclose(d["gyro"]["bias"], rec.gyro.temperature_model.coeffs[9:12, 0])
+
+
 def test_refusals_exit_2_with_the_reason(sweep_csv, tmp_path, capsys):
     # too short a temperature range for the magnetometer; no stillness for gyro and accel
     short = tmp_path / "short.csv"
