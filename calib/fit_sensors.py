@@ -161,7 +161,8 @@ def find_static_segments(t_s, gyro_rad_s, accel_m_s2, temp_C=None, mag_uT=None,
     """Stretches where the device held still, in time order.
 
     Rows with a non-finite gyro or accelerometer reading end a segment. The magnetometer
-    joins the test only when every row has a finite reading.
+    joins the test only when every row has a finite reading. Window, trim and minimum
+    duration are counted in samples of the median sample interval.
     """
     t = _as_array("t_s", t_s, None, None)
     n = t.shape[0]
@@ -188,11 +189,12 @@ def find_static_segments(t_s, gyro_rad_s, accel_m_s2, temp_C=None, mag_uT=None,
     bad = np.convolve((~ok).astype(float), np.ones(w), mode="same") > 0
     still &= ~bad
     edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
+    trim = int(round(settings.trim_s / step))
+    min_n = max(2, int(round(settings.min_duration_s / step)) + 1)
     out = []
-    for i0, i1 in zip(edges[0::2], edges[1::2]):  # [i0, i1)
-        j0 = int(np.searchsorted(t, t[i0] + settings.trim_s))
-        j1 = int(np.searchsorted(t, t[i1 - 1] - settings.trim_s, side="right"))
-        if j1 - j0 < 2 or t[j1 - 1] - t[j0] < settings.min_duration_s:
+    for i0, i1 in zip(edges[0::2], edges[1::2]):  # [i0, i1), trimmed by sample counts (time may jump)
+        j0, j1 = int(i0) + trim, int(i1) - trim
+        if j1 - j0 < min_n:
             continue
         sl = slice(j0, j1)
         temp = None
