@@ -428,6 +428,8 @@ def _finite_cell(text: str) -> float | None:
 def _cmd_apply(args) -> int:
     _not_an_input(args.output, args.input, args.calfile)
     rec = load_calibration(args.calfile)
+    if rec.calibration is None:
+        raise _UsageError(f"{args.calfile}: holds no magnetometer calibration (C, b) to apply")
     # First pass: validate the whole recording with the shared reader (errors name file:line).
     _read_all(args.input)
     n_cal = 0

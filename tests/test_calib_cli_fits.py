@@ -72,6 +72,10 @@ def test_an_accelerometer_only_file(sweep_csv, tmp_path, capsys):
     assert main(["fit-accel", str(sweep_csv), "-o", str(cal), "--gravity", "9.80665"]) == 0
     rec = load_calibration(cal)
     assert rec.calibration is None and rec.accel is not None and rec.gyro is None and rec.source == "fit:accel"
+    # apply needs a magnetometer calibration: refused in one line, nothing written
+    assert main(["apply", str(cal), str(sweep_csv), "-o", str(tmp_path / "out.csv")]) == 2
+    _one_line(capsys.readouterr().err, "acc.json", "no magnetometer calibration")
+    assert not (tmp_path / "out.csv").exists()
 
 
 def test_a_range_that_excludes_25_C_round_trips(tmp_path, capsys):
