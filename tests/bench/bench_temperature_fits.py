@@ -31,13 +31,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
 import sys
 import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
+
+from metrics import header  # noqa: E402
 
 from calib.fit_sensors import fit_accel, fit_gyro, fit_mag_temperature  # noqa: E402
 from drivers.sim import SimSettings, simulate  # noqa: E402
@@ -110,10 +112,10 @@ def main() -> None:
     ap.add_argument("--realism", action="store_true", help="with_realism() without the room field")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
-    print(f"temperature fits vs truth: temp_sweep {args.start:g} -> {args.start + args.span:g} C at {args.ramp:g} C/s "
-          f"({args.span / args.ramp:.0f} s), {args.rate:g} Hz, seeds {seeds}{', realism' if args.realism else ''}")
-    print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
-          f"python {platform.python_version()}, numpy {np.__version__}")
+    print(header("temperature fits vs truth (fit-temperature, fit-accel, fit-gyro)"), end="")
+    print(f"temp_sweep {args.start:g} -> {args.start + args.span:g} C at {args.ramp:g} C/s "
+          f"({args.span / args.ramp:.0f} s), {args.rate:g} Hz, seeds {seeds}{', realism' if args.realism else ''}; "
+          f"worst error over the range")
     rows = [run(seed, args) for seed in seeds]
     keys = list(rows[0])
     w = max(len(k) for k in keys)
