@@ -19,6 +19,7 @@ This module is pure: arrays and floats in, arrays and flags out; no clock, no I/
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,8 @@ from calib.linear import LinearSensorModel
 from calib.model import HardSoftIron
 from calib.temperature import REFERENCE_TEMPERATURE_C, TemperatureModel, fit_temperature_model
 
-__all__ = ["SensorModel", "MagModel", "ImuCalibration", "Corrected", "correct_readings", "refine_mag_model"]
+__all__ = ["SensorModel", "MagModel", "ImuCalibration", "Corrected", "correct_readings", "refine_mag_model",
+           "ImuCorrector"]
 
 
 def _depends_on_temperature(tm: TemperatureModel) -> bool:
@@ -294,3 +296,95 @@ def refine_mag_model(
                                            ref.C @ (learned.b_uT - ref.b_uT + k * (T - REFERENCE_TEMPERATURE_C)))
     fit = fit_temperature_model(temps, b_tot, degree=min(3, temps.size - 1), reference_C=ref_C)
     return MagModel(TemperatureModel(np.vstack([C_coeffs, fit.coeffs]), ref_C, rng))
+
+
+class _Compiled:
+    """One sensor's model with its constants computed once, for the per-sample path."""
+
+    __slots__ = ("kind", "dependent", "coeffs", "ref_C", "lo", "hi", "M", "bias", "Cr_inv", "b_r", "identity")
+
+    def __init__(self, tm: TemperatureModel, kind: str) -> None:
+        self.kind = kind  # "linear", "mag_apply" or "mag_to_reference"
+        self.dependent = _depends_on_temperature(tm)
+        self.coeffs = np.array(tm.coeffs, dtype=float)
+        self.ref_C = tm.reference_C
+        self.lo, self.hi = tm.range_C if tm.range_C is not None else (-np.inf, np.inf)
+        p_ref = tm.evaluate(tm.reference_C)
+        self.M, self.bias = self._affine(p_ref)
+        ref = HardSoftIron.from_params(p_ref) if kind != "linear" else None
+        self.Cr_inv = None if ref is None else np.linalg.inv(ref.C)
+        self.b_r = None if ref is None else ref.b_uT
+        # a constant model mapped to its own reference temperature changes nothing
+        self.identity = kind == "mag_to_reference" and not self.dependent
+
+    def _affine(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(matrix, offset) of the correction ``matrix @ (reading - offset)`` at parameters ``p``."""
+        if self.kind == "linear":
+            A = np.eye(3)
+            A[0, 1], A[0, 2], A[1, 0], A[1, 2], A[2, 0], A[2, 1] = p[:6]
+            return A / p[6:9][None, :], p[9:12]
+        return p[:9].reshape(3, 3), p[9:12]
+
+    def apply(self, r: np.ndarray, temp_C: float | None) -> tuple[np.ndarray, bool]:
+        if self.identity:
+            return np.array(r, dtype=float), False
+        if not self.dependent:
+            return self.M @ (r - self.bias), False
+        flagged = False
+        if temp_C is None or not math.isfinite(temp_C):
+            t, flagged = self.ref_C, True
+        else:
+            t = float(temp_C)
+            if not self.lo <= t <= self.hi:
+                flagged = True
+        t = min(max(t, self.lo), self.hi)
+        dT = t - self.ref_C
+        # the 12 parameters at T, then the 3x3 products in plain floats (numpy's per-call
+        # cost dominates at this size)
+        p = (self.coeffs @ (1.0, dT, dT * dT, dT * dT * dT)).tolist()
+        x, y, z = r.tolist()
+        x, y, z = x - p[9], y - p[10], z - p[11]
+        if self.kind == "linear":
+            x, y, z = x / p[6], y / p[7], z / p[8]
+            return np.array((x + p[0] * y + p[1] * z, p[2] * x + y + p[3] * z, p[4] * x + p[5] * y + z)), flagged
+        u = p[0] * x + p[1] * y + p[2] * z
+        v = p[3] * x + p[4] * y + p[5] * z
+        w = p[6] * x + p[7] * y + p[8] * z
+        if self.kind == "mag_apply":
+            return np.array((u, v, w)), flagged
+        return self.b_r + self.Cr_inv @ np.array((u, v, w)), flagged
+
+
+class ImuCorrector:
+    """:func:`correct_readings` for one :class:`ImuCalibration`, its constants computed
+    once: what the daemon and ``ahrs-replay`` run on every sample (a constant model costs
+    one matrix product, a constant magnetometer model mapped to its reference nothing).
+    Its results equal :func:`correct_readings` (``tests/test_service_edge.py``)."""
+
+    def __init__(self, cal: ImuCalibration, mag_to_reference: bool = True) -> None:
+        if not isinstance(cal, ImuCalibration):
+            raise ValueError("cal must be an ImuCalibration")
+        self.cal = cal
+        self.mag_to_reference = bool(mag_to_reference)
+        self._gyro = None if cal.gyro is None else _Compiled(cal.gyro.temperature_model, "linear")
+        self._accel = None if cal.accel is None else _Compiled(cal.accel.temperature_model, "linear")
+        self._mag = None if cal.mag is None else _Compiled(
+            cal.mag.temperature_model, "mag_to_reference" if mag_to_reference else "mag_apply")
+
+    def correct(self, gyro_rad_s: np.ndarray | None, accel_m_s2: np.ndarray | None, mag_uT: np.ndarray | None,
+                temp_C: float | None) -> Corrected:
+        flagged: list[str] = []
+        g, a, m = gyro_rad_s, accel_m_s2, mag_uT
+        if self._gyro is not None and g is not None:
+            g, f = self._gyro.apply(np.asarray(g, dtype=float), temp_C)
+            if f:
+                flagged.append("gyro")
+        if self._accel is not None and a is not None:
+            a, f = self._accel.apply(np.asarray(a, dtype=float), temp_C)
+            if f:
+                flagged.append("accel")
+        if self._mag is not None and m is not None:
+            m, f = self._mag.apply(np.asarray(m, dtype=float), temp_C)
+            if f:
+                flagged.append("mag")
+        return Corrected(g, a, m, frozenset(flagged))

@@ -457,6 +457,13 @@ class Device:
             f"is supported by VN-100 devices only (vn100:// or vn100+binary://), not by {self.url!r}"
         )
 
+    def write_imu_calibration(self, mag: HardSoftIron | None, gyro=None, accel=None, save: bool = False) -> str:
+        """Write magnetometer, gyro and accelerometer compensation into the device (VN-100 only)."""
+        raise NotSupportedError(
+            f"{self.name or type(self).__name__}: writing a calibration into the device "
+            f"is supported by VN-100 devices only (vn100:// or vn100+binary://), not by {self.url!r}"
+        )
+
     def __enter__(self) -> "Device":
         return self
 

@@ -3,7 +3,7 @@
 It streams real protocol bytes (ASCII sentences with correct checksums and/or binary
 packets from :func:`drivers.vn100_binary.encode_packet`) of a simulated IMU
 (:mod:`drivers.sim`) in real time into a pty, and answers commands like a device: read /
-write registers 1, 3, 4, 5, 6, 7, 23, 44, 47 (read-only), 75, ``$VNWNV`` (save to
+write registers 1, 3, 4, 5, 6, 7, 23, 25, 44, 47 (read-only), 75, 84, ``$VNWNV`` (save to
 "flash"), ``$VNRFS`` (factory settings), ``$VNRST`` (reset), ``$VNASY`` (pause/resume),
 with ``$VNERR`` for bad checksums, unknown commands, registers and values.
 
@@ -13,6 +13,12 @@ closes the pty and removes the link (the driver's reads fail, its reopen attempt
 :meth:`FakeVn100.replug` creates a new pty and points the same link at it, and the
 device "reboots" (registers back to their saved values, TimeStartup from 0), so the
 driver's retry-with-backoff and re-configuration are exercised for real.
+
+The compensation registers act as on the device: 23 (magnetometer) on the compensated
+magnetometer outputs, 25 (accelerometer) and 84 (gyro), ``X = C (reading - B)``, on the
+compensated accelerometer and gyro outputs (``$VNYMR``, ``$VNQMR``, ``$VNMAR``, binary
+Accel/AngularRate); the uncompensated ones (``$VNIMU``, UncompAccel/UncompGyro, the
+common group's Imu) are the simulator's readings as they are.
 
 Internally the simulator runs at 800 Hz (the VN-100's IMU rate) and outputs are
 decimated to the configured rates, so rate changes never disturb the motion.
@@ -131,6 +137,8 @@ class FakeVn100:
             6: [str(0 if binary else ASYNC_OUTPUT_TYPES[ascii_output])],
             7: [str(rate_hz if not binary else 40)],
             23: [_f(x) for x in (1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0)],
+            25: [_f(x) for x in (1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0)],
+            84: [_f(x) for x in (1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0)],
             44: ["0", "1", "5"],
             75: (["1", str(IMU_RATE_HZ // rate_hz), f"{sum(1 << g for g in layout):02X}",
                   *[f"{sum(1 << b for b in layout[g]):04X}" for g in sorted(layout)]]
@@ -154,6 +162,7 @@ class FakeVn100:
         self._t0 = 0.0  # host time of internal sample 0
         self._last_mag: np.ndarray | None = None
         self._last_chunk = self._sim.generate(0)
+        self._comp = (self._compensation(25), self._compensation(84))
 
     # -- life cycle ----------------------------------------------------------------------
     def start(self) -> "FakeVn100":
@@ -293,6 +302,11 @@ class FakeVn100:
             cal = cal.compose(self._hsi_estimate())
         return cal
 
+    def _compensation(self, reg: int) -> tuple[np.ndarray, np.ndarray]:
+        """Register 25 or 84 as ``(C, B)`` of ``C (reading - B)``."""
+        p = np.array([float(v) for v in self.registers[reg]])
+        return p[:9].reshape(3, 3), p[9:]
+
     def _hsi_estimate(self) -> HardSoftIron:
         mode = self._reg_int(44, 0)
         if mode == 1:  # "converged" at once on the truth
@@ -309,6 +323,7 @@ class FakeVn100:
         bin_div = max(1, self._reg_int(75, 1))
         a_div = IMU_RATE_HZ // adof if adof in ASCII_RATES_HZ else 0
         cal = self._mag_cal() if ador in (8, 13, 14) or bin_mode else None
+        self._comp = (self._compensation(25), self._compensation(84))
         out = bytearray()
         for j in range(len(c)):
             k = k0 + j
@@ -324,10 +339,16 @@ class FakeVn100:
                 out += self._binary(c, j, k, mag, cal)
         self._pending += out
 
+    def _compensated(self, a: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The accelerometer and gyro readings with registers 25 and 84 applied."""
+        (Ca, Ba), (Cg, Bg) = self._comp
+        return Ca @ (a - Ba), Cg @ (g - Bg)
+
     def _ascii(self, ador: int, c: SimChunk, j: int, mag: np.ndarray, cal: HardSoftIron | None) -> bytes:
         g, a = c.gyro_rad_s[j], c.accel_m_s2[j]
         if ador == 19:
             return format_vnimu(mag, a, g, float(c.temp_C[j]), PRESSURE_KPA)
+        a, g = self._compensated(a, g)
         m = cal.apply(mag) if cal is not None else mag
         q = c.quat_true[j]
         if ador == 14:
@@ -342,6 +363,7 @@ class FakeVn100:
         sel = [g for g in range(7) if groups >> g & 1]
         g_ = c.gyro_rad_s[j].tolist()
         a_ = c.accel_m_s2[j].tolist()
+        ac, gc = (v.tolist() for v in self._compensated(c.accel_m_s2[j], c.gyro_rad_s[j]))
         raw = (mag / GAUSS_TO_UT).tolist()
         comp = ((cal.apply(mag) if cal is not None else mag) / GAUSS_TO_UT).tolist()
         q = c.quat_true[j]
@@ -352,7 +374,7 @@ class FakeVn100:
         values = {
             (0, 0): (t_ns,), (1, 0): (t_ns,),
             (0, 3): ypr, (4, 1): ypr, (0, 4): qv, (4, 2): qv,
-            (0, 5): g_, (2, 10): g_, (0, 8): a_, (2, 9): a_,
+            (0, 5): gc, (2, 10): gc, (0, 8): ac, (2, 9): ac,
             (0, 9): a_ + g_, (0, 10): comp + [temp, PRESSURE_KPA],
             (2, 1): raw, (2, 2): a_, (2, 3): g_, (2, 4): (temp,), (2, 5): (PRESSURE_KPA,), (2, 8): comp,
         }  # fmt: skip
@@ -450,7 +472,7 @@ class FakeVn100:
 
     def _write_reg(self, reg: int, vals: list[str]) -> int:
         """Validate and store; returns a VectorNav error code or 0."""
-        want = {5: 1, 6: 1, 7: 1, 23: 12, 44: 3}.get(reg)
+        want = {5: 1, 6: 1, 7: 1, 23: 12, 25: 12, 44: 3, 84: 12}.get(reg)
         if want is not None and len(vals) != want:
             return 5 if len(vals) < want else 6
         try:
@@ -465,7 +487,7 @@ class FakeVn100:
                 if int(vals[0]) not in ASCII_RATES_HZ:
                     return 7
                 vals = [str(int(vals[0]))]
-            elif reg == 23:
+            elif reg in (23, 25, 84):
                 p = [float(v) for v in vals]
                 if not all(math.isfinite(x) for x in p):
                     return 7

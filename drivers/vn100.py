@@ -18,10 +18,21 @@ Registers used (VN-100 user manual UM001):
 6     async data output type (ASCII): 0 off, 8 VNQMR, 13 VNMAR, 14 VNYMR, 19 VNIMU
 7     async data output frequency, Hz: 1 2 4 5 10 20 25 40 50 100 200
 23    magnetometer compensation: C (3x3, row-major), then b (Gauss): M = C (H - b)
+25    accelerometer compensation: C (3x3, row-major), then B (m/s^2): X = C (A - B)
 44    magnetometer calibration control (real-time HSI): mode, output, converge rate
 47    calculated magnetometer calibration (the real-time HSI estimate): C, b
 75    binary output 1: async mode, rate divisor (of 800 Hz), groups, field words (hex)
+84    gyro compensation: C (3x3, row-major), then B (rad/s): X = C (G - B)
 ====  =========================================================================
+
+Registers 25 and 84 (UM001 6.2.2 "Accelerometer Compensation" and 6.2.3 "Gyro
+Compensation", 48 bytes each: twelve floats, ``C[0,0]..C[2,2]`` then ``B[0..2]``, the
+compensated reading ``C (reading - B)``) hold constants on top of the factory calibration:
+our linear model ``A diag(1/s) (reading - bias)`` goes in as ``C = A diag(1/s)``,
+``B = bias``; a model that depends on temperature cannot be written (the daemon refuses
+it). They act on the compensated outputs (``$VNYMR``, ``$VNQMR``, ``$VNMAR``, the binary
+Accel/AngularRate fields), not on the uncompensated ``$VNIMU`` and UncompAccel/UncompGyro
+that ``output=imu`` streams.
 
 ``$VNWNV`` saves the current settings to flash.
 """
@@ -34,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.linear import LinearSensorModel
 from calib.model import HardSoftIron
 from drivers.base import DeviceClosed, DeviceNotConnected, ParseError
 from drivers.framing import LineFramer
@@ -65,9 +77,11 @@ class REG:
     ASYNC_TYPE = 6
     ASYNC_RATE = 7
     MAG_COMPENSATION = 23
+    ACCEL_COMPENSATION = 25
     HSI_CONTROL = 44
     HSI_ESTIMATE = 47
     BINARY_OUTPUT_1 = 75
+    GYRO_COMPENSATION = 84
 
 
 class VnCommandError(RuntimeError):
@@ -329,6 +343,67 @@ class Vn100Protocol(Protocol):
         p[9:] /= GAUSS_TO_UT
         return self.write_register(REG.MAG_COMPENSATION, [f"{x:+.6f}" for x in p])
 
+    def read_compensation(self, reg: int) -> tuple[np.ndarray, np.ndarray]:
+        """Register 25 (accelerometer) or 84 (gyro): ``(C, B)`` of ``C (reading - B)``."""
+        if reg not in (REG.ACCEL_COMPENSATION, REG.GYRO_COMPENSATION):
+            raise ValueError(f"register {reg} is not a compensation register (25 accelerometer, 84 gyro)")
+        vals = self.read_register(reg)
+        try:
+            p = np.array([float(v) for v in vals], dtype=float)
+        except ValueError:
+            raise VnCommandError(None, f"{self.name}: register {reg} is not 12 numbers: {vals!r}") from None
+        if p.shape != (12,):
+            raise VnCommandError(None, f"{self.name}: register {reg} has {p.size} values, expected 12")
+        return p[:9].reshape(3, 3), p[9:]
+
+    def write_compensation(self, reg: int, model: LinearSensorModel) -> tuple[str, ...]:
+        """Write ``model`` into register 25 (accelerometer, bias m/s^2) or 84 (gyro, bias
+        rad/s) as ``C = A diag(1/s)``, ``B = bias``; returns the device's echo."""
+        if reg not in (REG.ACCEL_COMPENSATION, REG.GYRO_COMPENSATION):
+            raise ValueError(f"register {reg} is not a compensation register (25 accelerometer, 84 gyro)")
+        p = np.concatenate([model.matrix.reshape(-1), model.bias])
+        return self.write_register(reg, [f"{x:+.6f}" for x in p])
+
+    @staticmethod
+    def _echo_verdict(echo: tuple[str, ...], sent: np.ndarray) -> str:
+        try:
+            back = np.array([float(v) for v in echo], dtype=float)
+        except ValueError:
+            back = np.array([])
+        if back.shape == sent.shape and np.allclose(back, sent, atol=2e-6, rtol=1e-5):
+            return "the device echoed the values written"
+        return f"the device echoed different values: {','.join(echo)}"
+
+    def write_imu_calibration(self, mag: HardSoftIron | None, gyro: LinearSensorModel | None = None,
+                              accel: LinearSensorModel | None = None, save: bool = False) -> str:
+        """Write the magnetometer (register 23), gyro (84) and accelerometer (25)
+        compensation, each one given, then optionally save to flash ($VNWNV).
+
+        Returns a summary of what the device answered. Raises :class:`VnCommandTimeout`,
+        :class:`VnCommandError` or :class:`~drivers.base.DeviceNotConnected`.
+        """
+        parts = []
+        if mag is not None:
+            parts.append(self._write_mag(mag))
+        for reg, what, unit, model in ((REG.GYRO_COMPENSATION, "gyro", "rad/s", gyro),
+                                       (REG.ACCEL_COMPENSATION, "accelerometer", "m/s^2", accel)):
+            if model is None:
+                continue
+            echo = self.write_compensation(reg, model)
+            sent = np.array([float(f"{x:+.6f}") for x in np.concatenate([model.matrix.reshape(-1), model.bias])])
+            b = model.bias
+            parts.append(f"{self.name}: register {reg} ({what}) written (C = {np.array2string(model.matrix, precision=5)}, "
+                         f"B = [{b[0]:.6f}, {b[1]:.6f}, {b[2]:.6f}] {unit}); {self._echo_verdict(echo, sent)}")
+        if not parts:
+            raise ValueError("nothing to write: no magnetometer, gyro or accelerometer calibration given")
+        summary = "; ".join(parts)
+        if save:
+            self.save_settings()
+            summary += "; saved to flash ($VNWNV acknowledged)"
+        else:
+            summary += "; not saved to flash (lost at power-off)"
+        return summary
+
     def write_mag_calibration(self, cal: HardSoftIron, save: bool = False) -> str:
         """Write ``cal`` into register 23 and optionally save to flash ($VNWNV).
 
@@ -336,28 +411,16 @@ class Vn100Protocol(Protocol):
         :class:`VnCommandTimeout`, :class:`VnCommandError` or
         :class:`~drivers.base.DeviceNotConnected`.
         """
+        return self.write_imu_calibration(cal, save=save)
+
+    def _write_mag(self, cal: HardSoftIron) -> str:
+        """Register 23 written and checked; what the device answered."""
         echo = self.write_mag_compensation(cal)
-        try:
-            back = np.array([float(v) for v in echo], dtype=float)
-        except ValueError:
-            back = np.array([])
         sent = cal.params().astype(float)
         sent[9:] /= GAUSS_TO_UT
-        if back.shape == (12,) and np.allclose(back, sent, atol=2e-6, rtol=1e-5):
-            verdict = "the device echoed the values written"
-        else:
-            verdict = f"the device echoed different values: {','.join(echo)}"
         b = cal.b_uT
-        summary = (
-            f"{self.name}: register 23 written (C = {np.array2string(cal.C, precision=5)}, "
-            f"b = [{b[0]:.3f}, {b[1]:.3f}, {b[2]:.3f}] uT); {verdict}"
-        )
-        if save:
-            self.save_settings()
-            summary += "; saved to flash ($VNWNV acknowledged)"
-        else:
-            summary += "; not saved to flash (lost at power-off)"
-        return summary
+        return (f"{self.name}: register 23 written (C = {np.array2string(cal.C, precision=5)}, "
+                f"b = [{b[0]:.3f}, {b[1]:.3f}, {b[2]:.3f}] uT); {self._echo_verdict(echo, sent)}")
 
 
 class Vn100Device(SerialDevice):
@@ -405,4 +468,14 @@ class Vn100Device(SerialDevice):
 
     def write_mag_calibration(self, cal: HardSoftIron, save: bool = False) -> str:
         return self.protocol.write_mag_calibration(cal, save)
+
+    def read_compensation(self, reg: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.protocol.read_compensation(reg)
+
+    def write_compensation(self, reg: int, model: LinearSensorModel) -> tuple[str, ...]:
+        return self.protocol.write_compensation(reg, model)
+
+    def write_imu_calibration(self, mag: HardSoftIron | None, gyro: LinearSensorModel | None = None,
+                              accel: LinearSensorModel | None = None, save: bool = False) -> str:
+        return self.protocol.write_imu_calibration(mag, gyro, accel, save)
 

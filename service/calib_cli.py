@@ -93,8 +93,49 @@ def _vec(v: np.ndarray, fmt: str = "{:9.4f}") -> str:
     return "[" + ", ".join(fmt.format(float(x)) for x in v) + "]"
 
 
+_LINEAR_PARAM_NAMES = ("A01", "A02", "A10", "A12", "A20", "A21", "scale x", "scale y", "scale z",
+                       "bias x", "bias y", "bias z")
+_MAG_PARAM_NAMES = ("C00", "C01", "C02", "C10", "C11", "C12", "C20", "C21", "C22", "b x", "b y", "b z")
+
+
+def _print_temperature_model(tm, names: tuple[str, ...], out) -> None:
+    """The temperature coefficients of every parameter that depends on temperature."""
+    rng = "no range stored" if tm.range_C is None else f"fitted {tm.range_C[0]:g} to {tm.range_C[1]:g} degC"
+    print(f"    temperature model: cubic in dT = T - {tm.reference_C:g} degC, {rng} (end values held outside)",
+          file=out)
+    rows = [(n, c) for n, c in zip(names, tm.coeffs) if np.any(c[1:] != 0.0)]
+    if not rows:
+        print("        (no coefficient depends on temperature)", file=out)
+        return
+    print(f"        {'parameter':<10} {'at ref':>12} {'c1 /C':>12} {'c2 /C^2':>12} {'c3 /C^3':>12}", file=out)
+    for n, c in rows:
+        print(f"        {n:<10} " + " ".join(f"{float(v):12.5g}" for v in c), file=out)
+
+
+def _print_sensor_model(model, kind: str, out) -> None:
+    title, unit = {"gyro": ("gyroscope", "rad/s"), "accel": ("accelerometer", "m/s^2")}[kind]
+    if model is None:
+        print(f"{title}: (no model)", file=out)
+        return
+    lin = model.at(None)
+    print(f"{title} (corrected = A diag(1/s) (reading - bias), {unit}), at {model.temperature_model.reference_C:g} degC:",
+          file=out)
+    print("    misalignment A:", file=out)
+    for row in lin.misalignment:
+        print("        " + _vec(row), file=out)
+    print(f"    scale s:      {_vec(lin.scale, '{:.6f}')}", file=out)
+    print(f"    bias:         {_vec(lin.bias, '{:.6g}')} {unit}", file=out)
+    if model.depends_on_temperature or model.range_C is not None:
+        _print_temperature_model(model.temperature_model, _LINEAR_PARAM_NAMES, out)
+    else:
+        print("    temperature model: none (constant)", file=out)
+
+
 def _print_calibration(rec: CalibrationRecord, out) -> None:
     cal = rec.calibration
+    if cal is None:
+        print("magnetometer: (no calibration in this file)", file=out)
+        return
     print("soft iron C (M = C (H - b)):", file=out)
     for row in cal.C:
         print("    " + _vec(row), file=out)
@@ -102,6 +143,9 @@ def _print_calibration(rec: CalibrationRecord, out) -> None:
     print(f"hard iron b:  {_vec(cal.b_uT, '{:.4f}')} uT{sig}", file=out)
     if rec.field_uT is not None:
         print(f"field:        {rec.field_uT:.3f} uT", file=out)
+    if rec.temperature_model is not None:
+        print("magnetometer temperature dependence (C, b above are its values at the reference):", file=out)
+        _print_temperature_model(rec.temperature_model, _MAG_PARAM_NAMES, out)
 
 
 def _print_quality(q: Quality | None, out) -> None:
@@ -239,6 +283,8 @@ def _cmd_show(args) -> int:
     rec = load_calibration(args.calfile)
     print(f"calibration file {args.calfile}", file=sys.stdout)
     _print_calibration(rec, sys.stdout)
+    _print_sensor_model(rec.gyro, "gyro", sys.stdout)
+    _print_sensor_model(rec.accel, "accel", sys.stdout)
     _print_quality(rec.quality, sys.stdout)
     _print_provenance(rec, sys.stdout)
     _print_bank(rec, sys.stdout)
@@ -256,6 +302,8 @@ def _finite_cell(text: str) -> float | None:
 def _cmd_apply(args) -> int:
     _not_an_input(args.output, args.input, args.calfile)
     rec = load_calibration(args.calfile)
+    if rec.calibration is None:
+        raise _UsageError(f"{args.calfile}: holds no magnetometer calibration (C, b) to apply")
     # First pass: validate the whole recording with the shared reader (errors name file:line).
     _read_all(args.input)
     n_cal = 0

@@ -45,10 +45,12 @@ from ahrs.filter import AhrsFilter
 from ahrs.types import AhrsOutput, CalStatus
 from calib.model import HardSoftIron
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration
+from calib.sensor_model import ImuCalibration, MagModel, refine_mag_model
 from drivers.base import Counters, Drops
 from drivers.flow import Backoff
 from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
 from service.config import DeviceConfig
+from service.edge import EdgeCorrection
 from service.output import EventKind, Mounting, OutputPipeline, Sink
 from service.payloads import calibration_dict
 
@@ -126,7 +128,7 @@ class DeviceWorker:
         self._extra_sinks: tuple[Sink, ...] = (rerun_sink,) if rerun_sink is not None and cfg.rerun else ()
         self.sinks: tuple[Sink, ...] = self._extra_sinks
         # filter steps and sink writes that raised: counted and logged, rate-limited
-        self._errors = Counters(("drops_filter_error", "drops_sink_error"))
+        self._errors = Counters(("drops_filter_error", "drops_sink_error", "drops_sensor_model_error"))
         self._drops = Drops(self._errors, log, cfg.name)
         self.store = CalibrationStore(cfg.calibration_path(state_dir))
         self.last_save_error: str | None = None  # the last save's error until one succeeds
@@ -136,9 +138,16 @@ class DeviceWorker:
         self.settings = cfg.filter_settings(today)
         self.filter = AhrsFilter(self.settings)
         rec = self.store.load()
-        if rec is not None:
-            self.filter.load_calibration(rec.calibration, rec.field_uT, bank=rec.bank)
+        # the sensor models, applied to every sample before the filter (service.edge); the
+        # filter calibrates the magnetometer's readings mapped to the reference temperature,
+        # starting from the model's reference calibration
+        self.edge = EdgeCorrection(rec.imu_calibration() if rec is not None else None, cfg.name, log)
+        if rec is not None and self.edge.cal.mag is not None:
+            self.filter.load_calibration(self.edge.cal.mag.reference, rec.field_uT, bank=rec.bank)
+        if not self.edge.cal.empty:
+            log.info("%s: sensor models applied to every sample: %s", self.name, self.edge.describe())
         self._loaded_record = rec
+        self._models_cache: tuple[Any, ...] = (None, None, None)
         if self.store.probe_writable() is not None:
             # a read-only state directory: run on what was loaded, without saving
             log.warning("%s: %s; the calibration %s, but nothing will be saved", self.name, self.store.read_only,
@@ -299,11 +308,21 @@ class DeviceWorker:
             return None
         if name == "load":
             rec: CalibrationRecord = args["_record"]
-            f.load_calibration(rec.calibration, rec.field_uT, bank=rec.bank)
+            new = rec.imu_calibration()
+            if new.mag is None:
+                # a file without a magnetometer calibration (an accelerometer fit, say)
+                # leaves the magnetometer's model and the filter's calibration as they are
+                new = ImuCalibration(gyro=new.gyro, accel=new.accel, mag=self.edge.cal.mag)
+            self.edge.set(new)
+            if rec.calibration is not None:
+                f.load_calibration(new.mag.reference, rec.field_uT, bank=rec.bank)
             self._after_cal_change()
-            log.info("%s: calibration loaded by command from %s", self.name, args.get("path", args.get("value")))
+            log.info("%s: calibration loaded by command from %s; sensor models: %s", self.name,
+                     args.get("path", args.get("value")), self.edge.describe())
+            est = f.calibration_estimate()
             return {"ok": True, "message": "calibration loaded", "path": args.get("path", args.get("value")),
-                    "C": rec.calibration.C.tolist(), "b_uT": rec.calibration.b_uT.tolist(),
+                    "C": np.asarray(est.C).tolist(), "b_uT": np.asarray(est.b_uT).tolist(),
+                    "mag_loaded": rec.calibration is not None, "sensor_models": self.edge.active,
                     "revision": f.calibration_revision}
         if name == "write_device":
             with self._device_lock:
@@ -313,15 +332,34 @@ class DeviceWorker:
             est = f.calibration_estimate()
             cal = HardSoftIron(est.C, est.b_uT)
             save = _truthy(args.get("save", False))
+            models = self.edge.cal
+            # the device's registers hold constants: a model that depends on temperature
+            # (the magnetometer's included: the filter's C, b hold at 25 C only) is refused
+            dependent = [s for s in ("gyro", "accel", "mag")
+                         if getattr(models, s) is not None and getattr(models, s).depends_on_temperature]
+            if dependent:
+                return {"ok": False, "refused": (
+                    f"the {', '.join(dependent)} model{'s depend' if len(dependent) > 1 else ' depends'} on "
+                    "temperature: the device's compensation registers (23 magnetometer, 25 accelerometer, 84 gyro) "
+                    "hold constants only; nothing was written")}
             from drivers.base import DeviceNotConnected, NotSupportedError
 
+            gyro = None if models.gyro is None else models.gyro.at(None)
+            accel = None if models.accel is None else models.accel.at(None)
             try:
-                msg = dev.write_mag_calibration(cal, save=save)
+                if gyro is None and accel is None:
+                    msg = dev.write_mag_calibration(cal, save=save)
+                else:
+                    msg = dev.write_imu_calibration(cal, gyro=gyro, accel=accel, save=save)
             except (NotSupportedError, DeviceNotConnected) as e:
                 return {"ok": False, "refused": str(e)}
             log.info("%s: calibration written into the device (save=%s): %s", self.name, save, msg)
-            return {"ok": True, "message": str(msg), "saved_in_device": save, "C": cal.C.tolist(),
-                    "b_uT": cal.b_uT.tolist()}
+            reply = {"ok": True, "message": str(msg), "saved_in_device": save, "C": cal.C.tolist(),
+                     "b_uT": cal.b_uT.tolist()}
+            for s_name, lin in (("gyro", gyro), ("accel", accel)):
+                if lin is not None:
+                    reply[s_name] = {"C": lin.matrix.tolist(), "bias": lin.bias.tolist()}
+            return reply
         return {"ok": False, "refused": f"unknown command; known: {', '.join(COMMANDS)}"}  # pragma: no cover
 
     def _after_cal_change(self) -> None:
@@ -331,11 +369,28 @@ class DeviceWorker:
         self._last_cal_rev = -1
 
     # -- calibration records -----------------------------------------------------------------
+    def _active_mag_model(self) -> MagModel:
+        """The whole magnetometer model now: the loaded one (None: none) refined by what
+        the filter learned on the readings mapped to its reference temperature
+        (:func:`calib.sensor_model.refine_mag_model`), cached while neither changes."""
+        est = self.filter.calibration_estimate()
+        learned = np.concatenate([np.ravel(est.C), np.ravel(est.b_uT)]).tobytes()
+        cached_learned, cached_cal, model = self._models_cache
+        if cached_learned != learned or cached_cal is not self.edge.cal:
+            model = refine_mag_model(self.edge.cal.mag, HardSoftIron(est.C, est.b_uT), None)
+            self._models_cache = (learned, self.edge.cal, model)
+        return model
+
+    def _active_models(self) -> ImuCalibration:
+        return ImuCalibration(self.edge.cal.gyro, self.edge.cal.accel, self._active_mag_model())
+
     def _record(self) -> CalibrationRecord:
+        """What a save writes: the gyro and accelerometer models as loaded, the
+        magnetometer's refined (never dropped), with the filter's field, sigma and bank."""
         est = self.filter.calibration_estimate()
         temp = self._last_temp
-        return CalibrationRecord(
-            calibration=HardSoftIron(est.C, est.b_uT),
+        return CalibrationRecord.from_models(
+            self._active_models(),
             field_uT=est.field_uT,
             b_sigma_uT=np.asarray(est.b_sigma_uT, dtype=float),
             device=self.name,
@@ -521,6 +576,7 @@ class DeviceWorker:
         f = self.filter
         step = f.step
         record = self.pipeline.step
+        edge = self.edge
         sinks = self.sinks
         drops = self._drops
         mono_clock = time.monotonic
@@ -540,6 +596,11 @@ class DeviceWorker:
                     self._set_alive(True)
                     self._note("info", "streaming")
                 for s in batch:
+                    try:
+                        s = edge.apply(s)
+                    except ValueError as e:  # counted, logged, never fatal
+                        drops.drop("sensor_model_error", f"sensor models failed at t={s.t_s!r}: {e}")
+                        continue
                     try:
                         out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
                     except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
@@ -604,9 +665,16 @@ class DeviceWorker:
 
     def _calibration_dict(self) -> dict[str, Any]:
         f = self.filter
+        try:
+            models = self._active_models()
+        except ValueError as e:  # a learned C the loaded model cannot be refined with: shown without it
+            log.warning("%s: the magnetometer model cannot be refined with the filter's calibration: %s",
+                        self.name, e)
+            models = ImuCalibration(self.edge.cal.gyro, self.edge.cal.accel, None)
         return calibration_dict(self.name, f.calibration_estimate(), learning_enabled=f.learning_enabled,
                                 revision=f.calibration_revision, file=str(self.store.path),
-                                last_saved_unix_s=self.store.last_saved_unix_s, bank=f.calibration_bank)
+                                last_saved_unix_s=self.store.last_saved_unix_s, bank=f.calibration_bank,
+                                models=models)
 
     def _refresh_snapshots(self, now: float) -> None:
         t_prev, n_prev = self._rate_prev
@@ -625,15 +693,13 @@ class DeviceWorker:
                 pass
         out = self.last_out
         est = self.filter.calibration_estimate()
-        self._cal_snapshot = calibration_dict(
-            self.name, est, learning_enabled=self.filter.learning_enabled, revision=self.filter.calibration_revision,
-            file=str(self.store.path), last_saved_unix_s=self.store.last_saved_unix_s,
-            bank=self.filter.calibration_bank)
+        self._cal_snapshot = self._calibration_dict()
         pub = self.channel.stats if self.channel is not None else {}
         drops = {k[len("drops_"):]: v for k, v in drv_stats.items() if k.startswith("drops_")}
         for kind, n in (pub.get("dropped_oldest") or {}).items():
             drops[f"publish_queue_{kind}"] = n
         drops["filter_error"] = self.filter_errors
+        drops["sensor_model_error"] = self._errors.get("drops_sensor_model_error")
         if out is None:
             health = FilterHealth.INITIALISING
         elif not self._alive:
@@ -665,6 +731,7 @@ class DeviceWorker:
                 "accel_disturbed": None if out is None else bool(out.accel_disturbed),
             },
             "publish": pub,
+            "sensor_models": self.edge.status(),
             "cal_status": int(est.status),
             "cal_status_name": CalStatus(int(est.status)).name,
             "cal_status_reason": est.status_reason,

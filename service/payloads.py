@@ -18,6 +18,10 @@ IMU body ``<3d3d3d3dd`` (104 bytes): t_s, host_mono_s, host_unix_s; gyro_rad_s (
 removed), accel_m_s2, mag_uT (compensated, M = C (H - b)), all in the body frame; temp_C.
 Flags: bit 0 gyro, 1 accel, 2 mag, 3 temp present.
 
+The ``calibration`` message carries the filter's magnetometer calibration, its bank, and
+the active sensor models (``sensor_models``: the gyroscope's and accelerometer's as in a
+calibration file, the whole magnetometer model with its temperature model).
+
 Attitude and imu messages are formatted from a :class:`service.output.OutputRecord`: the
 mounting (body frame) and the compensated field are applied there, once, for every sink.
 """
@@ -32,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from ahrs.types import CalibrationEstimate, CalStatus
+from calib.persistence import sensor_to_dict
+from calib.sensor_model import ImuCalibration
 from service.output import OutputRecord
 
 __all__ = [
@@ -47,6 +53,7 @@ __all__ = [
     "encode_attitude",
     "encode_imu",
     "calibration_dict",
+    "sensor_models_dict",
     "decode_binary",
     "is_binary",
     "to_json",
@@ -173,10 +180,36 @@ def encode_imu(d: dict[str, Any], binary: bool) -> bytes:
     return head + IMU_BODY.pack(d["t_s"], d["host_mono_s"], d["host_unix_s"], *vals, _nan(d["temp_C"]))
 
 
+def sensor_models_dict(models: ImuCalibration | None) -> dict[str, Any]:
+    """``sensor_models`` of the ``calibration`` message: the gyroscope's and
+    accelerometer's models as in a calibration file (``SENSOR`` objects of schema 3), and
+    the whole magnetometer model (``C``, ``b_uT`` at 25 C and its temperature model); null
+    for a sensor without one."""
+    out: dict[str, Any] = {"gyro": None, "accel": None, "mag": None}
+    if models is None:
+        return out
+    for kind in ("gyro", "accel"):
+        m = getattr(models, kind)
+        if m is not None:
+            out[kind] = sensor_to_dict(m, kind)
+    if models.mag is not None:
+        ref = models.mag.reference
+        tm = models.mag.temperature_model
+        out["mag"] = {"C": np.asarray(ref.C, dtype=float).tolist(), "b_uT": np.asarray(ref.b_uT, dtype=float).tolist(),
+                      "temperature_model": ({"reference_C": tm.reference_C, "coeffs": tm.coeffs.tolist(),
+                                             "range_C": None if tm.range_C is None else list(tm.range_C)}
+                                            if models.mag.depends_on_temperature else None)}
+    return out
+
+
 def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled: bool, revision: int,
-                     file: str | None, last_saved_unix_s: float | None, bank=()) -> dict[str, Any]:
+                     file: str | None, last_saved_unix_s: float | None, bank=(),
+                     models: ImuCalibration | None = None) -> dict[str, Any]:
     """The ``calibration`` message (sensor frame, ``M = C (H - b)``), with the bank of
-    earlier accepted calibrations the filter may switch back to (most recent first)."""
+    earlier accepted calibrations the filter may switch back to (most recent first) and
+    the active sensor models (:func:`sensor_models_dict`). ``C``, ``b_uT`` are the
+    filter's: on the readings mapped to the reference temperature, so equal to
+    ``sensor_models.mag`` at 25 C."""
     return {
         "device": device,
         "C": np.asarray(est.C, dtype=float).tolist(),
@@ -199,6 +232,7 @@ def calibration_dict(device: str, est: CalibrationEstimate, *, learning_enabled:
                   "b_uT": np.asarray(e.calibration.b_uT, dtype=float).tolist(),
                   "field_uT": _f(e.field_uT), "residual_pct": _f(e.residual_pct),
                   "accepted_s": _f(e.accepted_s), "source": e.source} for e in bank],
+        "sensor_models": sensor_models_dict(models),
     }
 
 

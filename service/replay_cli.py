@@ -19,6 +19,11 @@ config device's explicit ``[devices.filter]`` keys < ``--set`` < ``--no-online-c
 With ``--config`` the device (``--device-name``, default the first) also gives the location
 (``--location``/``--date`` win; ``--date`` alone re-dates the config's location) and the
 start calibration: its calibration file when it exists (``--calibration-in`` wins). The
+file's sensor models are applied to every sample before the filter, as ``ahrsd`` does
+(:mod:`service.edge`: gyro and accelerometer corrected at the sample's temperature, the
+magnetometer mapped to the reference temperature, the filter started from the reference
+calibration); ``--calibration-out`` keeps the gyro and accelerometer models and the
+magnetometer's temperature model, refined by what the filter learned. The
 device's mounting is applied as in ``ahrsd`` (one output pipeline, :mod:`service.output`):
 the output is the body's attitude, the one ``ahrsd`` publishes and shows in Rerun.
 
@@ -44,10 +49,12 @@ from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting,
 from ahrs.types import FilterSettings, Location
 from calib.atomicfile import atomic_text_writer, same_file
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
+from calib.sensor_model import ImuCalibration, refine_mag_model
 from drivers.base import DEFAULT_LIMITS
 from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
 from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
+from service.edge import EdgeCorrection
 from service.output import Mounting, OutputPipeline
 
 __all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
@@ -235,14 +242,26 @@ def replay(args: argparse.Namespace) -> int:
             print(f"ahrs-replay: {e}", file=sys.stderr)
             return 3
     f = AhrsFilter(setup.settings)
-    if start is not None:
-        f.load_calibration(start.calibration, field_uT=start.field_uT, bank=start.bank)
+    # the file's sensor models, applied to every sample before the filter, as ahrsd does
+    # (service.edge); the filter starts from the magnetometer model's reference calibration
+    edge = EdgeCorrection(start.imu_calibration() if start is not None else None, "ahrs-replay")
+    if start is not None and edge.cal.mag is not None:
+        f.load_calibration(edge.cal.mag.reference, field_uT=start.field_uT, bank=start.bank)
+    if not edge.cal.empty:
+        print(f"ahrs-replay: sensor models applied to every sample: {edge.describe()}", file=sys.stderr)
+    model_errors = 0
     pipeline = OutputPipeline(setup.device.name if setup.device is not None else "replay", mounting)
     with open(args.input, "rb") as fin, \
             atomic_text_writer(args.output, newline="") as fout:
         reader = RecordingReader(fin, name=args.input, limits=DEFAULT_LIMITS)
         sink = ReplayCsvWriter(fout)
         for s in reader:
+            try:
+                s = edge.apply(s)
+            except ValueError:  # counted; the row is written without an attitude
+                model_errors += 1
+                sink.write(pipeline.step(s, None))
+                continue
             out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
             sink.write(pipeline.step(s, out))
         sink.close()
@@ -255,16 +274,25 @@ def replay(args: argparse.Namespace) -> int:
     print(f"ahrs-replay: calibration status {est.status.name} ({est.learning}: {est.status_reason}), b = "
           f"{[round(float(x), 3) for x in est.b_uT]} uT, field {est.field_uT} uT, magnetometer lag "
           f"{1000.0 * f.mag_delay_s:.1f} ms, {len(f.calibration_bank)} stored calibration(s)", file=sys.stderr)
+    if not edge.cal.empty:
+        flags = edge.status()
+        print(f"ahrs-replay: sensor models: samples outside a model's temperature range {flags['out_of_range']}, "
+              f"without a temperature {flags['no_temperature']}, not correctable {model_errors}", file=sys.stderr)
     if args.calibration_out:
-        record = CalibrationRecord(
-            calibration=f.calibration, field_uT=est.field_uT, b_sigma_uT=est.b_sigma_uT,
-            device=setup.device.name if setup.device is not None else os.path.basename(args.input), source="replay",
-            created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), bank=f.calibration_bank,
-        )
         try:
+            # the gyro and accelerometer models as loaded, the magnetometer's refined by the
+            # filter's calibration (learned on the readings mapped to its reference temperature)
+            models = ImuCalibration(edge.cal.gyro, edge.cal.accel, refine_mag_model(edge.cal.mag, f.calibration))
+            record = CalibrationRecord.from_models(
+                models, field_uT=est.field_uT, b_sigma_uT=est.b_sigma_uT,
+                device=setup.device.name if setup.device is not None else os.path.basename(args.input),
+                source="replay", created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+                bank=f.calibration_bank,
+            )
             save_calibration(args.calibration_out, record)
-        except CalibrationFileError as e:
-            print(f"ahrs-replay: {e}", file=sys.stderr)
+        except (CalibrationFileError, ValueError) as e:
+            print(f"ahrs-replay: {args.calibration_out}: {e}" if not isinstance(e, CalibrationFileError)
+                  else f"ahrs-replay: {e}", file=sys.stderr)
             return 3
         print(f"ahrs-replay: calibration written to {args.calibration_out}", file=sys.stderr)
     return 0

@@ -222,7 +222,7 @@ def test_show_prints_calibration(recording, tmp_path, capsys):
     # fit writes a schema-2 file with an empty bank
     assert rec.bank == ()
     d = json.loads(cal.read_text())
-    assert d["schema_version"] == 2 and d["bank"] == []
+    assert d["schema_version"] == 3 and d["bank"] == []
     assert "bank:         (empty)" in text
 
 
@@ -281,7 +281,7 @@ def test_apply_reads_schema_1_and_banked_files(recording, tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "content",
-    [b"{not json", b'{"schema_version": 3, "C": [[1,0,0],[0,1,0],[0,0,1]], "b": [0,0,0]}', b'{"schema_version": 1, "C": [[1,0,0]], "b": [0,0,0]}'],
+    [b"{not json", b'{"schema_version": 4, "C": [[1,0,0],[0,1,0],[0,0,1]], "b": [0,0,0]}', b'{"schema_version": 1, "C": [[1,0,0]], "b": [0,0,0]}'],
     ids=["syntax", "version", "shape"],
 )
 def test_corrupt_cal_json_exit_2(tmp_path, recording, capsys, content):

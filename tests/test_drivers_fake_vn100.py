@@ -294,3 +294,59 @@ def test_the_fake_never_replaces_or_deletes_a_users_file(tmp_path, capsys):
     finally:
         fake.stop()
     assert not os.path.lexists(link)
+
+
+def test_gyro_and_accelerometer_compensation_registers_written_and_applied(fake):
+    """Registers 25 (accelerometer) and 84 (gyro) through the pty: written with the
+    model's C = A diag(1/s) and B = bias, echoed, read back, saved, and applied by the fake
+    to its compensated output ($VNMAR): each reading is C (raw - B) of a simulated one."""
+    from calib.linear import LinearSensorModel
+    from drivers.vn100 import REG
+
+    accel = LinearSensorModel(np.array([[1, 0.01, 0], [-0.005, 1, 0.002], [0.003, 0, 1]]), [1.01, 0.99, 1.002],
+                              [0.15, -0.2, 0.3])
+    gyro = LinearSensorModel(np.array([[1, 0.004, 0], [0, 1, -0.003], [0.002, 0, 1]]), [1.003, 0.997, 1.0],
+                             [0.01, -0.02, 0.015])
+    mag = HardSoftIron(np.eye(3), [12.0, -7.0, 4.0])
+    with open_device(f"vn100://{fake.port_path}?timeout=0.5&output=mar") as dev:
+        assert wait_for(lambda: fake.registers[6] == ["13"])
+        summary = dev.write_imu_calibration(mag, gyro=gyro, accel=accel, save=True)
+        assert "register 23 written" in summary and "register 84 (gyro) written" in summary
+        assert "register 25 (accelerometer) written" in summary and summary.count("echoed the values written") == 3
+        assert "saved to flash" in summary and fake.saves == 1 and fake.flash[25] == fake.registers[25]
+        C, B = dev.read_compensation(REG.ACCEL_COMPENSATION)
+        np.testing.assert_allclose(C, accel.matrix, atol=1e-6)
+        np.testing.assert_allclose(B, accel.bias, atol=1e-6)
+        C, B = dev.read_compensation(REG.GYRO_COMPENSATION)
+        np.testing.assert_allclose(C, gyro.matrix, atol=1e-6)
+        np.testing.assert_allclose(B, gyro.bias, atol=1e-6)
+        dev.read(0.3)
+        time.sleep(0.05)
+        dev.read(0.05)  # what was sent before the write
+        got = collect_n(dev, 40)
+        with pytest.raises(VnCommandError) as e:
+            dev.write_register(84, ["1"] * 11)
+        assert e.value.code == 5
+    assert len(got) == 40 and all(s.source == "VNMAR" for s in got)
+    truth = Simulator(fake.settings).generate(60 * IMU_RATE_HZ)
+    Ca, Ba = np.array([float(v) for v in fake.registers[25][:9]]).reshape(3, 3), accel.bias
+    Cg, Bg = np.array([float(v) for v in fake.registers[84][:9]]).reshape(3, 3), gyro.bias
+    for s in got:
+        # the simulated reading each one came from: undo the compensation, match
+        raw_g = np.linalg.solve(Cg, s.gyro_rad_s) + Bg
+        k = int(np.argmin(np.max(np.abs(truth.gyro_rad_s - raw_g), axis=1)))
+        np.testing.assert_allclose(s.gyro_rad_s, Cg @ (truth.gyro_rad_s[k] - Bg), atol=1.5e-6)
+        np.testing.assert_allclose(s.accel_m_s2, Ca @ (truth.accel_m_s2[k] - Ba), atol=1.5e-3)
+        assert np.max(np.abs(s.accel_m_s2 - truth.accel_m_s2[k])) > 0.1  # not the raw reading
+
+
+def test_uncompensated_output_ignores_the_compensation_registers(fake):
+    from calib.linear import LinearSensorModel
+
+    with open_device(f"vn100://{fake.port_path}?timeout=0.5") as dev:
+        model = LinearSensorModel(np.eye(3), np.ones(3), [0.5, 0.5, 0.5])
+        dev.write_imu_calibration(None, gyro=model, accel=model)
+        dev.read(0.3)
+        got = collect_n(dev, 20)
+    assert len(got) == 20 and all(s.source == "VNIMU" for s in got)
+    internal_indices(fake, got)  # each one a simulated reading as it is

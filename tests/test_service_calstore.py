@@ -58,7 +58,7 @@ def test_save_and_load_carry_the_bank_through(tmp_path):
     got = CalibrationStore(store.path).load()
     assert _bank_summary(got) == _bank_summary(second)
     assert _bank_summary(load_calibration(store.bak)) == _bank_summary(first)
-    assert json.loads(store.path.read_text())["schema_version"] == 2
+    assert json.loads(store.path.read_text())["schema_version"] == 3
 
 
 def test_a_schema_1_file_loads_and_survives_the_first_save_as_bak(tmp_path):
