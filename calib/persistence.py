@@ -43,7 +43,8 @@ model: such a file gives the filter no magnetometer calibration.
 
 A gyroscope or accelerometer (``SENSOR``) is ``corrected = A diag(1/s) (reading - bias)``
 (:class:`calib.linear.LinearSensorModel`): ``misalignment`` ``A`` (unit diagonal),
-``scale`` ``s``, ``bias`` at the reference temperature; its ``temperature_model`` has one
+``scale`` ``s``, ``bias`` at the reference temperature (the polynomials' values there,
+even when it lies outside the fitted range, as ``C``, ``b`` are); its ``temperature_model`` has one
 cubic per parameter in the order of :meth:`LinearSensorModel.params` (the 6 off-diagonals
 of ``A`` row by row, ``s``, ``bias``), its ``c0`` column equal to those values, and
 ``range_C`` the range it was fitted over (outside it the end values hold and the sample is
@@ -219,8 +220,9 @@ class CalibrationRecord:
         ``provenance`` are the other fields (``source``, ``device``, ``quality``...)."""
         mag = imu.mag
         tm = mag.temperature_model if mag is not None and mag.depends_on_temperature else None
-        return cls(calibration=None if mag is None else mag.reference, temperature_model=tm,
-                   gyro=imu.gyro, accel=imu.accel, **provenance)
+        # C, b: the polynomials at the reference (c0), even where it lies outside the range
+        cal = None if mag is None else HardSoftIron.from_params(mag.temperature_model.coeffs[:, 0])
+        return cls(calibration=cal, temperature_model=tm, gyro=imu.gyro, accel=imu.accel, **provenance)
 
     @property
     def mag_model(self) -> MagModel | None:
@@ -272,7 +274,7 @@ def sensor_to_dict(model: SensorModel, kind: str) -> dict:
     ``"accel"``): the linear model at the reference temperature, and the temperature
     model when it depends on temperature."""
     tm = model.temperature_model
-    lin = model.at(tm.reference_C)
+    lin = LinearSensorModel.from_params(tm.coeffs[:, 0])  # at the reference, even outside the range
     return {
         "units": dict(SENSOR_UNITS[kind]),
         "misalignment": [[float(v) for v in row] for row in lin.misalignment],

@@ -308,11 +308,12 @@ class DeviceWorker:
             return None
         if name == "load":
             rec: CalibrationRecord = args["_record"]
-            new = rec.imu_calibration()
-            if new.mag is None:
-                # a file without a magnetometer calibration (an accelerometer fit, say)
-                # leaves the magnetometer's model and the filter's calibration as they are
-                new = ImuCalibration(gyro=new.gyro, accel=new.accel, mag=self.edge.cal.mag)
+            # the file's models replace the active ones; a sensor the file has none for
+            # keeps its own (an accelerometer fit leaves the gyro's and the magnetometer's
+            # models, and the filter's calibration, as they are)
+            loaded, cur = rec.imu_calibration(), self.edge.cal
+            new = ImuCalibration(gyro=loaded.gyro or cur.gyro, accel=loaded.accel or cur.accel,
+                                 mag=loaded.mag or cur.mag)
             self.edge.set(new)
             if rec.calibration is not None:
                 f.load_calibration(new.mag.reference, rec.field_uT, bank=rec.bank)

@@ -238,3 +238,17 @@ def test_corrupt_schema_3_objects_raise_named_error(tmp_path, label, content, wh
 
 def test_the_good_schema_3_seed_loads():
     assert loads_calibration(json.dumps(_good()).encode(), "good").gyro is not None
+
+
+def test_a_range_that_excludes_25_C_round_trips(tmp_path):
+    """The stored values are the polynomials at 25 C (c0), not the values held at the
+    range's end: found by the daemon test with a gyro model fitted over 30-40 C."""
+    c = gyro_model().temperature_model.coeffs.copy()
+    g = SensorModel(TemperatureModel(c, range_C=(30.0, 40.0)))
+    m = MagModel(TemperatureModel(mag_model().temperature_model.coeffs, range_C=(30.0, 40.0)))
+    p = tmp_path / "hot.json"
+    save_calibration(p, CalibrationRecord.from_models(ImuCalibration(g, None, m), source="t"))
+    got = load_calibration(p)
+    np.testing.assert_array_equal(got.gyro.temperature_model.coeffs, c)
+    np.testing.assert_array_equal(got.temperature_model.coeffs, m.temperature_model.coeffs)
+    assert json.loads(p.read_text())["gyro"]["bias"] == c[9:12, 0].tolist()
