@@ -25,14 +25,20 @@ Registers used (VN-100 user manual UM001):
 84    gyro compensation: C (3x3, row-major), then B (rad/s): X = C (G - B)
 ====  =========================================================================
 
-Registers 25 and 84 (UM001 6.2.2 "Accelerometer Compensation" and 6.2.3 "Gyro
-Compensation", 48 bytes each: twelve floats, ``C[0,0]..C[2,2]`` then ``B[0..2]``, the
+Registers 25 and 84 (UM001 6.2.2 "Accelerometer Compensation", p. 82, and 6.2.3 "Gyro
+Compensation", p. 83, read in the VN-100 user manual; 48 bytes each, example command
+``$VNRRG,25,1,0,0,0,1,0,0,0,1,0,0,0``: twelve floats, ``C[0,0]..C[2,2]`` then ``B[0..2]``, the
 compensated reading ``C (reading - B)``) hold constants on top of the factory calibration:
 our linear model ``A diag(1/s) (reading - bias)`` goes in as ``C = A diag(1/s)``,
 ``B = bias``; a model that depends on temperature cannot be written (the daemon refuses
 it). They act on the compensated outputs (``$VNYMR``, ``$VNQMR``, ``$VNMAR``, the binary
-Accel/AngularRate fields), not on the uncompensated ``$VNIMU`` and UncompAccel/UncompGyro
-that ``output=imu`` streams.
+Accel/AngularRate fields). Whether they also act on the uncompensated ``$VNIMU`` and
+UncompAccel/UncompGyro that ``output=imu`` streams the manual does not say (4.6.4: UncompGyro
+is "compensated by the static calibration (individual factory calibration stored in
+flash)", not by the onboard filter's dynamic bias); the fake VN-100 applies them to the
+compensated outputs only. Should a device apply them to its uncompensated outputs too, the
+daemon's correction of the same model would come on top: after writing them, run the
+daemon on a file without those models.
 
 ``$VNWNV`` saves the current settings to flash.
 """

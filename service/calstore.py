@@ -18,8 +18,9 @@ the device's ``calibration_file``):
   fsync, rename, fsync of the directory): a kill -9 at any moment leaves the old or the new
   file, never a torn one.
 
-Records pass through unchanged, calibration bank included (schema 2; a schema-1 file loads
-with an empty bank and, after the first save, stays as ``<file>.bak`` as it was).
+Records pass through unchanged, the calibration bank and the gyro and accelerometer models
+included (schema 3; a schema-1 or schema-2 file loads, and after the first save stays as
+``<file>.bak`` as it was).
 
 :class:`BackgroundSaver` runs the writes (fsync can take long on an SD card) on its own
 thread so that a save never stalls a device thread.
@@ -125,8 +126,10 @@ class CalibrationStore:
                 if p == self.bak:
                     log.warning("using the previous calibration %s (the main file was missing or unusable)", p)
                 else:
-                    log.info("loaded calibration %s (source %s, created %s, %d in the bank)",
-                             p, rec.source, rec.created_utc, len(rec.bank))
+                    models = [name for name, m in (("mag", rec.calibration), ("gyro", rec.gyro),
+                                                   ("accel", rec.accel)) if m is not None]
+                    log.info("loaded calibration %s (source %s, created %s, %d in the bank, models: %s)",
+                             p, rec.source, rec.created_utc, len(rec.bank), ", ".join(models))
                 self.loaded_from = p
                 return rec
             log.info("no saved calibration at %s: starting from defaults", self.path)

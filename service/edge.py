@@ -75,7 +75,8 @@ class EdgeCorrection:
             return s
         c = self._corrector.correct(s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
         for v in (c.gyro_rad_s, c.accel_m_s2, c.mag_uT):
-            if v is not None and not all(math.isfinite(x) for x in v):
+            # a NaN or infinity in any component makes the sum non-finite
+            if v is not None and not math.isfinite(v[0] + v[1] + v[2]):
                 raise ValueError("a sensor model gave a non-finite reading")
         if c.out_of_range:
             no_temp = s.temp_C is None or not math.isfinite(s.temp_C)

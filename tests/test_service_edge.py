@@ -187,3 +187,11 @@ def test_replay_with_an_accelerometer_only_file_starts_the_magnetometer_uncalibr
     assert main([str(rec), "-o", str(out_b)]) == 0  # nothing loaded
     assert "sensor models applied to every sample: accel (constant)" in capsys.readouterr().err
     assert _rows(out_a) == _rows(out_b)  # an identity accelerometer model and no mag calibration: as nothing
+
+
+def test_a_reading_the_models_cannot_correct_is_an_error_the_caller_counts():
+    huge = SensorModel.constant(LinearSensorModel(np.eye(3), np.ones(3), [-1.7e308, 0.0, 0.0]))
+    edge = EdgeCorrection(ImuCalibration(gyro=huge))
+    with np.errstate(over="ignore", invalid="ignore"), pytest.raises(ValueError, match="non-finite"):
+        edge.apply(Sample(0.0, np.array([1.7e308, 0.0, 0.0]), None, None, temp_C=25.0))
+    assert edge.apply(Sample(0.0, np.array([-1.7e308, 1.0, 0.0]), None, None)).gyro_rad_s.tolist() == [0.0, 1.0, 0.0]
