@@ -219,7 +219,7 @@ def test_show_prints_calibration(recording, tmp_path, capsys):
     for word in ("soft iron C", "hard iron b", "quality", "provenance", "fit:ellipsoid", "unit-9", rec.created_utc):
         assert word in text
     assert f"{rec.calibration.b_uT[0]:.4f}" in text
-    # fit writes a schema-2 file with an empty bank
+    # fit writes a schema-3 file with an empty bank
     assert rec.bank == ()
     d = json.loads(cal.read_text())
     assert d["schema_version"] == 3 and d["bank"] == []
