@@ -375,11 +375,16 @@ class DeviceWorker:
         the filter learned on the readings mapped to its reference temperature
         (:func:`calib.sensor_model.refine_mag_model`), cached while neither changes."""
         est = self.filter.calibration_estimate()
-        learned = np.concatenate([np.ravel(est.C), np.ravel(est.b_uT)]).tobytes()
-        cached_learned, cached_cal, model = self._models_cache
-        if cached_learned != learned or cached_cal is not self.edge.cal:
-            model = refine_mag_model(self.edge.cal.mag, HardSoftIron(est.C, est.b_uT), None)
-            self._models_cache = (learned, self.edge.cal, model)
+        # slope None until the filter learns one (issue 11's online part); the range of
+        # the temperatures seen serves a model that had none
+        loaded = self.edge.cal.mag
+        slope = None
+        rng = self.edge.temperature_range_C if loaded is None or loaded.range_C is None else None
+        key = (np.concatenate([np.ravel(est.C), np.ravel(est.b_uT)]).tobytes(), slope, rng)
+        cached_key, cached_cal, model = self._models_cache
+        if cached_key != key or cached_cal is not self.edge.cal:
+            model = refine_mag_model(loaded, HardSoftIron(est.C, est.b_uT), slope, range_C=rng)
+            self._models_cache = (key, self.edge.cal, model)
         return model
 
     def _active_models(self) -> ImuCalibration:

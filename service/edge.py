@@ -43,7 +43,15 @@ class EdgeCorrection:
         self.out_of_range = dict.fromkeys(SENSORS, 0)
         self.no_temperature = dict.fromkeys(SENSORS, 0)
         self._logged: set[tuple[str, str]] = set()
+        self._t_lo = math.inf
+        self._t_hi = -math.inf
         self.set(cal if cal is not None else ImuCalibration())
+
+    @property
+    def temperature_range_C(self) -> tuple[float, float] | None:
+        """(lowest, highest) sample temperature seen, deg C, or None before one: the range
+        a temperature slope learned online holds over (``refine_mag_model(range_C=...)``)."""
+        return None if self._t_lo > self._t_hi else (self._t_lo, self._t_hi)
 
     def set(self, cal: ImuCalibration) -> None:
         """Use ``cal`` from the next sample on (a ``load`` command); the counts go on."""
@@ -71,6 +79,12 @@ class EdgeCorrection:
     def apply(self, s: Sample) -> Sample:
         """The corrected sample (``s`` itself without models). Raises ValueError when a
         model cannot be applied (the caller counts and drops the sample)."""
+        t = s.temp_C
+        if t is not None and math.isfinite(t):
+            if t < self._t_lo:
+                self._t_lo = t
+            if t > self._t_hi:
+                self._t_hi = t
         if self._corrector is None:
             return s
         c = self._corrector.correct(s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)

@@ -96,7 +96,11 @@ def test_edge_counts_flags_per_sensor_and_logs_each_kind_once(caplog):
     msgs = [r.getMessage() for r in caplog.records]
     assert len(msgs) == 4 and sum("outside the gyro model's range 5-45 C" in x for x in msgs) == 1
     assert sum("without a temperature" in x for x in msgs) == 2
-    assert EdgeCorrection().apply(s) is s  # no models: the sample itself
+    assert edge.temperature_range_C == (30.0, 70.0)  # every finite temperature seen
+    nothing = EdgeCorrection()
+    assert nothing.temperature_range_C is None
+    assert nothing.apply(s) is s  # no models: the sample itself
+    assert nothing.temperature_range_C == (30.0, 30.0)
     assert json.dumps(st)  # status-ready
 
 
