@@ -253,6 +253,10 @@ def refine_mag_model(
     included) it is exactly a cubic, else it is fitted as one (least squares on 81
     temperatures over the range; ``tests/test_calib_refine.py`` measures the worst error).
 
+    ``b_L`` is the hard iron at 25 C: a filter whose ``b`` moves with the temperature by
+    ``k`` (``ahrs.filter``) holds ``b(T_now) = b_L + k (T_now - 25)``, so pass
+    ``b(T_now) - k (T_now - 25)``.
+
     Range of the result: the model's; for a model without one (or ``model`` None),
     ``range_C`` (None: unknown, no clamp). A temperature-dependent ``C`` without any range
     is fitted over reference +- 20 C. A pure function.
