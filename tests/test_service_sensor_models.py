@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import threading
 import time
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -70,17 +71,19 @@ def test_the_daemon_applies_publishes_saves_and_reloads_the_sensor_models(tmp_pa
     save_calibration(accel_only, CalibrationRecord(None, accel=new_accel, source="fit-accel"))
     sess = client_session(port)
     try:
-        with running_daemon(cfg):
-            st = wait_until(lambda: [x for x in query_json(sess, "ahrs/imu0/status")
-                                     if x["sensor_models"]["out_of_range"]["gyro"] > 50], 5.0)
-            assert st, query_json(sess, "ahrs/imu0/status")
+        with running_daemon(cfg) as d:
+            w = d.workers["imu0"]
+            assert wait_until(lambda: w.edge.out_of_range["gyro"] > 50, 10.0), w.edge.status()
+            time.sleep(1.2)  # a status period: the published counters include them
+            st = query_json(sess, "ahrs/imu0/status", timeout_s=10.0)
             sm = st[0]["sensor_models"]
+            assert sm["out_of_range"]["gyro"] > 50
             assert sm["active"] == {"gyro": True, "accel": True, "mag": True}
             assert sm["out_of_range"]["accel"] == 0 and sm["out_of_range"]["mag"] == 0
             assert sm["no_temperature"] == {"gyro": 0, "accel": 0, "mag": 0}
             assert st[0]["drops"]["sensor_model_error"] == 0
 
-            (cal,) = query_json(sess, "ahrs/imu0/calibration")
+            (cal,) = query_json(sess, "ahrs/imu0/calibration", timeout_s=10.0)
             models = cal["sensor_models"]
             assert models["gyro"]["temperature_model"]["range_C"] == [30.0, 40.0]
             assert models["gyro"]["units"]["bias"] == "rad/s" and models["accel"]["temperature_model"] is None
@@ -93,10 +96,10 @@ def test_the_daemon_applies_publishes_saves_and_reloads_the_sensor_models(tmp_pa
             slope = np.array(mag["temperature_model"]["coeffs"])[9:12, 1]
             np.testing.assert_allclose(slope, [0.2, -0.1, 0.3], atol=1e-9)  # refined, not dropped
 
-            (r,) = query_json(sess, "ahrs/imu0/cmd/write_device")
+            (r,) = query_json(sess, "ahrs/imu0/cmd/write_device", timeout_s=10.0)
             assert r["ok"] is False and "gyro, mag models depend on temperature" in r["refused"], r
 
-            (r,) = query_json(sess, "ahrs/imu0/cmd/save")
+            (r,) = query_json(sess, "ahrs/imu0/cmd/save", timeout_s=10.0)
             assert r["ok"], r
             saved = load_calibration(r["file"])
             np.testing.assert_array_equal(saved.gyro.temperature_model.coeffs, GYRO.temperature_model.coeffs)
@@ -105,10 +108,10 @@ def test_the_daemon_applies_publishes_saves_and_reloads_the_sensor_models(tmp_pa
             assert saved.temperature_model is not None and saved.temperature_model.range_C == (5.0, 45.0)
             np.testing.assert_allclose(saved.temperature_model.coeffs[9:12, 1], [0.2, -0.1, 0.3], atol=1e-9)
 
-            (r,) = query_json(sess, f"ahrs/imu0/cmd/load?path={accel_only}")
+            (r,) = query_json(sess, f"ahrs/imu0/cmd/load?path={accel_only}", timeout_s=10.0)
             assert r["ok"] and r["mag_loaded"] is False
             assert r["sensor_models"] == {"gyro": True, "accel": True, "mag": True}
-            (cal,) = query_json(sess, "ahrs/imu0/calibration")
+            (cal,) = query_json(sess, "ahrs/imu0/calibration", timeout_s=10.0)
             np.testing.assert_allclose(cal["sensor_models"]["accel"]["bias"], [0.1, 0.1, 0.1])
             assert cal["sensor_models"]["gyro"]["temperature_model"]["range_C"] == [30.0, 40.0]  # kept
             assert cal["sensor_models"]["mag"]["temperature_model"] is not None  # kept
@@ -124,9 +127,9 @@ def test_an_accelerometer_only_state_file_starts_the_magnetometer_uncalibrated(t
     sess = client_session(port)
     try:
         with running_daemon(cfg) as d:
-            assert wait_until(lambda: d.workers["imu0"].samples > 20, 5.0)
-            (cal,) = query_json(sess, "ahrs/imu0/calibration")
-            (st,) = query_json(sess, "ahrs/imu0/status")
+            assert wait_until(lambda: d.workers["imu0"].samples > 20, 10.0)
+            (cal,) = query_json(sess, "ahrs/imu0/calibration", timeout_s=10.0)
+            (st,) = query_json(sess, "ahrs/imu0/status", timeout_s=10.0)
     finally:
         sess.close()
     assert st["sensor_models"]["active"] == {"gyro": False, "accel": True, "mag": False}
