@@ -96,7 +96,11 @@ def test_edge_counts_flags_per_sensor_and_logs_each_kind_once(caplog):
     msgs = [r.getMessage() for r in caplog.records]
     assert len(msgs) == 4 and sum("outside the gyro model's range 5-45 C" in x for x in msgs) == 1
     assert sum("without a temperature" in x for x in msgs) == 2
-    assert EdgeCorrection().apply(s) is s  # no models: the sample itself
+    assert edge.temperature_range_C == (30.0, 70.0)  # every finite temperature seen
+    nothing = EdgeCorrection()
+    assert nothing.temperature_range_C is None
+    assert nothing.apply(s) is s  # no models: the sample itself
+    assert nothing.temperature_range_C == (30.0, 30.0)
     assert json.dumps(st)  # status-ready
 
 
@@ -187,3 +191,11 @@ def test_replay_with_an_accelerometer_only_file_starts_the_magnetometer_uncalibr
     assert main([str(rec), "-o", str(out_b)]) == 0  # nothing loaded
     assert "sensor models applied to every sample: accel (constant)" in capsys.readouterr().err
     assert _rows(out_a) == _rows(out_b)  # an identity accelerometer model and no mag calibration: as nothing
+
+
+def test_a_reading_the_models_cannot_correct_is_an_error_the_caller_counts():
+    huge = SensorModel.constant(LinearSensorModel(np.eye(3), np.ones(3), [-1.7e308, 0.0, 0.0]))
+    edge = EdgeCorrection(ImuCalibration(gyro=huge))
+    with np.errstate(over="ignore", invalid="ignore"), pytest.raises(ValueError, match="non-finite"):
+        edge.apply(Sample(0.0, np.array([1.7e308, 0.0, 0.0]), None, None, temp_C=25.0))
+    assert edge.apply(Sample(0.0, np.array([-1.7e308, 1.0, 0.0]), None, None)).gyro_rad_s.tolist() == [0.0, 1.0, 0.0]
