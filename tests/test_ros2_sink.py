@@ -217,3 +217,21 @@ def test_through_a_router_as_rmw_zenohd_runs_it(tmp_path, mode):
         lsub.undeclare()
         assert router is not None
     assert all(len(a) == 33 for a in got)
+
+
+def test_an_advanced_subscriber_as_newer_rmw_zenoh_uses_receives_the_samples(tmp_path):
+    # rmw_zenoh's subscriptions may be zenoh-ext advanced subscribers (history, publisher
+    # detection); they take samples of a plain publisher such as ours
+    import zenoh.ext as ze
+
+    cfg, port = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=1"}],
+                        "\n[ros2]\nenabled = true\n")
+    got: list[bytes] = []
+    with running(cfg), client_session(port) as sess:
+        sub = ze.declare_advanced_subscriber(sess, IMU_KEY, lambda s: got.append(s.attachment.to_bytes()),
+                                             history=ze.HistoryConfig(detect_late_publishers=True),
+                                             subscriber_detection=True)
+        assert wait_until(lambda: len(got) >= 50, 8.0)
+        sub.undeclare()
+    seqs = [parse_attachment(a)[0] for a in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
