@@ -164,6 +164,7 @@ class Daemon:
                                   queue_size=cfg.zenoh.queue_size)
             self.ros2_sinks[name] = sink
             w.sinks = (*w.sinks, sink)  # read by the device thread when it starts streaming
+            self.channels[name].ros2_stats = lambda sink=sink: sink.stats  # in status.publish.ros2
         log.info("ROS 2 (%s, domain %d): node %s/%s; %s", cfg.ros2.mode, cfg.ros2.domain_id, cfg.ros2.namespace,
                  cfg.ros2.node_name, ", ".join(f"{s.imu.name} {s.mag.name}" for s in self.ros2_sinks.values()))
 

@@ -134,6 +134,7 @@ class DeviceChannel:
         self._seq: dict[str, int] = {"attitude": 0, "imu": 0}
         self._token: Any = None
         self._stop = threading.Event()
+        self.ros2_stats: SnapshotFn | None = None  # set by the daemon: shown under status.publish.ros2
         data_enc = BINARY if binary else JSON
         cc = zenoh.CongestionControl.DROP
         self._pubs: dict[str, Any] = {
@@ -190,7 +191,7 @@ class DeviceChannel:
 
     @property
     def stats(self) -> dict[str, Any]:
-        return {
+        st = {
             "queue_len": len(self.queue),
             "queue_size": self.queue.maxlen,
             "queue_high_water": self.queue.high_water,
@@ -198,6 +199,9 @@ class DeviceChannel:
             "published": dict(self.published),
             "errors": dict(self.errors),
         }
+        if self.ros2_stats is not None:  # the device's ROS 2 sink, when [ros2] is on
+            st["ros2"] = self.ros2_stats()
+        return st
 
     # -- Zenoh callbacks (Zenoh's threads) ----------------------------------------------
     def _answer(self, fn: SnapshotFn, key: str) -> Callable[[Any], None]:

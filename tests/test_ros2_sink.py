@@ -22,7 +22,7 @@ from service.config import load_config
 from service.daemon import Daemon
 from service.ros2_graph import parse_attachment, parse_liveliness_token
 from service.ros2_msgs import IMU_TYPE, IMU_TYPE_HASH, MAG_TYPE, MAG_TYPE_HASH, quat_enu_flu_to_ned_frd
-from service.testing import client_session, daemon_config_text, free_port, wait_until
+from service.testing import client_session, daemon_config_text, free_port, query_json, wait_until
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -70,6 +70,8 @@ def test_imu_on_the_rmw_zenoh_key_equals_the_native_attitude_of_the_same_sample(
         for s in (s1, s2, s3):
             s.undeclare()
         stats = d.ros2_sinks["imu0"].stats
+        status = query_json(sess, "ahrs/imu0/status")[0]
+    assert status["publish"]["ros2"]["published"]["imu"] > 0 and status["publish"]["ros2"]["alive"] is True
     assert stats["errors"] == 0 and stats["dropped_oldest"] == 0
     by_seq = {a["seq"]: a for a in att}
     matched = 0
