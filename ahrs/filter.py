@@ -328,10 +328,15 @@ class AhrsFilter:
     def load_calibration(self, cal: HardSoftIron, field_uT: float | None = None,
                          bank: tuple[StoredCalibration, ...] | None = None) -> None:
         """Start from a saved calibration (e.g. loaded from a file), with the bank of
-        earlier calibrations saved beside it (None keeps the bank the filter has)."""
+        earlier calibrations saved beside it (None keeps the bank the filter has).
+
+        ``field_uT`` (the strength C is scaled to) is the reference strength until the first
+        readings are averaged; the file holds no dip, so without a known field (WMM) the dip
+        comes from the first reading and then from the same average (held after it): a
+        default dip held fixed would tilt every heading while learning is off."""
         if field_uT is not None and not self._ref_final:
             dip = self._dip_deg() if self._ref is not None else _DEFAULT_DIP_DEG
-            self._set_reference(float(field_uT), dip, None, FieldSource.LOADED, final=True)
+            self._set_reference(float(field_uT), dip, None, FieldSource.LOADED, final=False)
         self._set_calibration(cal, loaded=True)
         self._active_source, self._accepted_t = "loaded", None
         self._active_proven = True
@@ -480,9 +485,14 @@ class AhrsFilter:
         held, so that the given calibration's scale stands (no fit replaces it to fix it)."""
         if self._ref is not None and abs(F / self._ref.strength_uT - 1.0) > _REF_AVERAGE_TOLERANCE:
             return
-        self._ref_sum += (F, math.degrees(math.asin(max(-1.0, min(1.0, sin_dip)))), 1.0)
+        dip_deg = math.degrees(math.asin(max(-1.0, min(1.0, sin_dip))))
+        self._ref_sum += (F, dip_deg, 1.0)
         if self._ref_t0 is None:
             self._ref_t0 = self._t
+            if self._ref is not None and self._ref.source is FieldSource.LOADED:
+                # the loaded strength holds until the average; the dip, which no file has,
+                # is this reading's meanwhile
+                self._set_reference(self._ref.strength_uT, dip_deg, self._ref.declination_deg, FieldSource.LOADED)
         if self._t - self._ref_t0 >= _REF_AVERAGE_S and self._ref_sum[2] >= _REF_AVERAGE_MIN_READINGS:
             n = self._ref_sum[2]
             self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, FieldSource.LEARNED, final=True)

@@ -375,15 +375,18 @@ class DeviceWorker:
         the filter learned on the readings mapped to its reference temperature
         (:func:`calib.sensor_model.refine_mag_model`), cached while neither changes."""
         est = self.filter.calibration_estimate()
-        # slope None until the filter learns one (issue 11's online part); the range of
-        # the temperatures seen serves a model that had none
+        # the filter's b holds at the latest sample's temperature and moves by its learned
+        # slope k: at 25 C it is b - k (T - 25). The range of the temperatures seen serves
+        # a model that had none (the slope is not extrapolated beyond them).
         loaded = self.edge.cal.mag
-        slope = None
+        slope = est.hard_iron_tempco_uT_per_C
+        b25 = est.b_uT if slope is None or est.temp_C is None else est.b_uT - slope * (est.temp_C - 25.0)
         rng = self.edge.temperature_range_C if loaded is None or loaded.range_C is None else None
-        key = (np.concatenate([np.ravel(est.C), np.ravel(est.b_uT)]).tobytes(), slope, rng)
+        key = (np.concatenate([np.ravel(est.C), np.ravel(b25), np.ravel(slope if slope is not None else [])]).tobytes(),
+               rng)
         cached_key, cached_cal, model = self._models_cache
         if cached_key != key or cached_cal is not self.edge.cal:
-            model = refine_mag_model(loaded, HardSoftIron(est.C, est.b_uT), slope, range_C=rng)
+            model = refine_mag_model(loaded, HardSoftIron(est.C, b25), slope, range_C=rng)
             self._models_cache = (key, self.edge.cal, model)
         return model
 
@@ -608,7 +611,7 @@ class DeviceWorker:
                         drops.drop("sensor_model_error", f"sensor models failed at t={s.t_s!r}: {e}")
                         continue
                     try:
-                        out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
+                        out = step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
                     except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
                         drops.drop("filter_error", f"filter step failed at t={s.t_s!r}: {e}")
                         continue

@@ -408,3 +408,16 @@ def test_the_update_with_every_gain_is_filterpys_ekf_update():
     np.testing.assert_allclose(ekf.x, ref.x.reshape(-1), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(ekf.P, ref.P, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(ekf.S, ref.S, rtol=1e-12)
+
+
+def test_a_loaded_calibration_with_its_field_strength_learns_the_dip_it_lacks():
+    """load_calibration(cal, field_uT) with learning off: the file has no dip; a default dip
+    held fixed tilted the heading by about 1 deg (66 deg true dip, 0.4-1.3 deg RMSE). The
+    dip now comes from the readings."""
+    ch = simulate(SimSettings(scenario="tumble", seed=3, rate_hz=100.0, dip_deg=66.0), 120.0)
+    f = AhrsFilter(FilterSettings(online_calibration=False))
+    f.load_calibration(ch.true_calibration(0), field_uT=50.0)
+    outs = _run(ch, f)
+    head = [_heading_err_deg(o, q) for o, q in zip(outs[3000:], ch.quat_true[3000:])]
+    assert float(np.sqrt(np.mean(np.square(head)))) < 0.15
+    assert abs(f.field_reference.dip_deg - 66.0) < 0.5

@@ -341,3 +341,24 @@ def test_outputs_are_checked_before_anything_is_written(tmp_path, capsys):
     assert main([str(inp), "-o", str(out), "--location", "48.1,11.6,500", "--date", "1990-01-01"]) == 2
     err = capsys.readouterr().err
     assert "outside the World Magnetic Model" in err and "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.slow
+def test_replay_learns_the_hard_iron_slope_and_saves_it_as_a_temperature_model(tmp_path, capsys):
+    """Issue 11 item 4 through the CLI: a recording whose temperature rises 5 -> 45 C while
+    its hard iron moves 0.3, -0.2, 0.4 uT/C; ahrs-replay hands the filter each sample's
+    temperature and --calibration-out carries the learned slope (b at 25 C, then c1)."""
+    ch = simulate(SimSettings(scenario="tumble", seed=5, rate_hz=50.0, temp_start_C=5.0, temp_ramp_C_per_s=0.1,
+                              hard_iron_tempco_uT_per_C=(0.3, -0.2, 0.4)), 400.0)
+    rec = tmp_path / "ramp.csv"
+    _write_recording(rec, ch)
+    cal = tmp_path / "cal.json"
+    assert main([str(rec), "-o", str(tmp_path / "out.csv"), "--calibration-out", str(cal)]) == 0
+    saved = load_calibration(cal)
+    tm = saved.temperature_model
+    assert tm is not None and tm.range_C is not None and tm.range_C[0] < 6.0 and tm.range_C[1] > 44.0
+    np.testing.assert_allclose(tm.coeffs[9:12, 1], [0.3, -0.2, 0.4], atol=0.03)
+    b25_true = ch.hard_iron_true_uT[-1] - np.array([0.3, -0.2, 0.4]) * (ch.temp_C[-1] - 25.0)
+    assert np.linalg.norm(saved.calibration.b_uT - b25_true) < 0.5
+    mag = saved.mag_model
+    assert np.linalg.norm(mag.at(float(ch.temp_C[-1])).b_uT - ch.hard_iron_true_uT[-1]) < 0.5
