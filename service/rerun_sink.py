@@ -366,6 +366,26 @@ class _Device:
         self.last_expected = None
 
 
+def _release_freed_memory() -> None:
+    """Hand the heap memory the closed file sink freed back to the system (glibc's
+    ``malloc_trim``): without it the daemon's resident memory crept up by about 15 MB per
+    hour of two devices, the freed segments kept in the allocator's arenas. A no-op where
+    the C library has no ``malloc_trim``."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            import ctypes
+
+            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None  # glibc's malloc_trim once looked up; False where there is none
+
+
 def _next_due(due: float, t: float, period: float) -> float:
     """Advance a schedule by one period, without bursts after a gap."""
     due += period
@@ -618,6 +638,7 @@ class RerunSink:
         # not free everything (about 1 MB per segment stayed).
         self._rec.save(self.spec.path)
         self.segments_started += 1
+        _release_freed_memory()
         for st in self._devices.values():
             try:
                 self._log_static(st)
