@@ -21,6 +21,7 @@ Shared helpers here:
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import math
 import threading
@@ -191,24 +192,30 @@ class SanityLimits:
 DEFAULT_LIMITS = SanityLimits()
 
 
-def _finite3(v: np.ndarray) -> bool:
-    return math.isfinite(float(v[0])) and math.isfinite(float(v[1])) and math.isfinite(float(v[2]))
+_VECTOR_FIELDS = (("gyro_rad_s", "gyro", "rad/s"), ("accel_m_s2", "accel", "m/s^2"), ("mag_uT", "mag", "uT"))
+
+
+@functools.lru_cache(maxsize=16)
+def _vector_checks(limits: SanityLimits) -> tuple[tuple[str, str, str, float], ...]:
+    return tuple((attr, what, unit, limits.max_norm(attr)) for attr, what, unit in _VECTOR_FIELDS)
 
 
 def check_values(s: Sample, limits: SanityLimits = DEFAULT_LIMITS) -> None:
     """Raise :class:`ParseError` (``nonfinite`` or ``absurd``) for unusable readings.
 
-    Checks the sensor fields only; the time is the caller's business.
+    Checks the sensor fields only; the time is the caller's business. One ``hypot`` per
+    vector (no overflow for values near 1e308; NaN or infinite if any component is), the
+    finiteness of the components looked at only when it fails the limit.
     """
-    for attr, what, unit in (("gyro_rad_s", "gyro", "rad/s"), ("accel_m_s2", "accel", "m/s^2"), ("mag_uT", "mag", "uT")):
+    for attr, what, unit, lim in _vector_checks(limits):
         v = getattr(s, attr)
         if v is None:
             continue
-        lim = limits.max_norm(attr)
-        if not _finite3(v):
-            raise ParseError("nonfinite", f"{what} {v.tolist()}")
-        n = math.hypot(float(v[0]), float(v[1]), float(v[2]))  # no overflow for values near 1e308
-        if n > lim:
+        x, y, z = v.tolist()
+        n = math.hypot(x, y, z)
+        if not n <= lim:
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                raise ParseError("nonfinite", f"{what} {[x, y, z]}")
             raise ParseError("absurd", f"|{what}| = {n:.4g} {unit} > {lim:g}")
     for x, what in ((s.temp_C, "temperature"), (s.pressure_kPa, "pressure")):
         if x is not None and not math.isfinite(x):

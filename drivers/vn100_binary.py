@@ -34,7 +34,7 @@ import math
 import re
 import struct
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -178,6 +178,32 @@ def _header(buf: bytearray | bytes, k: int) -> tuple[int, list[tuple[int, int]]]
     return i, selected
 
 
+class _Plan(NamedTuple):
+    """How to decode the payload of one header: one struct over every field (fields
+    without a format skipped as pad bytes), and each field's slice of its values."""
+
+    struct: struct.Struct
+    slices: tuple[tuple[tuple[int, int], int, int], ...]
+
+
+def _plan(selected: list[tuple[int, int]]) -> _Plan:
+    fmt, slices, at = "<", [], 0
+    for g, b in selected:
+        _, size, f = FIELDS[g][b]
+        if f is None:
+            fmt += f"{size}x"
+            continue
+        body = f.lstrip("<=!>@")
+        k = struct.calcsize("<" + body)
+        if k != size:  # a format that does not fill its field: pad the rest
+            body += f"{size - k}x"
+        n_vals = len(struct.unpack_from("<" + body, bytes(size)))
+        fmt += body
+        slices.append(((g, b), at, at + n_vals))
+        at += n_vals
+    return _Plan(struct.Struct(fmt), tuple(slices))
+
+
 def packet_length(buf: bytes, k: int = 0) -> int | None:
     """Total length of the packet starting at ``buf[k]`` (None: header incomplete)."""
     h = _header(buf, k)
@@ -213,6 +239,9 @@ class BinaryDecoder:
         drops: Drops | None = None,
     ) -> None:
         self._buf = bytearray()
+        # the last header seen: (its bytes after the sync byte, payload offset from the sync
+        # byte, selected fields, payload size, decode plan)
+        self._hdr: tuple[bytes, int, list[tuple[int, int]], int, _Plan] | None = None
         self._on_text = on_text
         self.counters = counters if counters is not None else Counters((*BASE_COUNTERS, *self.COUNTERS))
         self._limits = limits
@@ -222,6 +251,7 @@ class BinaryDecoder:
     def reset(self) -> None:
         """Forget buffered bytes (after a reconnect)."""
         self._buf.clear()
+        self._hdr = None
 
     def feed(self, data: bytes, t_arrival: float | None = None) -> list[Sample]:
         """Add bytes; return the samples of the packets completed by them.
@@ -269,7 +299,30 @@ class BinaryDecoder:
                     i = k + 1
                     continue
                 break  # wait for the rest of the line
-            # sync byte
+            # sync byte: a stream repeats one header; its layout is parsed once
+            hc = self._hdr
+            if hc is not None and buf[k + 1 : k + 1 + len(hc[0])] == hc[0]:
+                _, rel_off, selected, size, plan = hc
+                off = k + rel_off
+                total = rel_off + size + 2
+                if n - k < total:
+                    break
+                if crc16(memoryview(buf)[k + 1 : k + total]) != 0:
+                    c.inc("crc_failures")
+                    self._rlog.warning("crc", "binary packet CRC failure, resynchronising: %r",
+                                       bytes(buf[k : k + min(total, 24)]))
+                    skipped += 1
+                    i = k + 1
+                    continue
+                c.inc("packets")
+                try:
+                    if t_arrival is None:
+                        t_arrival = time.monotonic()
+                    out.append(self._decode_plan(plan, buf, off, t_arrival))
+                except ParseError as e:
+                    self._drops.parse_error(e, bytes(buf[k : k + total]))
+                i = k + total
+                continue
             try:
                 h = _header(buf, k)
             except _Unknown as e:
@@ -288,6 +341,7 @@ class BinaryDecoder:
             total = off - k + size + 2
             if n - k < total:
                 break
+            self._hdr = (bytes(buf[k + 1 : off]), off - k, selected, size, _plan(selected))
             if crc16(memoryview(buf)[k + 1 : k + total]) != 0:
                 c.inc("crc_failures")
                 self._rlog.warning("crc", "binary packet CRC failure, resynchronising: %r",
@@ -308,6 +362,12 @@ class BinaryDecoder:
         del buf[:i]
         return out
 
+    def _decode_plan(self, plan: "_Plan", buf: bytearray, off: int, t_arrival: float) -> Sample:
+        """:meth:`_decode` for a header seen before: one ``unpack_from`` of the payload."""
+        flat = plan.struct.unpack_from(buf, off)
+        vals = {key: flat[a:b] for key, a, b in plan.slices}
+        return self._sample(vals, t_arrival)
+
     def _decode(self, buf: bytearray, off: int, selected: list[tuple[int, int]], t_arrival: float) -> Sample:
         vals: dict[tuple[int, int], tuple] = {}
         for g, b in selected:
@@ -315,6 +375,9 @@ class BinaryDecoder:
             if fmt is not None:
                 vals[(g, b)] = struct.unpack_from(fmt, buf, off)
             off += size
+        return self._sample(vals, t_arrival)
+
+    def _sample(self, vals: dict[tuple[int, int], tuple], t_arrival: float) -> Sample:
         t_ns = vals.get((0, 0)) or vals.get((1, 0))
         imu_c = vals.get((0, 9))  # common Imu: uncompensated accel, gyro
         magpres = vals.get((0, 10))  # common MagPres: compensated mag, temp, pres

@@ -169,3 +169,34 @@ def test_fuzz_packets_between_noise_all_recovered(noises):
     stream = b"".join(n + _imu_packet(t_ns=i + 1) for i, n in enumerate(noises))
     out = BinaryDecoder(on_text=lambda line: None).feed(stream, 0.0)
     assert [round(s.t_s * 1e9) for s in out] == list(range(1, len(noises) + 1))
+
+
+def _fields(s):
+    return (s.t_s, s.device_time, None if s.gyro_rad_s is None else s.gyro_rad_s.tolist(),
+            None if s.accel_m_s2 is None else s.accel_m_s2.tolist(), None if s.mag_uT is None else s.mag_uT.tolist(),
+            s.temp_C, s.pressure_kPa, None if s.quat_device is None else s.quat_device.tolist())
+
+
+def test_a_repeated_header_decodes_as_a_fresh_one_and_a_new_layout_is_noticed():
+    """The decoder parses a stream's header once and decodes later packets of the same
+    layout with one struct; every packet, of alternating layouts and a field without a
+    format (TimeGps: skipped), fed in random chunks, decodes as a fresh decoder does it."""
+    rng = random.Random(3)
+    layouts = [
+        lambda k: _imu_packet(t_ns=1_000_000 * k, gyr=(0.01 * k, 0.0, -0.02), temp=20.0 + k),
+        lambda k: _imu_packet(t_ns=1_000_000 * k, quat_xyzw=(0.0, 0.0, 0.0, 1.0), pres=90.0 + k),
+        lambda k: encode_packet({field_key("common", "TimeStartup"): (1_000_000 * k,),
+                                 field_key("common", "TimeGps"): bytes(8),
+                                 field_key("common", "MagPres"): (0.1, 0.2, 0.3, 25.0 + k, 99.0)}),
+    ]
+    packets = [layouts[0](k) for k in range(5)] + [layouts[rng.randrange(3)](k) for k in range(5, 60)]
+    expected = [_fields(BinaryDecoder().feed(p, t_arrival=1.0)[0]) for p in packets]
+    stream = b"".join(packets)
+    dec = BinaryDecoder()
+    got, i = [], 0
+    while i < len(stream):
+        j = i + rng.randint(1, 90)
+        got += [_fields(s) for s in dec.feed(stream[i:j], t_arrival=1.0)]
+        i = j
+    assert got == expected
+    assert dec.counters.get("packets") == len(packets) and dec.counters.get("resync_bytes") == 0
