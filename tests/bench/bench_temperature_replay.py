@@ -17,8 +17,9 @@ As a user would, through the command-line tools (subprocesses):
    true models at its temperature (gyro, accelerometer and magnetometer).
 
 Printed per seed: heading RMSE of ours and of VQF* over the whole run, their ratio
-(target: <= 1.1), and the same for ``ahrs-replay`` with no file (online calibration on,
-the default) for context.
+(target: <= 1.1); the same replay with the simulator's true models written as the file
+(what the fits would give if they were perfect: separates the fits' error from the
+pipeline's); and ``ahrs-replay`` with no file (online calibration on, the default).
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from metrics import errors_deg, header, rmse  # noqa: E402
 
+from calib.persistence import CalibrationRecord, save_calibration  # noqa: E402
+from calib.sensor_model import ImuCalibration  # noqa: E402
 from drivers.recording import RecordingWriter  # noqa: E402
 from drivers.sample import Sample  # noqa: E402
 from drivers.sim import SimSettings, simulate  # noqa: E402
@@ -104,9 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=600.0)
     args = ap.parse_args(argv)
     print(header("Temperature-dependent calibration file, replayed with online calibration off, vs VQF*"))
-    print("| seed | fit | heading RMSE ours, file, online off (deg) | VQF* (deg) | ratio "
-          "| ours, no file, online on (deg) | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| seed | heading RMSE ours, fitted file, online off (deg) | VQF* (deg) | ratio "
+          "| ours, true models as the file (deg) | ratio | ours, no file, online on (deg) | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
     ratios = []
     with tempfile.TemporaryDirectory(prefix="bench_temp_replay_") as tmp_s:
         tmp = Path(tmp_s)
@@ -127,17 +130,21 @@ def main(argv: list[str] | None = None) -> int:
             cli("service.replay_cli", str(rec), "-o", str(out_file), "--calibration-in", str(cal),
                 "--no-online-calibration")
             cli("service.replay_cli", str(rec), "-o", str(out_online))
-            n = len(ch.t_s)
-            q_file, q_online = read_quat(out_file, ch.t_s), read_quat(out_online, ch.t_s)
+            tm = ch.true_models
+            true_cal, out_true = tmp / f"true{seed}.json", tmp / f"true{seed}.csv"
+            save_calibration(true_cal, CalibrationRecord.from_models(
+                ImuCalibration(tm.gyro, tm.accel, tm.mag), field_uT=float(np.linalg.norm(ch.field_world_uT)),
+                source="simulator truth"))
+            cli("service.replay_cli", str(rec), "-o", str(out_true), "--calibration-in", str(true_cal),
+                "--no-online-calibration")
+            q_file, q_online, q_true = (read_quat(p, ch.t_s) for p in (out_file, out_online, out_true))
             vq = vqf_true(ch)
-            ok = ~np.isnan(q_file[:, 0]) & ~np.isnan(q_online[:, 0])
-            _, h_file, _ = errors_deg(q_file[ok], ch.quat_true[ok])
-            _, h_online, _ = errors_deg(q_online[ok], ch.quat_true[ok])
-            _, h_vqf, _ = errors_deg(vq[ok], ch.quat_true[ok])
-            r_file, r_online, r_vqf = rmse(h_file), rmse(h_online), rmse(h_vqf)
+            ok = ~np.isnan(q_file[:, 0]) & ~np.isnan(q_online[:, 0]) & ~np.isnan(q_true[:, 0])
+            r_file, r_online, r_true, r_vqf = (rmse(errors_deg(q[ok], ch.quat_true[ok])[1])
+                                               for q in (q_file, q_online, q_true, vq))
             ratios.append(r_file / r_vqf)
-            print(f"| {seed} | 3 fits | {r_file:.3f} | {r_vqf:.3f} | {r_file / r_vqf:.2f} | {r_online:.3f} "
-                  f"| {r_online / r_vqf:.2f} |", flush=True)
+            print(f"| {seed} | {r_file:.3f} | {r_vqf:.3f} | {r_file / r_vqf:.2f} | {r_true:.3f} | {r_true / r_vqf:.2f} "
+                  f"| {r_online:.3f} | {r_online / r_vqf:.2f} |", flush=True)
     print(f"\nworst ratio with the file: {max(ratios):.2f} (target 1.1)")
     return 0
 
