@@ -38,12 +38,13 @@ Pure numpy: arrays in, typed results out; no clock, no I/O. Every refusal is a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.fit import FitError, fit_ellipsoid
-from calib.linear import OFFDIAG_INDEX
+from calib.linear import OFFDIAG_INDEX, LinearSensorModel
 from calib.model import HardSoftIron
 from calib.quality import STATUS_POLICY, Quality, quality_report, status_of
 from calib.sensor_model import MagModel, SensorModel
@@ -263,6 +264,8 @@ class GyroFit:
     range_C: tuple[float, float] | None
     residual_rad_s_rms: float
     residual_rad_s_max: float
+    response_pairs: int | None = None  # pose pairs the scale/misalignment came from (None: not fitted)
+    response_residual_deg: float | None = None  # RMS misfit of the gravity directions after that fit
 
     def rows(self) -> list[tuple[str, str]]:
         deg = 180.0 / np.pi
@@ -274,13 +277,174 @@ class GyroFit:
             ("bias degree", f"{self.degree}" + (" (no temperature dependence)" if self.degree == 0 else "")),
             ("bias at 25 C", "[" + ", ".join(f"{v:.5f}" for v in b25) + "] deg/s"),
             ("residual RMS", f"{self.residual_rad_s_rms * deg:.5f} deg/s (max {self.residual_rad_s_max * deg:.5f})"),
-            ("scale, misalign.", "identity (not observable from a recording without a known rate)"),
+            ("scale, misalign.", "identity (needs the accelerometer's model and at least "
+             f"{GYRO_RESPONSE_MIN_PAIRS} pairs of still poses with a turn of {_PAIR_MIN_TURN_DEG:g} deg or more "
+             "between them)" if self.response_pairs is None else
+             f"from {self.response_pairs} pairs of still poses (gravity directions matched through the "
+             f"integrated gyro, residual {self.response_residual_deg:.3f} deg); scale "
+             "[" + ", ".join(f"{v:.5f}" for v in self.model.at(REFERENCE_TEMPERATURE_C).scale) + "]"),
         ]
 
 
+#: The response fit needs this many pairs of consecutive poses with a rotation between them.
+GYRO_RESPONSE_MIN_PAIRS = 8
+_PAIR_MAX_GAP_S = 120.0  # a longer motion between two poses integrates too much noise
+_PAIR_MIN_TURN_DEG = 20.0  # gravity must turn this much between the two poses
+
+
+def _integrate_pairs(T: np.ndarray, w: list[np.ndarray], dt: list[np.ndarray]) -> np.ndarray:
+    """The rotation matrices (P, 3, 3) of each pair's motion, the rates ``w`` corrected by
+    pair p's matrix ``T[p]`` (``q <- q exp(T w dt)``, body increments as in the filter), all
+    pairs at once."""
+    P = len(w)
+    L = max(x.shape[0] for x in w)
+    W = np.zeros((P, L, 3))
+    D = np.zeros((P, L))
+    for k, (wk, dk) in enumerate(zip(w, dt)):
+        W[k, : wk.shape[0]] = wk
+        D[k, : dk.shape[0]] = dk
+    V = np.einsum("pij,plj->pli", T, W) * D[:, :, None]  # rotation vectors per step, each pair its own T
+    q = np.zeros((P, 4))
+    q[:, 0] = 1.0
+    ang = np.linalg.norm(V, axis=2)
+    half = 0.5 * ang
+    s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5)
+    E = np.concatenate([np.cos(half)[:, :, None], V * s[:, :, None]], axis=2)  # (P, L, 4)
+    for i in range(L):
+        e = E[:, i]
+        w0, x0, y0, z0 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        w1, x1, y1, z1 = e[:, 0], e[:, 1], e[:, 2], e[:, 3]
+        q = np.stack([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                      w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1], axis=1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w_, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)], axis=1),
+        np.stack([2 * (x * y + w_ * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w_ * x)], axis=1),
+        np.stack([2 * (x * z - w_ * y), 2 * (y * z + w_ * x), 1 - 2 * (x * x + y * y)], axis=1),
+    ], axis=1)
+
+
+def fit_gyro_response(t_s, gyro_rad_s, segments: list[StaticSegment], bias_model: SensorModel,
+                      temp_C=None, accel_model: SensorModel | None = None,
+                      degree: int = 0) -> tuple[TemperatureModel, float, int] | None:
+    """The gyro's response matrix ``A diag(1/s)``, a polynomial of ``degree`` in ``dT``, from
+    the motion between static poses.
+
+    Between two consecutive still poses the body turns; the gravity directions measured
+    at the two poses (accelerometer, through ``accel_model`` when given) must agree with
+    the rotation the corrected gyro integrates to: ``u_next = R^T u``. With enough pairs
+    turning about different axes this fixes all 9 entries (D. Tedaldi, A. Pretto, E.
+    Menegatti, ICRA 2014, the gyroscope part), each pair at its mean temperature;
+    Gauss-Newton from the identity. The frame is the accelerometer's. Returns (the 9
+    entries' temperature model, row-major; RMS of the direction misfit in deg; pairs), or
+    None when fewer than :data:`GYRO_RESPONSE_MIN_PAIRS` pairs are usable.
+    """
+    t = np.asarray(t_s, dtype=float)
+    g = np.asarray(gyro_rad_s, dtype=float)
+    T = None if temp_C is None else np.asarray(temp_C, dtype=float)
+    bias = bias_model.temperature_model.evaluate(np.where(np.isfinite(T), T, 25.0))[:, 9:12] if T is not None \
+        else np.tile(bias_model.at(None).bias, (t.size, 1))
+    dirs = []
+    for sgm in segments:
+        a = sgm.accel_m_s2
+        if accel_model is not None:
+            a = accel_model.apply(a, sgm.temp_C)[0]
+        dirs.append(a / np.linalg.norm(a))
+    w_list, dt_list, u0, u1, temps = [], [], [], [], []
+    for k in range(len(segments) - 1):
+        s0, s1 = segments[k], segments[k + 1]
+        if s1.start_s - s0.end_s > _PAIR_MAX_GAP_S:
+            continue
+        if math.degrees(math.acos(max(-1.0, min(1.0, float(dirs[k] @ dirs[k + 1]))))) < _PAIR_MIN_TURN_DEG:
+            continue
+        i0 = int(np.searchsorted(t, s0.end_s))
+        i1 = int(np.searchsorted(t, s1.start_s))
+        if i1 - i0 < 2:
+            continue
+        sl = slice(i0 + 1, i1 + 1)
+        w = g[sl] - bias[sl]
+        d = np.diff(t[i0:i1 + 1])
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(d)) and np.all(d > 0)):
+            continue
+        w_list.append(w)
+        dt_list.append(d)
+        u0.append(dirs[k])
+        u1.append(dirs[k + 1])
+        tp = T[sl][np.isfinite(T[sl])] if T is not None else np.zeros(0)
+        temps.append(float(tp.mean()) if tp.size else REFERENCE_TEMPERATURE_C)
+    if len(w_list) < GYRO_RESPONSE_MIN_PAIRS:
+        return None
+    U0, U1 = np.array(u0), np.array(u1)
+    P = len(w_list)
+    x = (np.array(temps) - REFERENCE_TEMPERATURE_C) / _TEMP_SCALE_C
+    V = np.stack([x**k for k in range(degree + 1)], axis=1)  # (P, degree + 1)
+
+    def matrices(theta: np.ndarray) -> np.ndarray:  # theta (degree + 1, 9) -> (P, 3, 3)
+        return np.eye(3) + (V @ theta).reshape(P, 3, 3)
+
+    def residual_of(Tm: np.ndarray) -> np.ndarray:
+        R = _integrate_pairs(Tm, w_list, dt_list)
+        return np.einsum("pji,pj->pi", R, U0) - U1  # R^T u - u_next, (P, 3)
+
+    theta = np.zeros((degree + 1, 9))
+    h = 1e-6
+    for _ in range(8):
+        Tm = matrices(theta)
+        r = residual_of(Tm)
+        # each pair's residual depends on its own matrix only: one perturbed integration per
+        # entry gives every pair's derivative; the polynomial's columns scale it by x^k
+        J9 = np.empty((P, 3, 9))
+        for j in range(9):
+            E = np.zeros(9)
+            E[j] = h
+            J9[:, :, j] = (residual_of(Tm + E.reshape(3, 3)) - r) / h
+        J = (J9[:, :, None, :] * V[:, None, :, None]).reshape(P * 3, (degree + 1) * 9)
+        step, *_ = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)
+        theta = theta + step.reshape(degree + 1, 9)
+        if float(np.max(np.abs(step))) < 1e-9:
+            break
+    r = residual_of(matrices(theta))
+    rms_deg = math.degrees(float(np.sqrt(np.mean(np.sum(r * r, axis=1)))))
+    coeffs = np.zeros((9, 4))
+    coeffs[:, 0] = np.eye(3).reshape(-1)
+    coeffs[:, : degree + 1] += (theta / (_TEMP_SCALE_C ** np.arange(degree + 1))[:, None]).T
+    lo_hi = (float(min(temps)), float(max(temps))) if T is not None else None
+    return TemperatureModel(coeffs, REFERENCE_TEMPERATURE_C, lo_hi), rms_deg, P
+
+
+_TEMP_SCALE_C = 10.0  # dT divided by this inside the response fit, for conditioning
+
+
+def _linear_coeffs(matrix_tm: TemperatureModel, bias_c: np.ndarray) -> np.ndarray:
+    """A :class:`SensorModel`'s (12, 4) coefficients from a cubic of the 9 entries of
+    ``A diag(1/s)`` (row-major) and the bias cubic (3, 4): ``A`` and ``s`` factored at
+    every temperature of a grid over the range (unit diagonal), then fitted again as
+    polynomials of the same degree."""
+    lo, hi = matrix_tm.range_C if matrix_tm.range_C is not None else (REFERENCE_TEMPERATURE_C,) * 2
+    grid = np.linspace(lo, hi, 21) if hi > lo else np.array([REFERENCE_TEMPERATURE_C])
+    params = []
+    for Tg in grid:
+        lin = LinearSensorModel.from_hard_soft_iron(HardSoftIron(matrix_tm.evaluate(float(Tg)).reshape(3, 3),
+                                                                 np.zeros(3)))
+        params.append(lin.params()[0:9])
+    degree = int(np.max(np.nonzero(np.any(matrix_tm.coeffs != 0.0, axis=0))[0])) if grid.size > 1 else 0
+    out = np.zeros((12, 4))
+    out[9:12] = bias_c
+    if grid.size == 1 or degree == 0:
+        out[0:9, 0] = params[0]
+        return out
+    fitted = fit_temperature_model(grid, np.array(params), degree=degree)
+    out[0:9] = fitted.coeffs
+    return out
+
+
 def fit_gyro(t_s, gyro_rad_s, accel_m_s2, temp_C=None, mag_uT=None, static: StaticSettings = StaticSettings(),
-             bin_width_C: float = 2.5) -> GyroFit:
-    """Gyro bias (and its temperature polynomial) from the static segments of a recording.
+             bin_width_C: float = 2.5, accel_model: SensorModel | None = None, response: bool = True) -> GyroFit:
+    """Gyro bias (and its temperature polynomial) from the static segments of a recording;
+    given the accelerometer's model, with ``response`` and enough poses with motion between
+    them, also its scale and misalignment (:func:`fit_gyro_response`, in the frame of the
+    corrected accelerometer), polynomials of the bias's degree in temperature.
 
     Raises :class:`SensorFitError` when no static segment is found.
     """
@@ -309,8 +473,19 @@ def fit_gyro(t_s, gyro_rad_s, accel_m_s2, temp_C=None, mag_uT=None, static: Stat
         model = SensorModel(TemperatureModel(coeffs, REFERENCE_TEMPERATURE_C, rng))
     except ValueError as e:
         raise SensorFitError(f"gyro fit: {e}") from None
+    resp = None
+    # through the raw accelerometer the gravity directions carry its scale errors (0.5 %
+    # of them moved the fitted gyro scale by 1 %): the response only with its model
+    if response and accel_model is not None:
+        resp = fit_gyro_response(t_s, gyro_rad_s, segs, model, temp_C, accel_model, degree)
+        if resp is not None:
+            try:
+                model = SensorModel(TemperatureModel(_linear_coeffs(resp[0], c), REFERENCE_TEMPERATURE_C, rng))
+            except ValueError:
+                resp = None  # a degenerate matrix: keep the identity
     res = bias - fitted
-    return GyroFit(model, tuple(segs), degree, n_bins, rng, float(np.sqrt(np.mean(res**2))), float(np.abs(res).max()))
+    return GyroFit(model, tuple(segs), degree, n_bins, rng, float(np.sqrt(np.mean(res**2))), float(np.abs(res).max()),
+                   None if resp is None else resp[2], None if resp is None else resp[1])
 
 
 # -- accelerometer ---------------------------------------------------------------------

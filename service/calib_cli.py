@@ -442,8 +442,23 @@ def _cmd_fit_gyro(args) -> int:
     arr = _read_arrays(args.input)
     _need(arr, args.input, "gyro", "accel")
     temp = arr["temp"] if np.any(np.isfinite(arr["temp"])) else None
+    # the scale and misalignment are fitted in the accelerometer's frame: its model from the
+    # output file when it has one (run fit-accel first), else the raw readings
+    old = _existing(args.output)
+    accel_model = None if old is None else old.accel
+    if accel_model is not None:
+        print(f"fit-gyro: gravity directions through the accelerometer model in {args.output}", file=sys.stdout)
+    else:
+        try:  # the same recording's static poses, for the gravity directions only (not saved)
+            accel_model = fit_accel(arr["t"], arr["gyro"], arr["accel"], temp, arr["mag"]).model
+            print("fit-gyro: gravity directions through an accelerometer fit of the same recording (not saved; "
+                  "run fit-accel into the same file to keep one)", file=sys.stdout)
+        except SensorFitError as e:
+            print(f"fit-gyro: no accelerometer model ({e}): scale and misalignment left at identity",
+                  file=sys.stdout)
     try:
-        res = fit_gyro(arr["t"], arr["gyro"], arr["accel"], temp, arr["mag"], bin_width_C=args.bin_width)
+        res = fit_gyro(arr["t"], arr["gyro"], arr["accel"], temp, arr["mag"], bin_width_C=args.bin_width,
+                       accel_model=accel_model)
     except SensorFitError as e:
         return _refused(args.input, e)
     _print_rows(f"gyro fit from {args.input}:", res.rows(), sys.stdout)

@@ -54,7 +54,9 @@ def test_three_fits_build_one_file_against_the_truth(sweep_csv, truth, tmp_path,
     out = capsys.readouterr().out
     assert "12 distinct orientations" in out and "lower triangular" in out and "accel model replaced" in out
     assert main(["fit-gyro", str(sweep_csv), "-o", str(cal)]) == 0
-    assert "identity" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    # the scale and misalignment from the turns between the poses, through the file's accel model
+    assert "through the accelerometer model in" in out and "pairs of still poses" in out
     rec = load_calibration(cal)
     d = json.loads(cal.read_text())
     assert d["temperature_model"] == mag_before  # the magnetometer kept
@@ -63,6 +65,7 @@ def test_three_fits_build_one_file_against_the_truth(sweep_csv, truth, tmp_path,
         assert np.abs(rec.accel.at(T).bias - truth.accel.at(T).bias).max() < 0.02
         assert np.abs(rec.accel.at(T).scale / truth.accel.at(T).scale - 1.0).max() < 1e-3
         assert np.abs(rec.gyro.at(T).bias - truth.gyro.at(T).bias).max() < 0.01 * np.pi / 180.0
+        assert np.abs(rec.gyro.at(T).scale / truth.gyro.at(T).scale - 1.0).max() < 1e-3
     imu = rec.imu_calibration()
     assert imu.gyro is not None and imu.accel is not None and imu.mag is not None
 

@@ -56,10 +56,19 @@ def test_fits_recover_the_truth_over_the_sweep(sweep):
     assert g.degree == 3 and g.range_C[1] - g.range_C[0] > 25.0
     err = max(np.abs(g.model.at(t).bias - truth.gyro.at(t).bias).max() for t in T)
     assert err < 0.01 * DEG
-    np.testing.assert_array_equal(g.model.at(30.0).scale, 1.0)  # scale and misalignment stay identity
+    # without the accelerometer's model: scale and misalignment stay identity
+    np.testing.assert_array_equal(g.model.at(30.0).scale, 1.0)
     np.testing.assert_array_equal(g.model.at(30.0).misalignment, np.eye(3))
+    assert g.response_pairs is None
 
     a = fit_accel(c.t_s, c.gyro_rad_s, c.accel_m_s2, c.temp_C, c.mag_uT, gravity_m_s2=s.gravity_m_s2)
+    # with it: the response from the turns between the poses (0.4-0.6 % scale errors and
+    # their cubic in temperature in the truth), in the accelerometer's frame
+    gr = fit_gyro(c.t_s, c.gyro_rad_s, c.accel_m_s2, c.temp_C, c.mag_uT, accel_model=a.model)
+    assert gr.response_pairs >= 50 and gr.response_residual_deg < 0.05
+    assert max(np.abs(gr.model.at(t).scale / truth.gyro.at(t).scale - 1.0).max() for t in T) < 1e-3
+    assert max(np.abs(gr.model.at(t).matrix - truth.gyro.at(t).matrix).max() for t in T) < 3e-3
+    assert max(np.abs(gr.model.at(t).bias - truth.gyro.at(t).bias).max() for t in T) < 0.01 * DEG
     assert a.degree == 3 and a.misalignment_fitted and a.n_orientations == 12
     assert max(np.abs(a.model.at(t).bias - truth.accel.at(t).bias).max() for t in T) < 0.02
     assert max(np.abs(a.model.at(t).scale / truth.accel.at(t).scale - 1.0).max() for t in T) < 1e-3

@@ -17,6 +17,9 @@ temperatures), against the issue's targets:
   fit's convention (``A`` lower triangular: ``A diag(1/s)`` of the truth times the rotation
   that makes it lower triangular; the misalignment error is printed too, no target)
 * gyro bias ``max |b_fit - b_true|`` per axis: 0.01 deg/s (the truth without its random walk)
+* gyro scale ``max |s_fit / s_true - 1|`` per axis (from the turns between the poses, in the
+  fitted accelerometer's frame; 0.1 %, the accelerometer's target) and the largest entry
+  error of its matrix ``A diag(1/s)`` (no target)
 
 ``--realism`` adds :meth:`SimSettings.with_realism` (quantisation, bias instability, a
 10 ms late magnetometer at half rate, light vibration, 0.5 % scale errors) but without its
@@ -45,7 +48,7 @@ from calib.fit_sensors import fit_accel, fit_gyro, fit_mag_temperature  # noqa: 
 from drivers.sim import SimSettings, simulate  # noqa: E402
 
 TARGETS = {"hard iron uT": 0.5, "soft iron %": 1.0, "accel bias m/s^2": 0.02, "accel scale %": 0.1,
-           "gyro bias deg/s": 0.01}
+           "gyro bias deg/s": 0.01, "gyro scale %": 0.1}
 
 
 def lower_triangular_form(T: np.ndarray) -> np.ndarray:
@@ -80,7 +83,7 @@ def run(seed: int, args) -> dict[str, float]:
     t0 = time.perf_counter()
     m = fit_mag_temperature(c.mag_uT, c.temp_C, normalize=s.field_strength_uT)
     a = fit_accel(c.t_s, c.gyro_rad_s, c.accel_m_s2, c.temp_C, c.mag_uT, gravity_m_s2=s.gravity_m_s2)
-    g = fit_gyro(c.t_s, c.gyro_rad_s, c.accel_m_s2, c.temp_C, c.mag_uT)
+    g = fit_gyro(c.t_s, c.gyro_rad_s, c.accel_m_s2, c.temp_C, c.mag_uT, accel_model=a.model)
     t_fit = time.perf_counter() - t0
     hard = max(float(np.linalg.norm(m.model.at(T).b_uT - truth.mag.at(T).b_uT)) for T in temps)
     soft = max(float(np.linalg.norm(m.model.at(T).C - truth.mag.at(T).C) / np.linalg.norm(truth.mag.at(T).C))
@@ -93,9 +96,12 @@ def run(seed: int, args) -> dict[str, float]:
         a_scale = max(a_scale, float(np.abs(lin.scale / s_true - 1.0).max()))
         a_mis = max(a_mis, float(np.abs(lin.misalignment - A_true).max()))
     g_bias = max(float(np.abs(g.model.at(T).bias - truth.gyro.at(T).bias).max()) for T in temps)
+    g_scale = max(float(np.abs(g.model.at(T).scale / truth.gyro.at(T).scale - 1.0).max()) for T in temps)
+    g_matrix = max(float(np.abs(g.model.at(T).matrix - truth.gyro.at(T).matrix).max()) for T in temps)
     return {
         "hard iron uT": hard, "soft iron %": 100.0 * soft, "accel bias m/s^2": a_bias, "accel scale %": 100.0 * a_scale,
-        "gyro bias deg/s": float(np.degrees(g_bias)), "accel misalignment mrad": 1e3 * a_mis,
+        "gyro bias deg/s": float(np.degrees(g_bias)), "gyro scale %": 100.0 * g_scale,
+        "gyro matrix max abs": g_matrix, "accel misalignment mrad": 1e3 * a_mis,
         "range C": f"{temps[0]:.1f}-{temps[-1]:.1f}", "degrees m/a/g": f"{m.degree}/{a.degree}/{g.degree}",
         "mag bins": f"{sum(b.used for b in m.bins)}/{len(m.bins)}", "poses": len(a.poses),
         "sim s": t_sim, "fit s": t_fit,
