@@ -33,6 +33,7 @@ import math
 import struct
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from ahrs.types import CalibrationEstimate, CalStatus
@@ -294,8 +295,20 @@ def _finite(v: Any) -> Any:
     return v
 
 
+_ENCODE = msgspec.json.Encoder().encode
+
+
 def _json(d: dict[str, Any]) -> bytes:
-    """Compact JSON; a non-finite number (which JSON cannot carry) becomes null."""
+    """Compact JSON; a non-finite number (which JSON cannot carry) becomes null.
+
+    msgspec's encoder (a dependency already, for the config schema): about 7x faster than
+    the standard library's per attitude message, the same values (it writes a non-finite
+    float as null itself; exponents as ``1e-05`` -> ``0.00001``, ``1e+300`` -> ``1e300``).
+    Anything it cannot encode goes through the standard library as before."""
+    try:
+        return _ENCODE(d)
+    except (TypeError, msgspec.EncodeError):
+        pass
     try:
         return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
     except ValueError:

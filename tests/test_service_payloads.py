@@ -151,3 +151,25 @@ def test_decoder_rejects_foreign_or_truncated_payloads():
         decode_binary(raw[:-4])
     with pytest.raises(ValueError, match="version"):
         decode_binary(raw[:4] + b"\x09" + raw[5:])
+
+
+def test_the_fast_json_encoder_writes_the_standard_librarys_values():
+    """payloads._json (msgspec) and the standard library give the same values, non-finite
+    numbers as null, numpy floats included."""
+    import json as _json_std
+    import math as _math
+
+    import numpy as _np
+
+    from service.payloads import _finite, _json
+
+    cases = [
+        {"t": 1.0, "q": [0.1, -0.2, 0.3, 0.9], "small": 1e-05, "big": 1e300, "neg0": -0.0, "n": None, "b": True, "s": "x"},
+        {"nan": float("nan"), "inf": [1.0, float("inf")], "nested": {"x": -float("inf")}},
+        {"np": _np.float64(2.5), "npint": int(_np.int64(7))},
+    ]
+    for d in cases:
+        got = _json_std.loads(_json(d))
+        want = _json_std.loads(_json_std.dumps(_finite(d)))
+        assert got == want
+        assert not any(isinstance(v, float) and not _math.isfinite(v) for v in _json_std.loads(_json(d)).values())
