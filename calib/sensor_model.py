@@ -48,6 +48,15 @@ def _at(tm: TemperatureModel, temp_C: float | None) -> tuple[np.ndarray, bool]:
     return tm.evaluate(float(temp_C)), flagged
 
 
+def _check_model(tm: TemperatureModel, what: str, scale_of, matrix_of) -> None:
+    """A 12-parameter temperature model valid over its range (ValueError otherwise)."""
+    if not isinstance(tm, TemperatureModel):
+        raise ValueError("temperature_model must be a TemperatureModel")
+    if tm.n_params != 12:
+        raise ValueError(f"a {what} model has 12 parameters, this one {tm.n_params}")
+    _check_over_range(tm, scale_of, matrix_of)
+
+
 def _check_over_range(tm: TemperatureModel, scale_of, matrix_of) -> None:
     """Every temperature of the range (and the reference) must give a valid model whose
     scale factors and matrix determinant keep one sign: a model that passes through a
@@ -65,8 +74,22 @@ def _check_over_range(tm: TemperatureModel, scale_of, matrix_of) -> None:
             raise ValueError("a scale factor passes through zero inside the model's temperature range")
 
 
+class _TemperatureDependent:
+    """What both models say of their temperature model (``self.temperature_model``)."""
+
+    temperature_model: TemperatureModel
+
+    @property
+    def depends_on_temperature(self) -> bool:
+        return _depends_on_temperature(self.temperature_model)
+
+    @property
+    def range_C(self) -> tuple[float, float] | None:
+        return self.temperature_model.range_C
+
+
 @dataclass(frozen=True)
-class SensorModel:
+class SensorModel(_TemperatureDependent):
     """A gyroscope's or accelerometer's linear model, its 12 parameters (in the order of
     :meth:`LinearSensorModel.params`) each a cubic in temperature.
 
@@ -78,12 +101,8 @@ class SensorModel:
     temperature_model: TemperatureModel
 
     def __post_init__(self) -> None:
-        if not isinstance(self.temperature_model, TemperatureModel):
-            raise ValueError("temperature_model must be a TemperatureModel")
-        if self.temperature_model.n_params != 12:
-            raise ValueError(f"a sensor model has 12 parameters, this one {self.temperature_model.n_params}")
-        _check_over_range(self.temperature_model, lambda p: LinearSensorModel.from_params(p).scale,
-                          lambda p: LinearSensorModel.from_params(p).misalignment)
+        _check_model(self.temperature_model, "sensor", lambda p: LinearSensorModel.from_params(p).scale,
+                     lambda p: LinearSensorModel.from_params(p).misalignment)
 
     @classmethod
     def constant(cls, linear: LinearSensorModel) -> "SensorModel":
@@ -92,14 +111,6 @@ class SensorModel:
     @classmethod
     def identity(cls) -> "SensorModel":
         return cls.constant(LinearSensorModel.identity())
-
-    @property
-    def depends_on_temperature(self) -> bool:
-        return _depends_on_temperature(self.temperature_model)
-
-    @property
-    def range_C(self) -> tuple[float, float] | None:
-        return self.temperature_model.range_C
 
     def at(self, temp_C: float | None) -> LinearSensorModel:
         """The linear model at ``temp_C`` (held at the range's ends; 25 C when None)."""
@@ -112,30 +123,18 @@ class SensorModel:
 
 
 @dataclass(frozen=True)
-class MagModel:
+class MagModel(_TemperatureDependent):
     """The magnetometer's ``M = C (H - b)``, its 12 parameters (C row-major, then b) each
     a cubic in temperature."""
 
     temperature_model: TemperatureModel
 
     def __post_init__(self) -> None:
-        if not isinstance(self.temperature_model, TemperatureModel):
-            raise ValueError("temperature_model must be a TemperatureModel")
-        if self.temperature_model.n_params != 12:
-            raise ValueError(f"a magnetometer model has 12 parameters, this one {self.temperature_model.n_params}")
-        _check_over_range(self.temperature_model, None, lambda p: HardSoftIron.from_params(p).C)
+        _check_model(self.temperature_model, "magnetometer", None, lambda p: HardSoftIron.from_params(p).C)
 
     @classmethod
     def constant(cls, cal: HardSoftIron) -> "MagModel":
         return cls(TemperatureModel.constant(cal.params()))
-
-    @property
-    def depends_on_temperature(self) -> bool:
-        return _depends_on_temperature(self.temperature_model)
-
-    @property
-    def range_C(self) -> tuple[float, float] | None:
-        return self.temperature_model.range_C
 
     @property
     def reference(self) -> HardSoftIron:

@@ -239,9 +239,9 @@ class BinaryDecoder:
         drops: Drops | None = None,
     ) -> None:
         self._buf = bytearray()
-        # the last header seen: (its bytes after the sync byte, payload offset from the sync
-        # byte, selected fields, payload size, decode plan)
-        self._hdr: tuple[bytes, int, list[tuple[int, int]], int, _Plan] | None = None
+        # the last header whose packet passed its CRC: (its bytes after the sync byte,
+        # payload offset from the sync byte, payload size, decode plan)
+        self._hdr: tuple[bytes, int, int, _Plan] | None = None
         self._on_text = on_text
         self.counters = counters if counters is not None else Counters((*BASE_COUNTERS, *self.COUNTERS))
         self._limits = limits
@@ -301,47 +301,27 @@ class BinaryDecoder:
                 break  # wait for the rest of the line
             # sync byte: a stream repeats one header; its layout is parsed once
             hc = self._hdr
-            if hc is not None and buf[k + 1 : k + 1 + len(hc[0])] == hc[0]:
-                _, rel_off, selected, size, plan = hc
-                off = k + rel_off
-                total = rel_off + size + 2
-                if n - k < total:
-                    break
-                if crc16(memoryview(buf)[k + 1 : k + total]) != 0:
-                    c.inc("crc_failures")
-                    self._rlog.warning("crc", "binary packet CRC failure, resynchronising: %r",
-                                       bytes(buf[k : k + min(total, 24)]))
+            if hc is None or buf[k + 1 : k + 1 + len(hc[0])] != hc[0]:
+                try:
+                    h = _header(buf, k)
+                except _Unknown as e:
+                    self._drops.drop("unknown", f"binary packet with a field of unknown size ({e})",
+                                     bytes(buf[k : k + 16]))
                     skipped += 1
                     i = k + 1
                     continue
-                c.inc("packets")
-                try:
-                    if t_arrival is None:
-                        t_arrival = time.monotonic()
-                    out.append(self._decode_plan(plan, buf, off, t_arrival))
-                except ParseError as e:
-                    self._drops.parse_error(e, bytes(buf[k : k + total]))
-                i = k + total
-                continue
-            try:
-                h = _header(buf, k)
-            except _Unknown as e:
-                self._drops.drop("unknown", f"binary packet with a field of unknown size ({e})", bytes(buf[k : k + 16]))
-                skipped += 1
-                i = k + 1
-                continue
-            except ValueError:
-                skipped += 1
-                i = k + 1
-                continue
-            if h is None:
-                break
-            off, selected = h
-            size = sum(FIELDS[g][b][1] for g, b in selected)
-            total = off - k + size + 2
+                except ValueError:
+                    skipped += 1
+                    i = k + 1
+                    continue
+                if h is None:
+                    break
+                off, selected = h
+                hc = (bytes(buf[k + 1 : off]), off - k, sum(FIELDS[g][b][1] for g, b in selected), _plan(selected))
+            _, rel_off, size, plan = hc
+            total = rel_off + size + 2
             if n - k < total:
                 break
-            self._hdr = (bytes(buf[k + 1 : off]), off - k, selected, size, _plan(selected))
             if crc16(memoryview(buf)[k + 1 : k + total]) != 0:
                 c.inc("crc_failures")
                 self._rlog.warning("crc", "binary packet CRC failure, resynchronising: %r",
@@ -349,11 +329,12 @@ class BinaryDecoder:
                 skipped += 1
                 i = k + 1
                 continue
+            self._hdr = hc  # a header is kept once a packet of it has passed its CRC
             c.inc("packets")
             try:
                 if t_arrival is None:
                     t_arrival = time.monotonic()
-                out.append(self._decode(buf, off, selected, t_arrival))
+                out.append(self._decode_plan(plan, buf, k + rel_off, t_arrival))
             except ParseError as e:
                 self._drops.parse_error(e, bytes(buf[k : k + total]))
             i = k + total
@@ -363,18 +344,9 @@ class BinaryDecoder:
         return out
 
     def _decode_plan(self, plan: "_Plan", buf: bytearray, off: int, t_arrival: float) -> Sample:
-        """:meth:`_decode` for a header seen before: one ``unpack_from`` of the payload."""
+        """The sample of a payload at ``buf[off]``: one ``unpack_from`` of the header's plan."""
         flat = plan.struct.unpack_from(buf, off)
         vals = {key: flat[a:b] for key, a, b in plan.slices}
-        return self._sample(vals, t_arrival)
-
-    def _decode(self, buf: bytearray, off: int, selected: list[tuple[int, int]], t_arrival: float) -> Sample:
-        vals: dict[tuple[int, int], tuple] = {}
-        for g, b in selected:
-            _, size, fmt = FIELDS[g][b]
-            if fmt is not None:
-                vals[(g, b)] = struct.unpack_from(fmt, buf, off)
-            off += size
         return self._sample(vals, t_arrival)
 
     def _sample(self, vals: dict[tuple[int, int], tuple], t_arrival: float) -> Sample:

@@ -143,3 +143,23 @@ def daemon_config_text(port: int, state_dir: str, devices: list[dict[str, Any]],
         for k, v in subs.items():
             lines += [f"[devices.{k}]"] + [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
     return "\n".join(lines) + "\n" + extra
+
+
+@contextlib.contextmanager
+def running_daemon(cfg: Any) -> Iterator[Any]:
+    """A :class:`service.daemon.Daemon` of ``cfg`` started and running in a thread; stopped
+    and shut down on exit."""
+    import threading
+
+    from service.daemon import Daemon
+
+    d = Daemon(cfg)
+    d.start()
+    t = threading.Thread(target=d.run_until_stopped, daemon=True)
+    t.start()
+    try:
+        yield d
+    finally:
+        d.request_stop("test done")
+        t.join(5)
+        d.shutdown()

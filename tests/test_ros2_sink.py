@@ -9,9 +9,7 @@ from __future__ import annotations
 import ast
 import json
 import pathlib
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -19,10 +17,9 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from service.config import load_config
-from service.daemon import Daemon
 from service.ros2_graph import parse_attachment, parse_liveliness_token
 from service.ros2_msgs import IMU_TYPE, IMU_TYPE_HASH, MAG_TYPE, MAG_TYPE_HASH, quat_enu_flu_to_ned_frd
-from service.testing import client_session, daemon_config_text, free_port, query_json, wait_until
+from service.testing import client_session, daemon_config_text, free_port, query_json, running_daemon, wait_until
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -37,18 +34,6 @@ def _config(tmp_path, devices, ros2: str):
     return load_config(p), port
 
 
-@contextmanager
-def running(cfg):
-    d = Daemon(cfg)
-    d.start()
-    t = threading.Thread(target=d.run_until_stopped, daemon=True)
-    t.start()
-    try:
-        yield d
-    finally:
-        d.request_stop("test done")
-        t.join(5)
-        d.shutdown()
 
 
 def _kind(s) -> str:
@@ -61,7 +46,7 @@ def test_imu_on_the_rmw_zenoh_key_equals_the_native_attitude_of_the_same_sample(
     imu: list[tuple[bytes, bytes | None]] = []
     mag: list[bytes] = []
     att: list[dict] = []
-    with running(cfg) as d, client_session(port) as sess:
+    with running_daemon(cfg) as d, client_session(port) as sess:
         s1 = sess.declare_subscriber(IMU_KEY, lambda s: imu.append(
             (s.payload.to_bytes(), None if s.attachment is None else s.attachment.to_bytes())))
         s2 = sess.declare_subscriber(MAG_KEY, lambda s: mag.append(s.payload.to_bytes()))
@@ -113,7 +98,7 @@ def test_liveliness_tokens_pass_rmw_zenohs_validation_and_leave_when_streaming_s
                                    {"name": "imu1", "url": "sim://?rate=200&realtime=1&seed=2"}],
                         '\n[ros2]\nenabled = true\nnamespace = "/robot1"\ndomain_id = 3\n')
     events: list[tuple[str, str]] = []
-    with running(cfg) as d, client_session(port) as sess:
+    with running_daemon(cfg) as d, client_session(port) as sess:
         lsub = sess.liveliness().declare_subscriber("@ros2_lv/3/**", lambda s: events.append(
             (str(s.key_expr), _kind(s))), history=True)
         zid = d.ros2_node.zid
@@ -147,7 +132,7 @@ def test_bridge_mode_plain_keys_no_attachment_no_tokens(tmp_path):
                                     "ros2": {"topic": "/imu/data", "rate_hz": 50.0}}],
                         '\n[ros2]\nenabled = true\nmode = "bridge"\n')
     got: list[tuple[float, bytes, object]] = []
-    with running(cfg), client_session(port) as sess:
+    with running_daemon(cfg), client_session(port) as sess:
         sub = sess.declare_subscriber("imu/data", lambda s: got.append((time.monotonic(), s.payload.to_bytes(),
                                                                          s.attachment)))
         assert wait_until(lambda: len(got) >= 60, 6.0)
@@ -162,7 +147,7 @@ def test_bridge_mode_plain_keys_no_attachment_no_tokens(tmp_path):
 
 def test_no_ros2_without_enabled(tmp_path):
     cfg, port = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=1"}], "")
-    with running(cfg) as d, client_session(port) as sess:
+    with running_daemon(cfg) as d, client_session(port) as sess:
         time.sleep(0.5)
         assert d.ros2_node is None and not d.ros2_sinks
         assert [r for r in sess.liveliness().get("@ros2_lv/**", timeout=1.0) if r.ok] == []
@@ -212,7 +197,7 @@ def test_through_a_router_as_rmw_zenohd_runs_it(tmp_path, mode):
         tokens: list[str] = []
         lsub = node.liveliness().declare_subscriber("@ros2_lv/0/**", lambda s: tokens.append(str(s.key_expr)),
                                                     history=True)
-        with running(cfg):
+        with running_daemon(cfg):
             assert wait_until(lambda: len(got) >= 50, 8.0)
             assert wait_until(lambda: any("/MP/" in t and "%imu0%imu%data" in t for t in tokens), 3.0)
         sub.undeclare()
@@ -229,7 +214,7 @@ def test_an_advanced_subscriber_as_newer_rmw_zenoh_uses_receives_the_samples(tmp
     cfg, port = _config(tmp_path, [{"name": "imu0", "url": "sim://?rate=200&seed=1&realtime=1"}],
                         "\n[ros2]\nenabled = true\n")
     got: list[bytes] = []
-    with running(cfg), client_session(port) as sess:
+    with running_daemon(cfg), client_session(port) as sess:
         sub = ze.declare_advanced_subscriber(sess, IMU_KEY, lambda s: got.append(s.attachment.to_bytes()),
                                              history=ze.HistoryConfig(detect_late_publishers=True),
                                              subscriber_detection=True)

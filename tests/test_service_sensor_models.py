@@ -5,10 +5,7 @@ written into a VN-100 (through a pty) only when the registers can hold them."""
 
 from __future__ import annotations
 
-import threading
 import time
-import time
-from contextlib import contextmanager
 
 import numpy as np
 
@@ -18,8 +15,7 @@ from calib.persistence import CalibrationRecord, load_calibration, save_calibrat
 from calib.sensor_model import ImuCalibration, MagModel, SensorModel
 from calib.temperature import TemperatureModel
 from service.config import load_config
-from service.daemon import Daemon
-from service.testing import client_session, daemon_config_text, free_port, query_json, wait_until
+from service.testing import client_session, daemon_config_text, free_port, query_json, running_daemon, wait_until
 
 
 def _config(tmp_path, devices, commands=True):
@@ -29,18 +25,6 @@ def _config(tmp_path, devices, commands=True):
     return load_config(p), port
 
 
-@contextmanager
-def running_daemon(cfg):
-    d = Daemon(cfg)
-    d.start()
-    t = threading.Thread(target=d.run_until_stopped, daemon=True)
-    t.start()
-    try:
-        yield d
-    finally:
-        d.request_stop("test done")
-        t.join(5)
-        d.shutdown()
 
 
 def _temperature_model(params, slopes: dict[int, float], range_C) -> TemperatureModel:
