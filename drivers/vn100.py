@@ -312,7 +312,8 @@ class Vn100Protocol(Protocol):
             pass
 
     # -- magnetometer calibration --------------------------------------------------------
-    def _read_cal(self, reg: int) -> HardSoftIron:
+    def _read_12(self, reg: int) -> np.ndarray:
+        """A register of 12 numbers (a 3x3 matrix row-major, then a 3-vector)."""
         vals = self.read_register(reg)
         try:
             p = np.array([float(v) for v in vals], dtype=float)
@@ -320,6 +321,10 @@ class Vn100Protocol(Protocol):
             raise VnCommandError(None, f"{self.name}: register {reg} is not 12 numbers: {vals!r}") from None
         if p.shape != (12,):
             raise VnCommandError(None, f"{self.name}: register {reg} has {p.size} values, expected 12")
+        return p
+
+    def _read_cal(self, reg: int) -> HardSoftIron:
+        p = self._read_12(reg)
         p[9:] *= GAUSS_TO_UT
         return HardSoftIron.from_params(p)
 
@@ -353,13 +358,7 @@ class Vn100Protocol(Protocol):
         """Register 25 (accelerometer) or 84 (gyro): ``(C, B)`` of ``C (reading - B)``."""
         if reg not in (REG.ACCEL_COMPENSATION, REG.GYRO_COMPENSATION):
             raise ValueError(f"register {reg} is not a compensation register (25 accelerometer, 84 gyro)")
-        vals = self.read_register(reg)
-        try:
-            p = np.array([float(v) for v in vals], dtype=float)
-        except ValueError:
-            raise VnCommandError(None, f"{self.name}: register {reg} is not 12 numbers: {vals!r}") from None
-        if p.shape != (12,):
-            raise VnCommandError(None, f"{self.name}: register {reg} has {p.size} values, expected 12")
+        p = self._read_12(reg)
         return p[:9].reshape(3, 3), p[9:]
 
     def write_compensation(self, reg: int, model: LinearSensorModel) -> tuple[str, ...]:

@@ -233,21 +233,26 @@ def _print_bank(rec: CalibrationRecord, out) -> None:
 # -- commands --------------------------------------------------------------------------------
 
 
-def _read_mag(path: str) -> tuple[np.ndarray, float | None]:
-    """Raw mag samples of a recording (rows without mag skipped) and their mean temperature."""
-    mags, temps = [], []
+def _recording(path: str):
+    """The samples of a recording; what is wrong with it as a :class:`_UsageError` naming it."""
     try:
-        for s in read_recording(path):
-            if s.mag_uT is not None:
-                mags.append(s.mag_uT)
-                if s.temp_C is not None:
-                    temps.append(s.temp_C)
+        yield from read_recording(path)
     except RecordingError as e:
         raise _UsageError(str(e)) from None
     except OSError as e:
         raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
     except UnicodeDecodeError as e:
         raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+
+
+def _read_mag(path: str) -> tuple[np.ndarray, float | None]:
+    """Raw mag samples of a recording (rows without mag skipped) and their mean temperature."""
+    mags, temps = [], []
+    for s in _recording(path):
+        if s.mag_uT is not None:
+            mags.append(s.mag_uT)
+            if s.temp_C is not None:
+                temps.append(s.temp_C)
     if not mags:
         raise _UsageError(f"{path}: no rows with all of mx, my, mz")
     return np.array(mags), (float(np.mean(temps)) if temps else None)
@@ -316,19 +321,12 @@ def _read_arrays(path: str) -> dict[str, np.ndarray]:
     t, cols = [], {"gyro": [], "accel": [], "mag": []}
     temp = []
     nan3 = np.full(3, np.nan)
-    try:
-        for s in read_recording(path):
-            t.append(s.t_s)
-            cols["gyro"].append(nan3 if s.gyro_rad_s is None else s.gyro_rad_s)
-            cols["accel"].append(nan3 if s.accel_m_s2 is None else s.accel_m_s2)
-            cols["mag"].append(nan3 if s.mag_uT is None else s.mag_uT)
-            temp.append(math.nan if s.temp_C is None else s.temp_C)
-    except RecordingError as e:
-        raise _UsageError(str(e)) from None
-    except OSError as e:
-        raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
-    except UnicodeDecodeError as e:
-        raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+    for s in _recording(path):
+        t.append(s.t_s)
+        cols["gyro"].append(nan3 if s.gyro_rad_s is None else s.gyro_rad_s)
+        cols["accel"].append(nan3 if s.accel_m_s2 is None else s.accel_m_s2)
+        cols["mag"].append(nan3 if s.mag_uT is None else s.mag_uT)
+        temp.append(math.nan if s.temp_C is None else s.temp_C)
     if not t:
         raise _UsageError(f"{path}: no data rows")
     out = {k: np.array(v, dtype=float).reshape(-1, 3) for k, v in cols.items()}
@@ -519,15 +517,8 @@ def _cmd_apply(args) -> int:
 
 
 def _read_all(path: str) -> None:
-    try:
-        for _ in read_recording(path):
-            pass
-    except RecordingError as e:
-        raise _UsageError(str(e)) from None
-    except OSError as e:
-        raise _UsageError(f"{path}: cannot read: {e.strerror or e}") from None
-    except UnicodeDecodeError as e:
-        raise _UsageError(f"{path}: not UTF-8 text ({e.reason})") from None
+    for _ in _recording(path):
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:
