@@ -245,7 +245,9 @@ class SerialDevice(Device):
             t = s.t_s if s.device_time else next(host_t)  # type: ignore[arg-type]
             flags = self._timeline.check(t, host_time=not s.device_time)
             count_flags(self._counters, flags)
-            out.append(dataclasses.replace(s, t_s=t, time_flags=flags))
+            # a device-time sample with nothing flagged is kept as it is (replace() costs
+            # more than the rest of this loop)
+            out.append(s if t == s.t_s and flags == s.time_flags else dataclasses.replace(s, t_s=t, time_flags=flags))
         self._counters.inc("samples", len(out))
         self._queue.put_many(out)
 
