@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ahrs.quat import quat_exp_array, quat_mul_array, quat_to_rotmat_array
 from calib.fit import FitError, fit_ellipsoid
 from calib.linear import OFFDIAG_INDEX, LinearSensorModel
 from calib.model import HardSoftIron
@@ -295,7 +296,8 @@ _PAIR_MIN_TURN_DEG = 20.0  # gravity must turn this much between the two poses
 def _integrate_pairs(T: np.ndarray, w: list[np.ndarray], dt: list[np.ndarray]) -> np.ndarray:
     """The rotation matrices (P, 3, 3) of each pair's motion, the rates ``w`` corrected by
     pair p's matrix ``T[p]`` (``q <- q exp(T w dt)``, body increments as in the filter), all
-    pairs at once."""
+    pairs at once, one step of time at a time (padding steps are the identity; a prefix scan
+    over time, :func:`ahrs.quat.quat_prefix_mul`, was 5x slower here: it keeps every prefix)."""
     P = len(w)
     L = max(x.shape[0] for x in w)
     W = np.zeros((P, L, 3))
@@ -304,25 +306,11 @@ def _integrate_pairs(T: np.ndarray, w: list[np.ndarray], dt: list[np.ndarray]) -
         W[k, : wk.shape[0]] = wk
         D[k, : dk.shape[0]] = dk
     V = np.einsum("pij,plj->pli", T, W) * D[:, :, None]  # rotation vectors per step, each pair its own T
-    q = np.zeros((P, 4))
-    q[:, 0] = 1.0
-    ang = np.linalg.norm(V, axis=2)
-    half = 0.5 * ang
-    s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5)
-    E = np.concatenate([np.cos(half)[:, :, None], V * s[:, :, None]], axis=2)  # (P, L, 4)
-    for i in range(L):
-        e = E[:, i]
-        w0, x0, y0, z0 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-        w1, x1, y1, z1 = e[:, 0], e[:, 1], e[:, 2], e[:, 3]
-        q = np.stack([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-                      w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1], axis=1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w_, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)], axis=1),
-        np.stack([2 * (x * y + w_ * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w_ * x)], axis=1),
-        np.stack([2 * (x * z - w_ * y), 2 * (y * z + w_ * x), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)
+    E = quat_exp_array(V)  # (P, L, 4)
+    q = E[:, 0]
+    for i in range(1, L):
+        q = quat_mul_array(q, E[:, i])
+    return quat_to_rotmat_array(q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
 def fit_gyro_response(t_s, gyro_rad_s, segments: list[StaticSegment], bias_model: SensorModel,
