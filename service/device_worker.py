@@ -374,19 +374,11 @@ class DeviceWorker:
         """The whole magnetometer model now: the loaded one (None: none) refined by what
         the filter learned on the readings mapped to its reference temperature
         (:func:`calib.sensor_model.refine_mag_model`), cached while neither changes."""
-        est = self.filter.calibration_estimate()
-        # the filter's b holds at the latest sample's temperature and moves by its learned
-        # slope k: at 25 C it is b - k (T - 25). The range of the temperatures seen serves
-        # a model that had none (the slope is not extrapolated beyond them).
-        loaded = self.edge.cal.mag
-        slope = est.hard_iron_tempco_uT_per_C
-        b25 = est.b_uT if slope is None or est.temp_C is None else est.b_uT - slope * (est.temp_C - 25.0)
-        rng = self.edge.temperature_range_C if loaded is None or loaded.range_C is None else None
-        key = (np.concatenate([np.ravel(est.C), np.ravel(b25), np.ravel(slope if slope is not None else [])]).tobytes(),
-               rng)
+        learned, slope, rng = self.edge.mag_learned(self.filter.calibration_estimate())
+        key = (np.concatenate([learned.params(), np.ravel(slope if slope is not None else [])]).tobytes(), rng)
         cached_key, cached_cal, model = self._models_cache
         if cached_key != key or cached_cal is not self.edge.cal:
-            model = refine_mag_model(loaded, HardSoftIron(est.C, b25), slope, range_C=rng)
+            model = refine_mag_model(self.edge.cal.mag, learned, slope, range_C=rng)
             self._models_cache = (key, self.edge.cal, model)
         return model
 

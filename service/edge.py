@@ -20,7 +20,12 @@ import logging
 import math
 from typing import Any
 
-from calib.sensor_model import ImuCalibration, ImuCorrector
+import numpy as np
+
+from ahrs.types import CalibrationEstimate
+from calib.model import HardSoftIron
+from calib.sensor_model import ImuCalibration, ImuCorrector, MagModel, refine_mag_model
+from calib.temperature import REFERENCE_TEMPERATURE_C
 from drivers.sample import Sample
 
 __all__ = ["EdgeCorrection", "SENSORS"]
@@ -52,6 +57,24 @@ class EdgeCorrection:
         """(lowest, highest) sample temperature seen, deg C, or None before one: the range
         a temperature slope learned online holds over (``refine_mag_model(range_C=...)``)."""
         return None if self._t_lo > self._t_hi else (self._t_lo, self._t_hi)
+
+    def mag_learned(self, est: CalibrationEstimate) -> tuple[HardSoftIron, np.ndarray | None,
+                                                            tuple[float, float] | None]:
+        """What the filter learned, as :func:`calib.sensor_model.refine_mag_model` takes it:
+        its calibration at 25 C (its ``b`` holds at the latest sample's temperature and
+        moves by the learned slope ``k``: at 25 C it is ``b - k (T - 25)``), the slope, and
+        the range it holds over (the temperatures seen, for a model that had none: the slope
+        is not extrapolated beyond them; None: the loaded model's own)."""
+        k = est.hard_iron_tempco_uT_per_C
+        b25 = est.b_uT if k is None or est.temp_C is None else est.b_uT - k * (est.temp_C - REFERENCE_TEMPERATURE_C)
+        loaded = self.cal.mag
+        rng = self.temperature_range_C if loaded is None or loaded.range_C is None else None
+        return HardSoftIron(est.C, b25), k, rng
+
+    def refined_mag_model(self, est: CalibrationEstimate) -> MagModel:
+        """The loaded magnetometer model (None: none) refined by what the filter learned."""
+        learned, k, rng = self.mag_learned(est)
+        return refine_mag_model(self.cal.mag, learned, k, range_C=rng)
 
     def set(self, cal: ImuCalibration) -> None:
         """Use ``cal`` from the next sample on (a ``load`` command); the counts go on."""

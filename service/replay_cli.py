@@ -56,8 +56,7 @@ from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting,
 from ahrs.types import FilterSettings, Location
 from calib.atomicfile import atomic_text_writer, same_file
 from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
-from calib.model import HardSoftIron
-from calib.sensor_model import ImuCalibration, refine_mag_model
+from calib.sensor_model import ImuCalibration
 from drivers.base import DEFAULT_LIMITS
 from drivers.recording import RecordingError, RecordingReader
 from service.config import ConfigError, DeviceConfig, load_config
@@ -312,13 +311,7 @@ def replay(args: argparse.Namespace) -> int:
         try:
             # the gyro and accelerometer models as loaded, the magnetometer's refined by the
             # filter's calibration (learned on the readings mapped to its reference temperature)
-            # (the filter's b holds at the last sample's temperature: at 25 C it is b - k (T - 25))
-            k = est.hard_iron_tempco_uT_per_C
-            b25 = est.b_uT if k is None or est.temp_C is None else est.b_uT - k * (est.temp_C - 25.0)
-            models = ImuCalibration(edge.cal.gyro, edge.cal.accel,
-                                    refine_mag_model(edge.cal.mag, HardSoftIron(est.C, b25), k,
-                                                     range_C=edge.temperature_range_C if edge.cal.mag is None
-                                                     or edge.cal.mag.range_C is None else None))
+            models = ImuCalibration(edge.cal.gyro, edge.cal.accel, edge.refined_mag_model(est))
             record = CalibrationRecord.from_models(
                 models, field_uT=est.field_uT, b_sigma_uT=est.b_sigma_uT,
                 device=setup.device.name if setup.device is not None else os.path.basename(args.input),
