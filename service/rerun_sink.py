@@ -135,8 +135,8 @@ class RerunSettings:
         segment_mb: a ``save:`` file is closed and a new one started when it reaches this
             size (MB, 10^6 bytes); None: one file for the whole run. The Rerun SDK holds
             about a third of what it has written to a file until that file is closed
-            (measured: 0.4 MB of resident memory per MB written), so this bounds the
-            daemon's memory as well as the disk.
+            (measured: 0.4 MB of resident memory per MB written), so this bounds what the
+            SDK holds as well as the disk.
         keep_segments: files kept, the one being written included: ``PATH`` is the
             current one, ``PATH.1`` (``NAME.1.rrd`` for ``NAME.rrd``) the previous, up to
             ``keep_segments - 1``; older ones are deleted.
@@ -368,9 +368,10 @@ class _Device:
 
 def _release_freed_memory() -> None:
     """Hand the heap memory the closed file sink freed back to the system (glibc's
-    ``malloc_trim``): without it the daemon's resident memory crept up by about 15 MB per
-    hour of two devices, the freed segments kept in the allocator's arenas. A no-op where
-    the C library has no ``malloc_trim``."""
+    ``malloc_trim``). Measured with two devices (``bench_soak.py``, one 3 h run each): the
+    daemon's memory grew 16.3 MB per simulated hour without it and 13.9 with it, so most of
+    that growth is something else (issue 10). A no-op where the C library has no
+    ``malloc_trim``."""
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:
         try:
