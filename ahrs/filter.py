@@ -186,8 +186,12 @@ class AhrsFilter:
         settings: FilterSettings = FilterSettings(),
         calibration: HardSoftIron | None = None,
         calibrator_settings: CalibratorSettings = CalibratorSettings(),
+        gyro_modelled: bool = False,
     ) -> None:
+        """``gyro_modelled``: a sensor model removes the gyro's bias before the filter (see
+        :meth:`set_gyro_modelled`)."""
         self.settings = settings
+        self._gyro_modelled = bool(gyro_modelled)
         self._ekf = _ErrorStateEKF()
         self._cal = MagCalibrator(calibrator_settings)
         # Field reference: fixed ("final") when it comes from the WMM, the settings, or a
@@ -256,10 +260,32 @@ class AhrsFilter:
         self._kT = np.zeros(3)  # the hard iron's temperature slope, uT/C
         P = np.zeros((IDX.dim, IDX.dim))
         P[IDX.attitude, IDX.attitude] = np.eye(3) * _INIT_ATTITUDE_SIGMA_RAD**2
-        P[IDX.gyro_bias, IDX.gyro_bias] = np.eye(3) * self.settings.gyro_bias_init_sigma_rad_s**2
+        P[IDX.gyro_bias, IDX.gyro_bias] = np.eye(3) * self._gyro_bias_init_sigma() ** 2
         self._ekf.P = P
         self._ekf.x = np.zeros(IDX.dim)
         self._set_calibration(calibration, loaded=calibration is not None)
+
+    def _gyro_bias_init_sigma(self) -> float:
+        s = self.settings
+        return s.gyro_bias_init_sigma_modelled_rad_s if self._gyro_modelled else s.gyro_bias_init_sigma_rad_s
+
+    @property
+    def gyro_modelled(self) -> bool:
+        return self._gyro_modelled
+
+    def set_gyro_modelled(self, modelled: bool) -> None:
+        """Whether a sensor model now removes the gyro's bias before the filter (a gyro
+        model loaded, or removed). The readings change by what the model removes, so the
+        bias learned so far no longer applies: it restarts at zero, uncorrelated, with the
+        prior of ``gyro_bias_init_sigma_modelled_rad_s`` (a fitted model leaves only the
+        bias's run-to-run change) or ``gyro_bias_init_sigma_rad_s``."""
+        self._gyro_modelled = bool(modelled)
+        g = IDX.gyro_bias
+        self._bg = np.zeros(3)
+        P = self._ekf.P
+        P[g, :] = 0.0
+        P[:, g] = 0.0
+        P[g, g] = np.eye(3) * self._gyro_bias_init_sigma() ** 2
 
     def _set_calibration(self, cal: HardSoftIron | None, loaded: bool, b_sigma_uT: float | None = None,
                          D_sigma: float = _LOADED_SOFT_IRON_SIGMA) -> None:

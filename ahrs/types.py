@@ -149,6 +149,9 @@ class FilterSettings:
     gyro_point_sampled: bool = False  # True: readings are instantaneous rates (trapezoid); False: mean over the interval
     gyro_bias_walk_rad_s2_sqrt_hz: float = 1.0e-4  # gyro bias instability as a random walk
     gyro_bias_init_sigma_rad_s: float = 0.02
+    # ... when a sensor model removes the gyro's bias before the filter (a calibration file's
+    # gyro model): what is left is the bias's run-to-run change, not the raw bias
+    gyro_bias_init_sigma_modelled_rad_s: float = 0.003
     accel_noise_m_s2: float = 0.5  # per sample, includes small unmodelled motion
     accel_motion_gain: float = 0.0  # extra accel sigma per m/s^2 of |a| - g (sustained accelerations: see the vehicle profile)
     accel_lp_tau_s: float = 0.9  # > 0: use the specific force low-passed in a gyro-propagated inertial frame (VQF)
@@ -188,7 +191,8 @@ class FilterSettings:
         Zero is allowed where it switches something off: walks, the motion gain, the
         rate-dependent noise, the accel low-pass (raw specific force) and the mag lag."""
         for name in (
-            "gyro_noise_rad_s_sqrt_hz", "gyro_bias_init_sigma_rad_s", "accel_noise_m_s2", "accel_gate_nis",
+            "gyro_noise_rad_s_sqrt_hz", "gyro_bias_init_sigma_rad_s", "gyro_bias_init_sigma_modelled_rad_s",
+            "accel_noise_m_s2", "accel_gate_nis",
             "mag_noise_uT", "mag_delay_window_s", "mag_gate_nis", "mag_gate_timeout_s", "mag_disturbance_timeout_s",
             "mag_strength_tolerance", "mag_strength_tolerance_min", "mag_dip_tolerance_deg",
             "uncalibrated_hard_iron_sigma_uT", "loaded_hard_iron_sigma_uT", "rest_gyro_rad_s", "rest_accel_m_s2",

@@ -116,6 +116,12 @@ class SensorModel(_TemperatureDependent):
         """The linear model at ``temp_C`` (held at the range's ends; 25 C when None)."""
         return LinearSensorModel.from_params(_at(self.temperature_model, temp_C)[0])
 
+    @property
+    def removes_bias(self) -> bool:
+        """Whether the model takes a bias off the readings (any bias coefficient non-zero;
+        parameters 9-11 are the bias): a scale-only model leaves the raw bias to the filter."""
+        return bool(np.any(np.asarray(self.temperature_model.coeffs)[9:12] != 0.0))
+
     def apply(self, reading: np.ndarray, temp_C: float | None) -> tuple[np.ndarray, bool]:
         """(corrected reading, flagged)."""
         p, flagged = _at(self.temperature_model, temp_C)

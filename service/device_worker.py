@@ -142,6 +142,8 @@ class DeviceWorker:
         # filter calibrates the magnetometer's readings mapped to the reference temperature,
         # starting from the model's reference calibration
         self.edge = EdgeCorrection(rec.imu_calibration() if rec is not None else None, cfg.name, log)
+        if self.edge.gyro_bias_removed:
+            self.filter.set_gyro_modelled(True)
         if rec is not None and self.edge.cal.mag is not None:
             self.filter.load_calibration(self.edge.cal.mag.reference, rec.field_uT, bank=rec.bank)
         if not self.edge.cal.empty:
@@ -315,6 +317,9 @@ class DeviceWorker:
             new = ImuCalibration(gyro=loaded.gyro or cur.gyro, accel=loaded.accel or cur.accel,
                                  mag=loaded.mag or cur.mag)
             self.edge.set(new)
+            if loaded.gyro is not None:
+                # the readings now lose another bias: the one learned so far no longer applies
+                f.set_gyro_modelled(self.edge.gyro_bias_removed)
             if rec.calibration is not None:
                 f.load_calibration(new.mag.reference, rec.field_uT, bank=rec.bank)
             self._after_cal_change()

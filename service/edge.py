@@ -82,6 +82,12 @@ class EdgeCorrection:
         self._corrector = None if cal.empty else ImuCorrector(cal, mag_to_reference=True)
 
     @property
+    def gyro_bias_removed(self) -> bool:
+        """Whether the gyro's model takes its bias off every reading (the filter then starts
+        its bias estimate from the tighter prior: :meth:`AhrsFilter.set_gyro_modelled`)."""
+        return self.cal.gyro is not None and self.cal.gyro.removes_bias
+
+    @property
     def active(self) -> dict[str, bool]:
         """Which sensors have a model."""
         return {s: getattr(self.cal, s) is not None for s in SENSORS}

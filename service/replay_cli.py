@@ -253,6 +253,8 @@ def replay(args: argparse.Namespace) -> int:
     # the file's sensor models, applied to every sample before the filter, as ahrsd does
     # (service.edge); the filter starts from the magnetometer model's reference calibration
     edge = EdgeCorrection(start.imu_calibration() if start is not None else None, "ahrs-replay")
+    if edge.gyro_bias_removed:
+        f.set_gyro_modelled(True)
     if start is not None and edge.cal.mag is not None:
         f.load_calibration(edge.cal.mag.reference, field_uT=start.field_uT, bank=start.bank)
     if not edge.cal.empty:

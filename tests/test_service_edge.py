@@ -12,6 +12,7 @@ import logging
 import numpy as np
 import pytest
 
+from ahrs.types import FilterSettings
 from calib.linear import LinearSensorModel
 from calib.model import HardSoftIron
 from calib.persistence import CalibrationRecord, load_calibration, save_calibration
@@ -141,9 +142,14 @@ def test_replay_with_the_models_equals_the_undistorted_recording(tmp_path, capsy
     save_calibration(model_file, CalibrationRecord.from_models(ImuCalibration(GYRO, ACCEL, MAG), field_uT=50.0,
                                                                source="test"))
     outs = {}
-    for name, rec, cal in (("clean", clean, ref_file), ("bent", bent, model_file), ("bent_raw", bent, ref_file)):
+    # the file's gyro model removes the bias, so that replay starts its bias estimate from
+    # the modelled prior; the clean replay is given the same prior
+    modelled = f"gyro_bias_init_sigma_rad_s={FilterSettings().gyro_bias_init_sigma_modelled_rad_s!r}"
+    for name, rec, cal, extra in (("clean", clean, ref_file, ["--set", modelled]), ("bent", bent, model_file, []),
+                                  ("bent_raw", bent, ref_file, [])):
         outs[name] = tmp_path / f"{name}.out.csv"
-        assert main([str(rec), "-o", str(outs[name]), "--calibration-in", str(cal), "--no-online-calibration"]) == 0
+        assert main([str(rec), "-o", str(outs[name]), "--calibration-in", str(cal), "--no-online-calibration",
+                     *extra]) == 0
     err = capsys.readouterr().err
     assert "sensor models applied to every sample: gyro (temperature model 5-45 C), accel (temperature model " \
            "5-45 C), mag (temperature model 5-45 C)" in err

@@ -58,6 +58,7 @@ def test_the_daemon_applies_publishes_saves_and_reloads_the_sensor_models(tmp_pa
         with running_daemon(cfg) as d:
             w = d.workers["imu0"]
             assert wait_until(lambda: w.edge.out_of_range["gyro"] > 50, 10.0), w.edge.status()
+            assert w.filter.gyro_modelled  # the file's gyro model removes the bias
             time.sleep(1.2)  # a status period: the published counters include them
             st = query_json(sess, "ahrs/imu0/status", timeout_s=10.0)
             sm = st[0]["sensor_models"]
@@ -99,6 +100,15 @@ def test_the_daemon_applies_publishes_saves_and_reloads_the_sensor_models(tmp_pa
             np.testing.assert_allclose(cal["sensor_models"]["accel"]["bias"], [0.1, 0.1, 0.1])
             assert cal["sensor_models"]["gyro"]["temperature_model"]["range_C"] == [30.0, 40.0]  # kept
             assert cal["sensor_models"]["mag"]["temperature_model"] is not None  # kept
+            assert w.filter.gyro_modelled  # the gyro's model kept: its bias estimate too
+
+            # a scale-only gyro model leaves the raw bias to the filter: the wide prior again
+            scale_only = tmp_path / "gyro.json"
+            save_calibration(scale_only, CalibrationRecord(None, gyro=SensorModel.constant(
+                LinearSensorModel(np.eye(3), [1.001, 1.0, 1.0], [0.0, 0.0, 0.0])), source="test"))
+            (r,) = query_json(sess, f"ahrs/imu0/cmd/load?path={scale_only}", timeout_s=10.0)
+            assert r["ok"], r
+            assert not w.filter.gyro_modelled
     finally:
         sess.close()
 
