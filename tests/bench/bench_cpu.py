@@ -1,0 +1,376 @@
+"""CPU cost of ahrsd and ahrs-replay per sample, against a pure-Python Madgwick MARG update.
+
+    python tests/bench/bench_cpu.py [--seconds 15] [--devices 4] [--replay-s 60] [--no-madgwick]
+
+Everything in one run, so that the ratios compare figures taken under the same load:
+
+(a) **Madgwick**: ``ahrs.filters.Madgwick().updateMARG(q, gyr, acc, mag)`` of the PyPI
+    package ``AHRS`` (the filter Python users reach for first), in a virtual environment of
+    its own (it shares our ``ahrs`` import name): created once under
+    ``~/.cache/ahrs-bench/madgwick-venv`` (``--madgwick-venv``), run in a subprocess of that
+    environment's interpreter (``python -I``: neither our tree nor PYTHONPATH on its path) over
+    simulated samples (``tumble`` at 800 Hz, rad/s, m/s^2, uT); CPU time
+    (``time.process_time``) per call, the best of 5 passes. Skipped with a message when
+    the package cannot be installed; the ratios are then not printed.
+(b) **ahrsd + one fake VN-100**: ``ahrs-sim-device --binary --rate 800`` (its own process)
+    on a pseudo-terminal, read by ``ahrsd`` (``python -m service.daemon_cli``, a real
+    subprocess, Zenoh listening on a free loopback port) as ``vn100+binary://PTY``, with
+    this process subscribed to ``ahrs/*/attitude``. After a warm-up, over ``--seconds``:
+    the daemon's CPU time (``/proc/PID/stat`` utime + stime) divided by the samples its
+    devices processed (``status.samples``), its ratio to (a); the attitude latency (each
+    message's ``host_mono_s``, the host's monotonic clock right after the read that
+    returned the sample, against ``time.monotonic()`` at receipt, as in bench_latency.py)
+    p50 / p99 / max; drops: the ``status.drops`` counters (driver, publication queue,
+    filter and sensor-model errors) gained during the window plus the sequence gaps the
+    subscriber saw.
+(c) the same with ``--devices`` fake VN-100s at once (one process each): the daemon's share
+    of a core, CPU per sample, p99, drops.
+(d) the default ``sim://`` device (``service/default.toml``'s URL: 200 Hz, real time, the
+    simulator inside the daemon): the daemon's share of a core.
+(e) **ahrs-replay** (``python -m service.replay_cli``) on a simulated ``mixed`` recording
+    at 200 Hz of ``--replay-s`` seconds and on one of 2 s: CPU per sample from the
+    difference of the two runs' CPU times (the start-up cancels), its ratio to (a); the
+    long run's speed (recording seconds per wall second, start-up included); and the wall
+    time of ``--help`` (start-up), best of 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from metrics import header, percentile  # noqa: E402
+
+import msgspec  # noqa: E402
+
+from service.payloads import decode_binary, is_binary  # noqa: E402
+from service.testing import client_session, free_port, query_json  # noqa: E402
+
+DEFAULT_SIM_URL = "sim://?rate=200&seed=1&scenario=mixed&realtime=1"  # service/default.toml
+VN_RATE_HZ = 800.0
+ENV = dict(os.environ, PYTHONPATH=str(REPO))
+
+_MADGWICK_SCRIPT = textwrap.dedent("""
+    import json, sys, time
+    import numpy as np
+    import ahrs
+    from ahrs.filters import Madgwick
+    d = np.load(sys.argv[1])
+    gyr, acc, mag = d["gyr"], d["acc"], d["mag"]
+    n = len(gyr)
+    rows = [(gyr[i], acc[i], mag[i]) for i in range(n)]
+    best = None
+    for _ in range(5):
+        f = Madgwick(frequency=800.0)
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        t0 = time.process_time()
+        for g, a, m in rows:
+            q = f.updateMARG(q, gyr=g, acc=a, mag=m)
+        dt = time.process_time() - t0
+        best = dt if best is None else min(best, dt)
+    print(json.dumps({"us_per_call": best / n * 1e6, "n": n, "version": ahrs.__version__,
+                      "numpy": np.__version__, "q_last": [float(x) for x in q]}))
+""")
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+# -- (a) Madgwick -------------------------------------------------------------------------------
+def madgwick_cost(venv: Path, tmp: Path) -> dict | None:
+    """The Madgwick MARG update's CPU time per call (None, with a message, when unavailable)."""
+    py = venv / "bin" / "python"
+    if not py.exists() or subprocess.run([str(py), "-I", "-c", "import ahrs.filters"], cwd=tmp,
+                                         capture_output=True).returncode != 0:
+        print(f"(a) creating {venv} with the PyPI package AHRS (once) ...", flush=True)
+        try:
+            venv.parent.mkdir(parents=True, exist_ok=True)
+            subprocess.run([sys.executable, "-m", "venv", "--clear", str(venv)], check=True, capture_output=True)
+            r = subprocess.run([str(py), "-m", "pip", "install", "-q", "AHRS", "numpy"], capture_output=True, text=True)
+            if r.returncode != 0:
+                print(f"(a) SKIPPED: pip install AHRS failed: {r.stderr.strip()[-500:]}")
+                return None
+        except (OSError, subprocess.CalledProcessError) as e:
+            print(f"(a) SKIPPED: cannot create {venv}: {e}")
+            return None
+    import numpy as np
+
+    from drivers.sim import SimSettings, Simulator
+
+    ch = Simulator(SimSettings(scenario="tumble", seed=1, rate_hz=VN_RATE_HZ)).generate(4000)
+    ok = ~np.isnan(ch.mag_uT).any(axis=1)
+    path = tmp / "madgwick_samples.npz"
+    np.savez(path, gyr=ch.gyro_rad_s[ok], acc=ch.accel_m_s2[ok], mag=ch.mag_uT[ok])
+    script = tmp / "madgwick_time.py"
+    script.write_text(_MADGWICK_SCRIPT)
+    r = subprocess.run([str(py), "-I", str(script), str(path)], cwd=tmp, capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"(a) SKIPPED: the Madgwick timing failed: {r.stderr.strip()[-500:]}")
+        return None
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+# -- (b, c, d) the daemon -----------------------------------------------------------------------
+class _Subscriber:
+    """Attitude latency and sequence gaps per device, recorded while ``recording`` is set."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.recording = threading.Event()
+        self.lat_s: list[float] = []
+        self.last_seq: dict[str, int] = {}
+        self.gaps = 0
+        self.received = 0
+        self._json = msgspec.json.Decoder()
+
+    def __call__(self, s) -> None:
+        now = time.monotonic()
+        raw = s.payload.to_bytes()
+        d = decode_binary(raw) if is_binary(raw) else self._json.decode(raw)
+        dev = str(s.key_expr).split("/")[1]
+        with self.lock:
+            prev = self.last_seq.get(dev)
+            self.last_seq[dev] = d["seq"]
+            if not self.recording.is_set():
+                return
+            if prev is not None and d["seq"] != prev + 1:
+                self.gaps += max(0, d["seq"] - prev - 1)
+            self.received += 1
+            self.lat_s.append(now - d["host_mono_s"])
+
+
+def _status_all(sess, n: int, timeout_s: float = 2.0) -> dict[str, dict]:
+    got: dict[str, dict] = {}
+    deadline = time.monotonic() + 10.0
+    while len(got) < n and time.monotonic() < deadline:
+        for st in query_json(sess, "ahrs/*/status", timeout_s=timeout_s):
+            got[st["device"]] = st
+    return got
+
+
+def _drops(statuses: dict[str, dict]) -> int:
+    return sum(int(v or 0) for st in statuses.values() for v in (st.get("drops") or {}).values())
+
+
+def run_daemon(urls: list[str], seconds: float, warmup_s: float, tmp: Path) -> dict:
+    """ahrsd on ``urls`` (one device each) with a subscriber; figures over ``seconds``."""
+    port = free_port()
+    state = tmp / f"state-{port}"
+    devices = "".join(f'\n[[devices]]\nname = "imu{i}"\nurl = "{u}"\n' for i, u in enumerate(urls))
+    cfg = tmp / f"ahrsd-{port}.toml"
+    cfg.write_text(f'state_dir = "{state}"\nlog_level = "warning"\n\n[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+                   f'scouting = false\n' + devices)
+    cmd = [sys.executable, "-m", "service.daemon_cli", "--config", str(cfg)]
+    log_path = tmp / f"ahrsd-{port}.log"
+    with open(log_path, "wb") as log_f:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=ENV, stderr=log_f)
+    sub = _Subscriber()
+    sess = None
+    try:
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"ahrsd exited: {log_path.read_text()[-2000:]}")
+            try:
+                sess = client_session(port)
+                break
+            except Exception:  # noqa: BLE001 - not listening yet
+                time.sleep(0.2)
+        if sess is None:
+            raise RuntimeError("ahrsd did not come up")
+        zsub = sess.declare_subscriber("ahrs/*/attitude", sub)
+        # warm-up: every device streaming, then some more
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            st = _status_all(sess, len(urls), timeout_s=0.5)
+            if len(st) == len(urls) and all(s.get("samples", 0) > 0 for s in st.values()):
+                break
+            time.sleep(0.2)
+        time.sleep(warmup_s)
+        st0 = _status_all(sess, len(urls))
+        cpu0, t0 = _cpu_s(proc.pid), time.monotonic()
+        sub.recording.set()
+        time.sleep(seconds)
+        st1 = _status_all(sess, len(urls))
+        cpu1, t1 = _cpu_s(proc.pid), time.monotonic()
+        sub.recording.clear()
+        zsub.undeclare()
+    finally:
+        if sess is not None:
+            sess.close()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    samples = sum(st1[d]["samples"] - st0.get(d, {}).get("samples", 0) for d in st1)
+    with sub.lock:
+        lats_ms = sorted(x * 1e3 for x in sub.lat_s)
+        gaps, received = sub.gaps, sub.received
+    cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+    wall = t1 - t0
+    return {
+        "devices": len(urls), "wall_s": wall, "cpu_s": cpu, "samples": samples,
+        "rate_hz": samples / wall / len(urls), "core_pct": None if cpu is None else 100.0 * cpu / wall,
+        "us_per_sample": None if cpu is None or not samples else cpu / samples * 1e6,
+        "received": received, "gaps": gaps, "drops": _drops(st1) - _drops(st0),
+        "p50_ms": percentile(lats_ms, 50) if lats_ms else None,
+        "p99_ms": percentile(lats_ms, 99) if lats_ms else None,
+        "max_ms": lats_ms[-1] if lats_ms else None,
+        "command": shlex.join(cmd),
+    }
+
+
+def fake_vn100s(n: int, tmp: Path) -> tuple[list[subprocess.Popen], list[str]]:
+    procs, urls = [], []
+    for i in range(n):
+        link = tmp / f"ttyVN{i}-{os.getpid()}-{time.monotonic_ns()}"
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "service.sim_device_cli", "--binary", "--rate", f"{VN_RATE_HZ:g}", "--seed",
+             str(i + 1), "--link", str(link), "--log-level", "WARNING"],
+            cwd=REPO, env=ENV, stdout=subprocess.DEVNULL))
+        urls.append(f"vn100+binary://{link}?baud=921600&rate={VN_RATE_HZ:g}")
+    deadline = time.monotonic() + 30.0
+    for u in urls:
+        link = Path(u.split("://", 1)[1].split("?", 1)[0])
+        while not link.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+    return procs, urls
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+# -- (e) ahrs-replay ----------------------------------------------------------------------------
+def write_recording(path: Path, seconds: float, rate_hz: float, seed: int = 1) -> int:
+    import numpy as np
+
+    from drivers.recording import RecordingWriter
+    from drivers.sample import Sample
+    from drivers.sim import SimSettings, Simulator
+
+    ch = Simulator(SimSettings(scenario="mixed", seed=seed, rate_hz=rate_hz)).generate(int(seconds * rate_hz))
+    with open(path, "w", newline="") as f:
+        w = RecordingWriter(f, flush_every=10_000)
+        for i in range(len(ch.t_s)):
+            m = ch.mag_uT[i]
+            w.write(Sample(t_s=float(ch.t_s[i]), gyro_rad_s=ch.gyro_rad_s[i], accel_m_s2=ch.accel_m_s2[i],
+                           mag_uT=None if np.isnan(m[0]) else m, temp_C=float(ch.temp_C[i])))
+    return len(ch.t_s)
+
+
+def _timed(cmd: list[str]) -> tuple[float, float, int]:
+    """(wall s, CPU s of the child, exit code)."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, ru = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    p.returncode = os.waitstatus_to_exitcode(status)
+    return wall, ru.ru_utime + ru.ru_stime, p.returncode
+
+
+def replay_cost(seconds: float, tmp: Path) -> dict:
+    rate = 200.0
+    base = [sys.executable, "-m", "service.replay_cli"]
+    short, long_ = tmp / "rec_short.csv", tmp / "rec_long.csv"
+    n_s = write_recording(short, 2.0, rate)
+    n_l = write_recording(long_, seconds, rate)
+    help_wall = min(_timed(base + ["--help"])[0] for _ in range(3))
+    w_s, c_s, rc_s = _timed(base + [str(short), "-o", str(tmp / "out_short.csv")])
+    w_l, c_l, rc_l = _timed(base + [str(long_), "-o", str(tmp / "out_long.csv")])
+    if rc_s or rc_l:
+        raise RuntimeError(f"ahrs-replay failed (exit {rc_s}, {rc_l})")
+    per = (c_l - c_s) / (n_l - n_s)
+    return {"n": n_l, "seconds": seconds, "wall_s": w_l, "cpu_s": c_l, "us_per_sample": per * 1e6,
+            "x_realtime": seconds / w_l, "samples_per_s": n_l / w_l, "help_wall_s": help_wall,
+            "command": shlex.join(base + [long_.name, "-o", "out.csv"])}
+
+
+# -- main ---------------------------------------------------------------------------------------
+def _f(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=15.0, help="measured seconds per daemon run (default 15)")
+    ap.add_argument("--warmup", type=float, default=3.0, help="seconds after every device streams (default 3)")
+    ap.add_argument("--devices", type=int, default=4, help="fake VN-100s at once in (c) (default 4)")
+    ap.add_argument("--replay-s", type=float, default=60.0, help="recording length for (e), s (default 60)")
+    ap.add_argument("--madgwick-venv", type=Path, default=Path.home() / ".cache" / "ahrs-bench" / "madgwick-venv")
+    ap.add_argument("--no-madgwick", action="store_true", help="skip (a)")
+    args = ap.parse_args(argv)
+    print(header(f"CPU per sample: ahrsd (fake VN-100 at {VN_RATE_HZ:g} Hz x1, x{args.devices}; sim:// 200 Hz), "
+                 f"ahrs-replay, against a Madgwick MARG update; {args.seconds:g} s per daemon run"))
+    print(f"load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    with tempfile.TemporaryDirectory(prefix="ahrs-bench-cpu-") as d:
+        tmp = Path(d)
+        mw = None if args.no_madgwick else madgwick_cost(args.madgwick_venv, tmp)
+        m_us = None if mw is None else mw["us_per_call"]
+        if mw is not None:
+            print(f"(a) Madgwick MARG update (PyPI AHRS {mw['version']}, numpy {mw['numpy']}, {mw['n']} samples, "
+                  f"best of 5): {m_us:.1f} us CPU per call", flush=True)
+
+        def ratio(us):
+            return "-" if us is None or m_us is None else f"{us / m_us:.2f}x"
+
+        rows = []
+        for n in (1, args.devices):
+            procs, urls = fake_vn100s(n, tmp)
+            try:
+                r = run_daemon(urls, args.seconds, args.warmup, tmp)
+            finally:
+                stop_all(procs)
+            rows.append((f"fake VN-100 x{n}, {VN_RATE_HZ:g} Hz binary", r))
+            print(f"({'b' if n == 1 else 'c'}) done: {r['us_per_sample']:.0f} us per sample", flush=True)
+        r = run_daemon([DEFAULT_SIM_URL], args.seconds, args.warmup, tmp)
+        rows.append(("default sim://, 200 Hz real time", r))
+        print(f"(d) done: {r['core_pct']:.1f} % of a core", flush=True)
+        rp = replay_cost(args.replay_s, tmp)
+    print(f"\ndaemon: {rows[0][1]['command'].split(' --config')[0]} --config GENERATED.toml; subscriber on "
+          f"ahrs/*/attitude in this process; fake devices: python -m service.sim_device_cli --binary --rate 800\n")
+    print("| run | samples/s per device | ahrsd % of a core | CPU us per sample | / Madgwick | latency p50 / p99 / max ms "
+          "| attitude received | drops (status) | seq gaps |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, r in rows:
+        print(f"| {name} | {r['rate_hz']:.0f} | {_f(r['core_pct'], '.1f')} | {_f(r['us_per_sample'], '.0f')} | "
+              f"{ratio(r['us_per_sample'])} | {_f(r['p50_ms'], '.2f')} / {_f(r['p99_ms'], '.2f')} / "
+              f"{_f(r['max_ms'], '.1f')} | {r['received']} | {r['drops']} | {r['gaps']} |")
+    print(f"\n(e) ahrs-replay ({rp['command']}, 200 Hz mixed, {rp['n']} samples): {rp['us_per_sample']:.0f} us CPU per "
+          f"sample ({ratio(rp['us_per_sample'])} Madgwick), {rp['samples_per_s']:.0f} samples/s = "
+          f"{rp['x_realtime']:.1f}x real time with start-up ({rp['wall_s']:.2f} s wall); "
+          f"--help start-up {rp['help_wall_s']:.2f} s")
+    if m_us is not None:
+        print(f"Madgwick MARG update: {m_us:.1f} us per call")
+    print("\ntargets: VN-100 x1 and xN: CPU per sample <= 0.5x Madgwick, p99 <= 3 ms, no drops; sim:// 200 Hz <= 5 % "
+          "of a core; ahrs-replay <= 0.5x Madgwick per sample, >= 50x real time, start-up <= 0.5 s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
