@@ -4,7 +4,10 @@ Samples are generated in chunks on the caller's thread inside ``read()``.  With
 ``realtime=True`` sample ``i`` is released at ``start + i / rate_hz`` host time (on the
 device's clock: the host's monotonic clock unless another is given) (a
 consumer that falls behind receives the backlog in the next reads, as from a device's
-buffer); with ``realtime=False`` every ``read()`` returns the next chunk at once.  Time
+buffer); the simulator is run :data:`AHEAD_S` ahead, in blocks, and the samples are held
+until they fall due (one ``generate`` call costs about as much as a hundred samples, so
+generating one sample per read cost ~0.6 ms a sample); with ``realtime=False`` every
+``read()`` returns the next chunk at once.  Time
 stamps are the simulator's (device time, starting at 0 s).  Magnetometer rows the
 simulator did not sample (``mag_rate_hz`` below ``rate_hz``) have ``mag_uT = None``.
 
@@ -19,6 +22,8 @@ from __future__ import annotations
 import logging
 import math
 import threading
+
+import numpy as np
 
 from drivers.flow import REAL_CLOCK, Clock
 from drivers.sim import SimChunk, SimSettings, Simulator
@@ -42,6 +47,8 @@ __all__ = ["SimDevice"]
 log = logging.getLogger(__name__)
 
 _MAX_PER_READ = 1000
+#: real time: how far ahead (s of device time) the simulator runs, in one ``generate`` call
+AHEAD_S = 0.25
 
 
 class SimDevice(Device):
@@ -74,10 +81,17 @@ class SimDevice(Device):
         self._closed = False
         self._clock = clock
         self._start = clock.now()
+        self._ahead = max(1, int(math.ceil(AHEAD_S * self._rate)))
+        self._block: list[Sample | tuple[float, ParseError]] = []  # generated; from _pos on not given out
+        self._pos = 0
+        self._given = 0  # samples given out (or dropped by the screen)
+        lim = DEFAULT_LIMITS
+        self._lims = (lim.max_gyro_rad_s, lim.max_accel_m_s2, lim.max_mag_uT, lim.min_temp_C, lim.max_temp_C)
 
     @property
     def n_generated(self) -> int:
-        return self._sim.n_generated
+        """Samples given out so far (those the screen dropped included)."""
+        return self._given
 
     def read(self, timeout_s: float) -> list[Sample]:
         clock = self._clock
@@ -85,7 +99,7 @@ class SimDevice(Device):
         while True:
             if self._closed:
                 raise DeviceClosed("device is closed")
-            i = self._sim.n_generated
+            i = self._given
             if self._end is not None and i >= self._end:
                 raise DeviceClosed(f"end of simulation ({self._end / self._rate:g} s)")
             if not self._realtime:
@@ -102,32 +116,60 @@ class SimDevice(Device):
             clock.wait(self._wake, max(wait, 0.0))
         if self._end is not None:
             n = min(n, self._end - i)
-        return self._to_samples(self._sim.generate(n))
+        return self._take(n)
 
-    def _to_samples(self, c: SimChunk) -> list[Sample]:
-        out = []
-        mag_ok = ~(c.mag_uT != c.mag_uT).any(axis=1)  # rows without NaN
-        for k in range(len(c)):
-            t = float(c.t_s[k])
-            flags = self._timeline.check(t)
-            s = Sample(
-                t_s=t,
-                gyro_rad_s=c.gyro_rad_s[k].copy(),
-                accel_m_s2=c.accel_m_s2[k].copy(),
-                mag_uT=c.mag_uT[k].copy() if mag_ok[k] else None,
-                temp_C=float(c.temp_C[k]),
-                device_time=True,
-                source="sim",
-                time_flags=flags,
-            )
-            try:
-                check_values(s, DEFAULT_LIMITS)
-            except ParseError as e:
-                self._drops.drop(e.reason, f"sample at t={t:.6f}: {e.detail}")
-                continue
-            count_flags(self._counters, flags)
+    def _take(self, n: int) -> list[Sample]:
+        """The next ``n`` samples: from the block generated ahead, generating the next
+        block (real time: :data:`AHEAD_S` of samples, at least ``n``) when it runs out.
+        Drops and counts are booked as the samples are given out."""
+        out: list[Sample] = []
+        counters = self._counters
+        while n > 0:
+            block = self._block
+            if self._pos >= len(block):
+                k = max(n, self._ahead) if self._realtime else n
+                if self._end is not None:
+                    k = min(k, self._end - self._sim.n_generated)
+                block = self._block = self._screen(self._sim.generate(k))
+                self._pos = 0
+            a = self._pos
+            b = min(len(block), a + n)
+            for s in block[a:b]:
+                if isinstance(s, Sample):
+                    count_flags(counters, s.time_flags)
+                    out.append(s)
+                else:
+                    t, e = s
+                    self._drops.drop(e.reason, f"sample at t={t:.6f}: {e.detail}")
+            self._pos = b
+            self._given += b - a
+            n -= b - a
+        counters.inc("samples", len(out))
+        return out
+
+    def _screen(self, c: SimChunk) -> list[Sample | tuple[float, ParseError]]:
+        """``c``'s rows as samples, or (time, why) for those :func:`check_values` refuses:
+        the norms of the whole block at once, the rows outside the limits (or not finite)
+        through :func:`check_values` itself for its verdict."""
+        out: list[Sample | tuple[float, ParseError]] = []
+        g, acc, m, temp = c.gyro_rad_s.copy(), c.accel_m_s2.copy(), c.mag_uT.copy(), c.temp_C
+        mag_ok = ~(m != m).any(axis=1)  # rows without NaN
+        g_lim, a_lim, m_lim, t_lo, t_hi = self._lims
+        with np.errstate(over="ignore", invalid="ignore"):
+            fine = ((np.sqrt((g * g).sum(axis=1)) <= g_lim) & (np.sqrt((acc * acc).sum(axis=1)) <= a_lim)
+                    & (~mag_ok | (np.sqrt((m * m).sum(axis=1)) <= m_lim)) & (temp >= t_lo) & (temp <= t_hi))
+        check = self._timeline.check
+        for t, gk, ak, mk, tk, has_m, ok in zip(c.t_s.tolist(), g, acc, m, temp.tolist(), mag_ok.tolist(),
+                                                fine.tolist()):
+            s = Sample(t_s=t, gyro_rad_s=gk, accel_m_s2=ak, mag_uT=mk if has_m else None, temp_C=tk,
+                       device_time=True, source="sim", time_flags=check(t))
+            if not ok:
+                try:
+                    check_values(s, DEFAULT_LIMITS)
+                except ParseError as e:
+                    out.append((t, e))
+                    continue
             out.append(s)
-        self._counters.inc("samples", len(out))
         return out
 
     def close(self) -> None:
