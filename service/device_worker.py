@@ -578,7 +578,7 @@ class DeviceWorker:
         step = f.step
         record = self.pipeline.step
         edge = self.edge
-        sinks = self.sinks
+        sink_writers = tuple((sink, getattr(sink, "write_many", None)) for sink in self.sinks)
         drops = self._drops
         mono_clock = time.monotonic
         wall_clock = time.time
@@ -596,6 +596,7 @@ class DeviceWorker:
                     self.state = WorkerState.STREAMING
                     self._set_alive(True)
                     self._note("info", "streaming")
+                recs = []
                 for s in batch:
                     try:
                         s = edge.apply(s)
@@ -607,20 +608,34 @@ class DeviceWorker:
                     except Exception as e:  # noqa: BLE001 - counted, logged, never fatal
                         drops.drop("filter_error", f"filter step failed at t={s.t_s!r}: {e}")
                         continue
-                    self.samples += 1
-                    self.last_t_s = s.t_s
                     if s.temp_C is not None:
                         self._last_temp = s.temp_C
-                    if out is not None:
-                        self.last_out = out
                     rec = record(s, out, mono, unix)
                     if rec.events:
                         self._on_events(rec.events)
-                    for sink in sinks:
-                        try:
-                            sink.write(rec)
-                        except Exception as e:  # noqa: BLE001 - a sink never stops the filter
-                            drops.drop("sink_error", f"{type(sink).__name__} failed: {e}")
+                    recs.append(rec)
+                if recs:
+                    # per batch, not per sample: the counts, and one write per sink (a sink
+                    # with write_many takes the batch in one call: the Zenoh channel queues
+                    # it with one lock and one wake-up of its publisher)
+                    self.samples += len(recs)
+                    self.last_t_s = recs[-1].t_s
+                    for r in reversed(recs):
+                        if r.out is not None:
+                            self.last_out = r.out
+                            break
+                    for sink, many in sink_writers:
+                        if many is not None:
+                            try:
+                                many(recs)
+                            except Exception as e:  # noqa: BLE001 - a sink never stops the filter
+                                drops.drop("sink_error", f"{type(sink).__name__} failed: {e}", n=len(recs))
+                            continue
+                        for rec in recs:
+                            try:
+                                sink.write(rec)
+                            except Exception as e:  # noqa: BLE001 - a sink never stops the filter
+                                drops.drop("sink_error", f"{type(sink).__name__} failed: {e}")
             elif not getattr(dev, "connected", True):
                 if self.state != WorkerState.DISCONNECTED:
                     self.state = WorkerState.DISCONNECTED

@@ -290,7 +290,10 @@ class Sink(Protocol):
     (:class:`service.csv_sink.ReplayCsvWriter`).
 
     ``write`` is called on the device's thread for every record and must not block (queue
-    or buffer what is slow); ``close`` sends what is buffered and releases the sink.
+    or buffer what is slow); ``close`` sends what is buffered and releases the sink. A sink
+    may also have ``write_many(records)``: the daemon then hands it each read batch's
+    records in one call, in order, instead of one ``write`` per record (the Zenoh channel
+    queues a batch under one lock).
     """
 
     def write(self, record: OutputRecord) -> None: ...

@@ -87,6 +87,22 @@ def _f(x: float | None) -> float | None:
     return None if x is None else float(x)
 
 
+def _floats(v: Any) -> list[float]:
+    """``[float(c) for c in v]``; a float64 array's ``tolist()`` (the same Python floats,
+    a tenth of the time)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == 1:
+        return v.tolist()
+    return [float(c) for c in v]
+
+
+_CAL_STATUS_NAMES = {int(m): m.name for m in CalStatus}
+
+
+def _cal_status_name(status: int) -> str:
+    name = _CAL_STATUS_NAMES.get(status)
+    return name if name is not None else CalStatus(status).name  # an unknown value raises, as before
+
+
 def attitude_dict(rec: OutputRecord, seq: int) -> dict[str, Any]:
     """The ``attitude`` message as plain data (the JSON schema, body frame).
 
@@ -96,29 +112,30 @@ def attitude_dict(rec: OutputRecord, seq: int) -> dict[str, Any]:
     out = rec.out
     if out is None:
         raise ValueError("attitude_dict needs an initialised record (the filter gave no output yet)")
-    cal = out.calibration
+    status = int(out.calibration.status)
+    decl = out.declination_deg
     return {
         "device": rec.device,
         "seq": seq,
         "t_s": rec.t_s,
         "host_mono_s": rec.host_mono_s,
         "host_unix_s": rec.host_unix_s,
-        "quat_wxyz": [float(c) for c in rec.quat_wxyz],
+        "quat_wxyz": _floats(rec.quat_wxyz),
         "yaw_deg": rec.yaw_deg,
         "pitch_deg": rec.pitch_deg,
         "roll_deg": rec.roll_deg,
         "heading_mag_deg": rec.heading_mag_deg,
         "heading_true_deg": rec.heading_true_deg,
-        "declination_deg": _f(out.declination_deg),
-        "sigma_deg": [float(c) for c in out.attitude_sigma_deg],
-        "gyro_bias_rad_s": [float(c) for c in rec.gyro_bias_rad_s],
+        "declination_deg": None if decl is None else float(decl),
+        "sigma_deg": _floats(out.attitude_sigma_deg),
+        "gyro_bias_rad_s": _floats(rec.gyro_bias_rad_s),
         "mag_disturbed": bool(out.mag_disturbed),
         "accel_disturbed": bool(out.accel_disturbed),
         "mag_used": bool(out.mag_used),
         "accel_used": bool(out.accel_used),
         "at_rest": bool(out.at_rest),
-        "cal_status": int(cal.status),
-        "cal_status_name": CalStatus(int(cal.status)).name,
+        "cal_status": status,
+        "cal_status_name": _cal_status_name(status),
     }
 
 
@@ -282,7 +299,7 @@ def _nan(x: float | None) -> float:
 
 
 def _list(v: np.ndarray | None) -> list[float] | None:
-    return None if v is None else [float(c) for c in v]
+    return None if v is None else _floats(v)
 
 
 def _finite(v: Any) -> Any:

@@ -24,7 +24,7 @@ import json
 import logging
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import zenoh
 
@@ -157,22 +157,32 @@ class DeviceChannel:
     # -- from the device thread: enqueue only ------------------------------------------
     def write(self, record: OutputRecord) -> None:
         """The sink: queue the record's ``attitude`` (when due) and ``imu`` messages."""
-        if record.out is not None:
-            period = self._period
-            if period is None:
-                self.queue.put(("attitude", record))
-            else:
-                # decimation on sample time: publish when due; resync after a gap or a time
-                # reset so that no burst follows
-                t = record.t_s
-                nxt = self._next_pub_t
-                if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
-                    self.queue.put(("attitude", record))
-                    if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
-                        nxt = t
-                    self._next_pub_t = nxt + period
-        if "imu" in self._pubs:
-            self.queue.put(("imu", record))
+        self.write_many((record,))
+
+    def write_many(self, records: Sequence[OutputRecord]) -> None:
+        """:meth:`write` for each record of one read batch, in order, in one queue put
+        (one lock and one wake-up of the publisher per batch instead of per sample)."""
+        items: list[Item] = []
+        period = self._period
+        imu = "imu" in self._pubs
+        for record in records:
+            if record.out is not None:
+                if period is None:
+                    items.append(("attitude", record))
+                else:
+                    # decimation on sample time: publish when due; resync after a gap or a
+                    # time reset so that no burst follows
+                    t = record.t_s
+                    nxt = self._next_pub_t
+                    if nxt is None or t >= nxt - 1e-3 * period or t < nxt - 2.0 * period:
+                        items.append(("attitude", record))
+                        if nxt is None or t - nxt > period or t < nxt - 2.0 * period:
+                            nxt = t
+                        self._next_pub_t = nxt + period
+            if imu:
+                items.append(("imu", record))
+        if items:
+            self.queue.put_many(items)
 
     def publish_calibration(self, d: dict[str, Any]) -> None:
         """Priority lane, latest wins: never dropped behind attitude under load."""
@@ -254,22 +264,35 @@ class DeviceChannel:
         table[kind] = table.get(kind, 0) + 1
 
     def _run(self) -> None:
+        # every item waiting at once (priority lane first, as one get() after another
+        # would give them): one lock and one wake-up per batch the device thread put
         while True:
-            item = self.queue.get(0.2)
-            if item is None:
+            items = self.queue.get_many(0.2)
+            if not items:
                 if self._stop.is_set():
                     return
                 continue
-            kind, payload = item
-            if kind == "stop":
-                self._drain(deadline=time.monotonic() + float(payload or 0.2))
-                return
-            try:
-                self._handle(kind, payload)
-            except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
-                self._count(self.errors, kind)
-                self._errlog.warning(kind, "%s: publishing %s failed (%d so far): %s", self.device, kind,
-                                     self.errors[kind], e)
+            for k, (kind, payload) in enumerate(items):
+                if kind == "stop":
+                    deadline = time.monotonic() + float(payload or 0.2)
+                    for item in items[k + 1:]:  # taken from the queue already: published first
+                        if time.monotonic() >= deadline:
+                            break
+                        self._handle_counted(*item)
+                    self._drain(deadline=deadline)
+                    return
+                try:
+                    self._handle(kind, payload)
+                except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
+                    self._count(self.errors, kind)
+                    self._errlog.warning(kind, "%s: publishing %s failed (%d so far): %s", self.device, kind,
+                                         self.errors[kind], e)
+
+    def _handle_counted(self, kind: str, payload: Any) -> None:
+        try:
+            self._handle(kind, payload)
+        except Exception:  # noqa: BLE001
+            self._count(self.errors, kind)
 
     def _drain(self, deadline: float) -> None:
         """At close: publish what is still queued (last status...) until ``deadline``."""
@@ -277,10 +300,7 @@ class DeviceChannel:
             item = self.queue.get(0.0)
             if item is None or item[0] == "stop":
                 return
-            try:
-                self._handle(*item)
-            except Exception:  # noqa: BLE001
-                self._count(self.errors, item[0])
+            self._handle_counted(*item)
 
     def _handle(self, kind: str, payload: Any) -> None:
         if kind == "attitude":
