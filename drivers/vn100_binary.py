@@ -178,12 +178,57 @@ def _header(buf: bytearray | bytes, k: int) -> tuple[int, list[tuple[int, int]]]
     return i, selected
 
 
+class _Pick(NamedTuple):
+    """Where each reading of a :class:`Sample` sits in a plan's values (the first field
+    present in the order of :meth:`BinaryDecoder._sample`): ``(start, stop)`` of a
+    vector, the index of a scalar, or None when no selected field carries it."""
+
+    t_ns: int | None
+    gyro: tuple[int, int] | None
+    accel: tuple[int, int] | None
+    mag: tuple[int, int] | None
+    temp: int | None
+    pres: int | None
+    quat_xyzw: tuple[int, int] | None
+    ypr: tuple[int, int] | None
+
+
 class _Plan(NamedTuple):
     """How to decode the payload of one header: one struct over every field (fields
-    without a format skipped as pad bytes), and each field's slice of its values."""
+    without a format skipped as pad bytes), each field's slice of its values, and where
+    each reading is (:class:`_Pick`)."""
 
     struct: struct.Struct
     slices: tuple[tuple[tuple[int, int], int, int], ...]
+    pick: _Pick
+
+
+def _pick(slices: tuple[tuple[tuple[int, int], int, int], ...]) -> _Pick:
+    at = {key: a for key, a, _ in slices}
+
+    def vec(*cands: tuple[tuple[int, int], int, int]) -> tuple[int, int] | None:
+        for key, lo, hi in cands:
+            if key in at:
+                return at[key] + lo, at[key] + hi
+        return None
+
+    def one(*cands: tuple[tuple[int, int], int]) -> int | None:
+        for key, i in cands:
+            if key in at:
+                return at[key] + i
+        return None
+
+    # the same preferences as BinaryDecoder._sample: uncompensated first
+    return _Pick(
+        t_ns=one(((0, 0), 0), ((1, 0), 0)),
+        gyro=vec(((2, 3), 0, 3), ((0, 9), 3, 6), ((2, 10), 0, 3), ((0, 5), 0, 3)),
+        accel=vec(((2, 2), 0, 3), ((0, 9), 0, 3), ((2, 9), 0, 3), ((0, 8), 0, 3)),
+        mag=vec(((2, 1), 0, 3), ((2, 8), 0, 3), ((0, 10), 0, 3)),
+        temp=one(((2, 4), 0), ((0, 10), 3)),
+        pres=one(((2, 5), 0), ((0, 10), 4)),
+        quat_xyzw=vec(((4, 2), 0, 4), ((0, 4), 0, 4)),
+        ypr=vec(((4, 1), 0, 3), ((0, 3), 0, 3)),
+    )
 
 
 def _plan(selected: list[tuple[int, int]]) -> _Plan:
@@ -201,7 +246,8 @@ def _plan(selected: list[tuple[int, int]]) -> _Plan:
         fmt += body
         slices.append(((g, b), at, at + n_vals))
         at += n_vals
-    return _Plan(struct.Struct(fmt), tuple(slices))
+    sl = tuple(slices)
+    return _Plan(struct.Struct(fmt), sl, _pick(sl))
 
 
 def packet_length(buf: bytes, k: int = 0) -> int | None:
@@ -245,6 +291,8 @@ class BinaryDecoder:
         self._on_text = on_text
         self.counters = counters if counters is not None else Counters((*BASE_COUNTERS, *self.COUNTERS))
         self._limits = limits
+        self._lims = (limits.max_gyro_rad_s, limits.max_accel_m_s2, limits.max_mag_uT, limits.min_temp_C,
+                      limits.max_temp_C)
         self._rlog = drops.log if drops is not None else RateLimitedLog(log)
         self._drops = drops if drops is not None else Drops(self.counters, self._rlog, "vn100-binary")
 
@@ -344,10 +392,57 @@ class BinaryDecoder:
         return out
 
     def _decode_plan(self, plan: "_Plan", buf: bytearray, off: int, t_arrival: float) -> Sample:
-        """The sample of a payload at ``buf[off]``: one ``unpack_from`` of the header's plan."""
+        """The sample of a payload at ``buf[off]``: one ``unpack_from`` of the header's plan,
+        each reading taken where the plan says (:class:`_Pick`); the same sample as
+        :meth:`_sample` of the fields' values. The sanity screen is done on the unpacked
+        floats; a reading it does not pass goes through :func:`check_values` for the verdict."""
         flat = plan.struct.unpack_from(buf, off)
-        vals = {key: flat[a:b] for key, a, b in plan.slices}
-        return self._sample(vals, t_arrival)
+        p = plan.pick
+        lim_g, lim_a, lim_m, t_lo, t_hi = self._lims
+        ok = True
+        gyro = accel = mag = quat = None
+        if p.gyro is not None:
+            v = flat[p.gyro[0]:p.gyro[1]]
+            ok = math.hypot(*v) <= lim_g
+            gyro = np.array(v, dtype=float)
+        if p.accel is not None:
+            v = flat[p.accel[0]:p.accel[1]]
+            ok = ok and math.hypot(*v) <= lim_a
+            accel = np.array(v, dtype=float)
+        if p.mag is not None:
+            v = flat[p.mag[0]:p.mag[1]]
+            v = (v[0] * GAUSS_TO_UT, v[1] * GAUSS_TO_UT, v[2] * GAUSS_TO_UT)
+            ok = ok and math.hypot(*v) <= lim_m
+            mag = np.array(v, dtype=float)
+        temp = None if p.temp is None else float(flat[p.temp])
+        if temp is not None:
+            ok = ok and t_lo <= temp <= t_hi
+        pres = None if p.pres is None else float(flat[p.pres])
+        if pres is not None:
+            ok = ok and math.isfinite(pres)
+        if p.quat_xyzw is not None:
+            x, y, z, w = flat[p.quat_xyzw[0]:p.quat_xyzw[1]]
+            quat = np.array([w, x, y, z], dtype=float)
+            ok = ok and math.isfinite(w + x + y + z)
+        elif p.ypr is not None:
+            ypr = flat[p.ypr[0]:p.ypr[1]]
+            if all(math.isfinite(a) for a in ypr):
+                quat = euler_deg_to_quat(*ypr)
+        t_ns = None if p.t_ns is None else flat[p.t_ns]
+        s = Sample(
+            t_s=t_ns * 1e-9 if t_ns is not None else t_arrival,
+            gyro_rad_s=gyro,
+            accel_m_s2=accel,
+            mag_uT=mag,
+            temp_C=temp,
+            pressure_kPa=pres,
+            device_time=t_ns is not None,
+            source="VNBIN",
+            quat_device=quat,
+        )
+        if not ok:
+            check_values(s, self._limits)
+        return s
 
     def _sample(self, vals: dict[tuple[int, int], tuple], t_arrival: float) -> Sample:
         t_ns = vals.get((0, 0)) or vals.get((1, 0))

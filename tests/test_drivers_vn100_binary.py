@@ -200,3 +200,64 @@ def test_a_repeated_header_decodes_as_a_fresh_one_and_a_new_layout_is_noticed():
         i = j
     assert got == expected
     assert dec.counters.get("packets") == len(packets) and dec.counters.get("resync_bytes") == 0
+
+
+def _field_values(key):
+    """Random-ish values for a field with a format (some absurd or non-finite)."""
+    _, size, fmt = FIELDS[key[0]][key[1]]
+    n = len(struct.unpack(fmt, bytes(size)))
+    if fmt == "<Q":
+        return (random.randrange(0, 1 << 50),)
+    pick = [0.3, -1.5, 9.81, 25.0, 60.0, 3e4, float("nan"), float("inf")]
+    return tuple(random.choice(pick) if random.random() < 0.15 else random.uniform(-10, 10) for _ in range(n))
+
+
+def _same_sample(a, b):
+    for name in ("t_s", "temp_C", "pressure_kPa", "device_time", "source"):
+        va, vb = getattr(a, name), getattr(b, name)
+        assert (va is None and vb is None) or va == vb or (va != va and vb != vb), name
+    for name in ("gyro_rad_s", "accel_m_s2", "mag_uT", "quat_device"):
+        va, vb = getattr(a, name), getattr(b, name)
+        assert (va is None) == (vb is None), name
+        if va is not None:
+            np.testing.assert_array_equal(va, vb, err_msg=name)  # bit for bit (NaN equal to NaN)
+
+
+def test_the_plan_decoder_gives_the_field_decoders_sample_and_verdict():
+    """BinaryDecoder decodes a payload through its header's plan (each reading where the
+    plan says, the screen on the unpacked floats); the reference is _sample of the fields'
+    values, screened by check_values: the same sample bit for bit, or the same ParseError,
+    for random selections of the fields that carry readings and random values (some absurd,
+    some NaN or infinite)."""
+    from drivers.base import ParseError
+    from drivers.vn100_binary import _plan
+
+    random.seed(13)
+    readable = [(g, b) for g, t in FIELDS.items() for b, (_, _, f) in t.items() if f is not None and g != 6]
+    skipped = [(g, b) for g, t in FIELDS.items() for b, (_, _, f) in t.items() if f is None and b <= 14 and g < 3]
+    verdicts = {"sample": 0, "error": 0}
+    for _ in range(400):
+        keys = sorted(set(random.sample(readable, random.randint(1, 6)) + random.sample(skipped, random.randint(0, 2))))
+        fields = {k: (_field_values(k) if FIELDS[k[0]][k[1]][2] is not None else bytes(FIELDS[k[0]][k[1]][1]))
+                  for k in keys}
+        packet = encode_packet(fields)
+        plan = _plan(keys)
+        dec = BinaryDecoder()
+        off = packet_length(packet) - 2 - sum(FIELDS[g][b][1] for g, b in keys)
+        flat = plan.struct.unpack_from(packet, off)
+        ref_exc = got_exc = ref = got = None
+        try:
+            ref = dec._sample({key: flat[a:b] for key, a, b in plan.slices}, 7.5)
+        except ParseError as e:
+            ref_exc = (e.reason, e.detail)
+        try:
+            got = dec._decode_plan(plan, bytearray(packet), off, 7.5)
+        except ParseError as e:
+            got_exc = (e.reason, e.detail)
+        assert got_exc == ref_exc, keys
+        if ref is not None:
+            _same_sample(got, ref)
+            verdicts["sample"] += 1
+        else:
+            verdicts["error"] += 1
+    assert verdicts["sample"] > 50 and verdicts["error"] > 50, verdicts
