@@ -68,6 +68,7 @@ class RecordingReader:
     name: str = "<stream>"
     stats: RecordingStats = field(default_factory=RecordingStats)
     limits: SanityLimits | None = None  # None: no screen (the file device drops whole samples itself)
+    fast_path: bool = True  # False: every row cell by cell (the reference the fast path is tested against)
 
     def _lines(self) -> Iterator[str]:
         """The stream's lines, each read no further than :data:`MAX_LINE_CHARS`; counts
@@ -125,7 +126,44 @@ class RecordingReader:
             raise RecordingError(f"{self.name}:1: header names no complete sensor triple "
                                  f"(gx,gy,gz / ax,ay,az / mx,my,mz; got {header!r})")
         lim = self.limits
+        n_cols = len(header)
+        # the fast path: the usual row (every cell a finite number or empty) read in one go;
+        # any other row (a bad or blank cell, NaN, a short row, no time) goes the
+        # cell-by-cell way below, which also gives every message. Both count the same.
+        whole = [(attr, None if lim is None else lim.max_norm(attr))
+                 for attr, names in _TRIPLES.items() if all(n in cols for n in names)]
+        partial = [names for names in _TRIPLES.values()
+                   if any(n in cols for n in names) and not all(n in cols for n in names)]
+        i_temp = cols.get("temp")
+        fast_idx = [cols["t"], *(cols[n] for attr, _ in whole for n in _TRIPLES[attr])]
+        fast_idx += [] if i_temp is None else [i_temp]
+        fast = self.fast_path and not partial  # (a header with a partial triple: every row the slow way)
+        stats = self.stats
         for row in reader:
+            if fast and len(row) <= n_cols:
+                try:
+                    v = [float(c) if c else None for c in map(row.__getitem__, fast_idx)]
+                except (ValueError, IndexError):
+                    v = None
+                if v is not None and v[0] is not None and math.isfinite(sum(x for x in v if x is not None)):
+                    values = {}
+                    k = 1
+                    for attr, max_norm in whole:
+                        cells = v[k:k + 3]
+                        k += 3
+                        if None in cells:
+                            if cells != [None, None, None]:
+                                stats.partial_triples += 1
+                        elif max_norm is not None and math.hypot(*cells) > max_norm:
+                            stats.absurd_triples += 1
+                        else:
+                            values[attr] = np.array(cells, dtype=float)
+                    temp = v[k] if i_temp is not None else None
+                    if temp is not None and lim is not None and not lim.temp_ok(temp):
+                        temp = None
+                    stats.rows += 1
+                    yield Sample(t_s=v[0], temp_C=temp, device_time=True, source="file", **values)
+                    continue
             line = self._line
             if not row or all(not c.strip() for c in row):
                 continue

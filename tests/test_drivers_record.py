@@ -89,3 +89,56 @@ def test_sigterm_ends_cleanly_with_a_complete_file(tmp_path):
     rows = list(read_recording(out))
     assert len(rows) == len(lines) - 1 > 50
     assert f"{len(rows)} rows" in err and "stop (signal)" in err
+
+
+def test_the_fast_row_reader_gives_the_cell_by_cell_samples_and_counts():
+    """RecordingReader reads the usual row (every cell a finite number or empty) in one
+    go; the reference is the cell-by-cell reader (``fast_path=False``): the same samples
+    bit for bit and the same counts, for rows with empty, blank, NaN, infinite, absurd,
+    partial, short and padded cells, with and without the screen, with and without a
+    temperature column."""
+    import io
+    import random
+
+    from drivers.base import DEFAULT_LIMITS
+    from drivers.recording import RecordingReader
+
+    rng = random.Random(13)
+    cells = ["", " ", "nan", "inf", "-inf", "1e400", " 2.5 ", "1_000", "3000", "-0.0"]
+    for header in ("t,gx,gy,gz,ax,ay,az,mx,my,mz,temp", "t,gx,gy,gz,ax,ay,az,mx,my,mz", "mx,my,mz,t,temp,extra,gx,gy,gz"):
+        n = header.count(",") + 1
+        it = header.split(",").index("t")
+        lines = [header]
+        for _ in range(600):
+            row = [repr(rng.uniform(-20, 20)) for _ in range(n)]
+            for _ in range(rng.choice([0, 0, 0, 1, 2])):
+                k = rng.randrange(n)
+                if k != it:  # (a bad time ends the file: tested once, at the end)
+                    row[k] = rng.choice(cells)
+            if rng.random() < 0.05:
+                row = row[:rng.randrange(it + 1, n)]
+            if rng.random() < 0.02:
+                row = [""] * n  # a blank row is skipped
+            lines.append(",".join(row))
+        lines.append(",".join(["1.0"] * (n - 1) + ["abc"]))  # not a number: the same error, same line
+        text = "\n".join(lines) + "\n"
+        for limits in (None, DEFAULT_LIMITS):
+            got, ref = [], []
+            for fast, out in ((True, got), (False, ref)):
+                r = RecordingReader(io.BytesIO(text.encode()), name="x.csv", limits=limits, fast_path=fast)
+                try:
+                    out.extend(r)
+                except Exception as e:  # noqa: BLE001 - the same error, at the same line, both ways
+                    out.append(f"{type(e).__name__}: {e}")
+                out.append(r.stats)
+            assert len(got) == len(ref) > 500 and got[-2].startswith("RecordingError: x.csv:")
+            for a, b in zip(got, ref):
+                if not hasattr(a, "t_s"):
+                    assert a == b
+                    continue
+                assert (a.t_s, a.temp_C, a.device_time, a.source) == (b.t_s, b.temp_C, b.device_time, b.source)
+                for name in ("gyro_rad_s", "accel_m_s2", "mag_uT"):
+                    va, vb = getattr(a, name), getattr(b, name)
+                    assert (va is None) == (vb is None)
+                    if va is not None:
+                        np.testing.assert_array_equal(va, vb)
