@@ -26,6 +26,12 @@ def _fmt(v: float) -> str:
     return f"{v:.9g}"
 
 
+# one row as one %-format: the same text as csv.writer of the _fmt cells (numbers need no
+# quoting), in one call instead of fourteen
+_ROW = ",".join(["%.9g"] * 9 + ["%d", "%d"] + ["%.9g"] * 3) + "\n"
+_EMPTY_TAIL = "," * (len(OUTPUT_COLUMNS) - 1) + "\n"
+
+
 class ReplayCsvWriter:
     """A :class:`service.output.Sink` writing rows to an open text file (header first).
 
@@ -35,23 +41,21 @@ class ReplayCsvWriter:
 
     def __init__(self, f: TextIO):
         self._f = f
-        self._w = csv.writer(f, lineterminator="\n")
-        self._empty = [""] * (len(OUTPUT_COLUMNS) - 1)
-        self._w.writerow(OUTPUT_COLUMNS)
+        self._write = f.write
+        csv.writer(f, lineterminator="\n").writerow(OUTPUT_COLUMNS)
         self.rows = 0
 
     def write(self, record: OutputRecord) -> None:
         out = record.out
         self.rows += 1
         if out is None:
-            self._w.writerow([_fmt(record.t_s)] + self._empty)
+            self._write(_fmt(record.t_s) + _EMPTY_TAIL)
             return
         heading = record.heading_true_deg if record.heading_true_deg is not None else record.heading_mag_deg
-        q = record.quat_wxyz
-        sg = out.attitude_sigma_deg
-        self._w.writerow([_fmt(record.t_s), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(record.yaw_deg),
-                          _fmt(record.pitch_deg), _fmt(record.roll_deg), _fmt(heading), int(out.calibration.status),
-                          int(out.mag_disturbed), _fmt(sg[0]), _fmt(sg[1]), _fmt(sg[2])])
+        qw, qx, qy, qz = (float(c) for c in record.quat_wxyz)
+        sn, se, sd = (float(c) for c in out.attitude_sigma_deg)
+        self._write(_ROW % (record.t_s, qw, qx, qy, qz, record.yaw_deg, record.pitch_deg, record.roll_deg, heading,
+                            int(out.calibration.status), int(out.mag_disturbed), sn, se, sd))
 
     def close(self) -> None:
         self._f.flush()

@@ -156,6 +156,46 @@ def test_replay_writer_formats_the_record():
     assert w.rows == 2
 
 
+
+def test_replay_writer_rows_are_csv_writer_rows_of_the_nine_digit_cells():
+    """The writer formats a row in one %-format; the text is csv.writer's of each cell
+    formatted with 9 significant digits, for attitudes, sigmas and times of every size
+    (NaN, infinities, -0 and subnormals included) and for rows before initialisation."""
+    import io
+    import random
+
+    def fmt(v):
+        return f"{v:.9g}"
+
+    rng = random.Random(13)
+    special = [float("nan"), float("inf"), -float("inf"), -0.0, 5e-324, 1e-5, 123456789.5, 1e300]
+    buf, ref = io.StringIO(), io.StringIO()
+    w, ref_w = ReplayCsvWriter(buf), csv.writer(ref, lineterminator="\n")
+    ref_w.writerow(OUTPUT_COLUMNS)
+    pipe = OutputPipeline("r")
+    for k in range(300):
+        t = rng.choice(special) if k % 50 == 7 else rng.uniform(0, 1e5)
+        if k % 9 == 0:
+            rec = pipe.step(_sample(t), None)
+            ref_w.writerow([fmt(t)] + [""] * (len(OUTPUT_COLUMNS) - 1))
+        else:
+            out = _output(euler_deg_to_quat(rng.uniform(-180, 180), rng.uniform(-89, 89), rng.uniform(-180, 180)),
+                          t=t, status=rng.choice(list(CalStatus)), mag_disturbed=rng.random() < 0.3,
+                          declination=rng.choice([None, 3.5]))
+            sig = np.array([rng.choice(special) if k % 13 == 0 else rng.uniform(0, 10) ** rng.randint(-3, 3)
+                            for _ in range(3)])
+            object.__setattr__(out, "attitude_sigma_deg", sig)
+            rec = pipe.step(_sample(t), out)
+            heading = rec.heading_true_deg if rec.heading_true_deg is not None else rec.heading_mag_deg
+            q = rec.quat_wxyz
+            ref_w.writerow([fmt(t), fmt(q[0]), fmt(q[1]), fmt(q[2]), fmt(q[3]), fmt(rec.yaw_deg), fmt(rec.pitch_deg),
+                            fmt(rec.roll_deg), fmt(heading), int(out.calibration.status), int(out.mag_disturbed),
+                            fmt(sig[0]), fmt(sig[1]), fmt(sig[2])])
+        w.write(rec)
+    w.close()
+    assert buf.getvalue() == ref.getvalue()
+    assert w.rows == 300
+
 def test_the_three_sinks_implement_the_protocol(tmp_path):
     import io
 
