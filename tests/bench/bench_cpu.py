@@ -166,8 +166,13 @@ def _status_all(sess, n: int, timeout_s: float = 2.0) -> dict[str, dict]:
     return got
 
 
-def _drops(statuses: dict[str, dict]) -> int:
-    return sum(int(v or 0) for st in statuses.values() for v in (st.get("drops") or {}).values())
+def _drops(statuses: dict[str, dict]) -> dict[str, int]:
+    """Every ``status.drops`` counter, summed over the devices."""
+    out: dict[str, int] = {}
+    for st in statuses.values():
+        for k, v in (st.get("drops") or {}).items():
+            out[k] = out.get(k, 0) + int(v or 0)
+    return out
 
 
 def run_daemon(urls: list[str], seconds: float, warmup_s: float, tmp: Path) -> dict:
@@ -227,15 +232,18 @@ def run_daemon(urls: list[str], seconds: float, warmup_s: float, tmp: Path) -> d
         gaps, received = sub.gaps, sub.received
     cpu = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
     wall = t1 - t0
+    d0, d1 = _drops(st0), _drops(st1)
     return {
         "devices": len(urls), "wall_s": wall, "cpu_s": cpu, "samples": samples,
         "rate_hz": samples / wall / len(urls), "core_pct": None if cpu is None else 100.0 * cpu / wall,
         "us_per_sample": None if cpu is None or not samples else cpu / samples * 1e6,
-        "received": received, "gaps": gaps, "drops": _drops(st1) - _drops(st0),
+        "received": received, "gaps": gaps,
+        "drops_by_kind": {k: v - d0.get(k, 0) for k, v in d1.items() if v - d0.get(k, 0)},
         "p50_ms": percentile(lats_ms, 50) if lats_ms else None,
         "p99_ms": percentile(lats_ms, 99) if lats_ms else None,
         "max_ms": lats_ms[-1] if lats_ms else None,
         "command": shlex.join(cmd),
+        "load_avg": os.getloadavg()[0],
     }
 
 
@@ -355,12 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ndaemon: {rows[0][1]['command'].split(' --config')[0]} --config GENERATED.toml; subscriber on "
           f"ahrs/*/attitude in this process; fake devices: python -m service.sim_device_cli --binary --rate 800\n")
     print("| run | samples/s per device | ahrsd % of a core | CPU us per sample | / Madgwick | latency p50 / p99 / max ms "
-          "| attitude received | drops (status) | seq gaps |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| attitude received | drops (status) | seq gaps | load avg (1 min) at end |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, r in rows:
         print(f"| {name} | {r['rate_hz']:.0f} | {_f(r['core_pct'], '.1f')} | {_f(r['us_per_sample'], '.0f')} | "
               f"{ratio(r['us_per_sample'])} | {_f(r['p50_ms'], '.2f')} / {_f(r['p99_ms'], '.2f')} / "
-              f"{_f(r['max_ms'], '.1f')} | {r['received']} | {r['drops']} | {r['gaps']} |")
+              f"{_f(r['max_ms'], '.1f')} | {r['received']} | {sum(r['drops_by_kind'].values())} | {r['gaps']} |"
+              f" {r['load_avg']:.1f} |")
+        if r["drops_by_kind"]:
+            print(f"|   drops by kind: {r['drops_by_kind']} |")
     print(f"\n(e) ahrs-replay ({rp['command']}, 200 Hz mixed, {rp['n']} samples): {rp['us_per_sample']:.0f} us CPU per "
           f"sample ({ratio(rp['us_per_sample'])} Madgwick), {rp['samples_per_s']:.0f} samples/s = "
           f"{rp['x_realtime']:.1f}x real time with start-up ({rp['wall_s']:.2f} s wall); "

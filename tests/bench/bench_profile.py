@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=800.0)
     ap.add_argument("--device", choices=("vn100", "sim"), default="vn100")
+    ap.add_argument("--save", type=Path, help="keep the merged profile here (pstats format)")
     args = ap.parse_args(argv)
     print(header(f"ahrsd under cProfile: {args.device} at {args.rate:g} Hz for {args.seconds:g} s"))
     with tempfile.TemporaryDirectory(prefix="ahrs-profile-") as tmp_s:
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             print("the daemon wrote no profile; its log:\n" + log_path.read_text()[-3000:])
             return 1
         st = pstats.Stats(str(prof))
+        if args.save is not None:
+            st.dump_stats(str(args.save))
         steps = 0
         shares: dict[str, float] = {}
         total = 0.0
