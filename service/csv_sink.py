@@ -12,9 +12,10 @@ significant digits.
 from __future__ import annotations
 
 import csv
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
-from service.output import OutputRecord
+if TYPE_CHECKING:  # (imported by ahrs-replay before the arguments are parsed: kept light)
+    from service.output import OutputRecord
 
 __all__ = ["OUTPUT_COLUMNS", "ReplayCsvWriter"]
 

@@ -48,22 +48,18 @@ import datetime as dt
 import os
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ahrs.field import wmm_reference
-from ahrs.filter import AhrsFilter
 from ahrs.profiles import DEFAULT_PROFILE, PROFILES, get_profile, parse_setting, profile_settings
 from ahrs.types import FilterSettings, Location
-from calib.atomicfile import atomic_text_writer, same_file
-from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
-from calib.sensor_model import ImuCalibration
-from drivers.base import DEFAULT_LIMITS
-from drivers.recording import RecordingError, RecordingReader
-from service.config import ConfigError, DeviceConfig, load_config
-from service.csv_sink import OUTPUT_COLUMNS, ReplayCsvWriter
-from service.edge import EdgeCorrection
-from service.output import Mounting, OutputPipeline
-from service.ros2_bag import BagError, BagSampleReader, BagWriter, RecordBagSink, is_bag_output, is_bag_path
+from service.csv_sink import OUTPUT_COLUMNS
+
+if TYPE_CHECKING:
+    from service.config import DeviceConfig
+
+# The filter, the calibration files, the config loader, the readers and the writers are
+# imported once the arguments are parsed, in the functions that use them: --help,
+# --list-profiles and a usage error answer without them (about half of the start-up).
 
 __all__ = ["OUTPUT_COLUMNS", "ReplaySetup", "build_parser", "resolve_setup", "replay", "main"]
 
@@ -136,6 +132,8 @@ def _parse_location(text: str, date: str | None) -> Location:
 
 def _covered(loc: Location) -> Location:
     """``loc``, if the World Magnetic Model covers its date (the model says which dates)."""
+    from ahrs.field import wmm_reference
+
     try:
         wmm_reference(loc)
     except ValueError as e:
@@ -146,6 +144,8 @@ def _covered(loc: Location) -> Location:
 def check_paths(args: argparse.Namespace) -> None:
     """Refuse, before anything is written, an output that would overwrite the input (or
     the other output) and an output whose directory does not exist."""
+    from calib.atomicfile import same_file
+
     outs = [("-o", args.output)] + ([("--calibration-out", args.calibration_out)] if args.calibration_out else [])
     for flag, path in outs:
         if same_file(path, args.input):
@@ -179,6 +179,8 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
 
     Raises ConfigError for a bad config file and _UsageError for bad arguments.
     """
+    from service.config import load_config
+
     device = None
     source = None
     state_dir = None
@@ -234,6 +236,17 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
 
 def replay(args: argparse.Namespace) -> int:
     """Run one replay from parsed arguments (errors as exceptions; :func:`main` maps them)."""
+    from ahrs.filter import AhrsFilter
+    from calib.atomicfile import atomic_text_writer
+    from calib.persistence import CalibrationFileError, CalibrationRecord, check_usable, load_calibration, save_calibration
+    from calib.sensor_model import ImuCalibration
+    from drivers.base import DEFAULT_LIMITS
+    from drivers.recording import RecordingReader
+    from service.csv_sink import ReplayCsvWriter
+    from service.edge import EdgeCorrection
+    from service.output import Mounting, OutputPipeline
+    from service.ros2_bag import BagSampleReader, BagWriter, RecordBagSink, is_bag_output, is_bag_path
+
     check_paths(args)
     setup = resolve_setup(args)
     print(f"ahrs-replay: {setup.describe()}", file=sys.stderr)
@@ -369,6 +382,14 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.input is None or args.output is None:
             raise _UsageError("INPUT and -o OUTPUT are required")
+    except _UsageError as e:
+        print(f"ahrs-replay: {e}", file=sys.stderr)
+        return 2
+    from drivers.recording import RecordingError
+    from service.config import ConfigError
+    from service.ros2_bag import BagError
+
+    try:
         return replay(args)
     except (_UsageError, ConfigError, RecordingError, BagError, OSError) as e:
         print(f"ahrs-replay: {e}", file=sys.stderr)
