@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Iterable
 import numpy as np
 
 from drivers.flow import DropOldestQueue, QueueClosed
-from drivers.sample import Sample, TimeFlags
+from drivers.sample import NO_TIME_FLAGS, Sample, TimeFlags
 
 if TYPE_CHECKING:
     from calib.model import HardSoftIron
@@ -294,7 +294,7 @@ class Drops:
 # -- timestamps -------------------------------------------------------------------------
 _MIN_STEP_S = 1e-6
 HOST_JITTER_S = 0.05  # arrival-time jitter tolerated before a host-timed step counts as a gap
-_NO_FLAGS = TimeFlags()
+_NO_FLAGS = NO_TIME_FLAGS
 _FLAGS = {
     (g, d, b): TimeFlags(gap=g, duplicate=d, backwards=b)
     for g in (False, True)

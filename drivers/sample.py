@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Sample", "TimeFlags"]
+__all__ = ["Sample", "TimeFlags", "NO_TIME_FLAGS"]
 
 
 @dataclass(frozen=True)
@@ -16,6 +16,11 @@ class TimeFlags:
     gap: bool = False  # time since the previous sample well above the nominal period
     duplicate: bool = False  # same timestamp as the previous sample
     backwards: bool = False  # earlier than the previous sample
+
+
+#: Nothing noticed: the one instance every sample without a flag shares (frozen; a new
+#: one per sample cost a call each).
+NO_TIME_FLAGS = TimeFlags()
 
 
 @dataclass(frozen=True)
@@ -47,4 +52,4 @@ class Sample:
     device_time: bool = False
     source: str = ""
     quat_device: np.ndarray | None = None
-    time_flags: TimeFlags = field(default_factory=TimeFlags)
+    time_flags: TimeFlags = NO_TIME_FLAGS

@@ -241,13 +241,16 @@ class SerialDevice(Device):
         n_host = sum(1 for s in samples if not s.device_time)
         host_t = iter(self._timeline.host_times(n_host, t_arrival)) if n_host else None
         out = []
+        check = self._timeline.check
+        counters = self._counters
         for s in samples:
             t = s.t_s if s.device_time else next(host_t)  # type: ignore[arg-type]
-            flags = self._timeline.check(t, host_time=not s.device_time)
-            count_flags(self._counters, flags)
+            flags = check(t, host_time=not s.device_time)
+            count_flags(counters, flags)
             # a device-time sample with nothing flagged is kept as it is (replace() costs
             # more than the rest of this loop)
-            out.append(s if t == s.t_s and flags == s.time_flags else dataclasses.replace(s, t_s=t, time_flags=flags))
+            same = t == s.t_s and (flags is s.time_flags or flags == s.time_flags)
+            out.append(s if same else dataclasses.replace(s, t_s=t, time_flags=flags))
         self._counters.inc("samples", len(out))
         self._queue.put_many(out)
 

@@ -314,6 +314,7 @@ class BinaryDecoder:
         i = 0
         n = len(buf)
         skipped = 0
+        packets = 0  # counted once per feed (a lock each)
         while i < n:
             m = _SCAN.search(buf, i)
             if m is None:
@@ -378,7 +379,7 @@ class BinaryDecoder:
                 i = k + 1
                 continue
             self._hdr = hc  # a header is kept once a packet of it has passed its CRC
-            c.inc("packets")
+            packets += 1
             try:
                 if t_arrival is None:
                     t_arrival = time.monotonic()
@@ -386,6 +387,8 @@ class BinaryDecoder:
             except ParseError as e:
                 self._drops.parse_error(e, bytes(buf[k : k + total]))
             i = k + total
+        if packets:
+            c.inc("packets", packets)
         if skipped:
             c.inc("resync_bytes", skipped)
         del buf[:i]

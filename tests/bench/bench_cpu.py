@@ -129,8 +129,17 @@ def madgwick_cost(venv: Path, tmp: Path) -> dict | None:
 
 
 # -- (b, c, d) the daemon -----------------------------------------------------------------------
+class _Stamp(msgspec.Struct):
+    """What the subscriber reads of an attitude message (the rest is skipped unread)."""
+
+    seq: int
+    host_mono_s: float
+
+
 class _Subscriber:
-    """Attitude latency and sequence gaps per device, recorded while ``recording`` is set."""
+    """Attitude latency and sequence gaps per device, recorded while ``recording`` is set
+    (the JSON decoded into :class:`_Stamp` only: the subscriber stays light beside the
+    daemon on a 2-core machine)."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -139,22 +148,27 @@ class _Subscriber:
         self.last_seq: dict[str, int] = {}
         self.gaps = 0
         self.received = 0
-        self._json = msgspec.json.Decoder()
+        self._json = msgspec.json.Decoder(_Stamp)
 
     def __call__(self, s) -> None:
         now = time.monotonic()
         raw = s.payload.to_bytes()
-        d = decode_binary(raw) if is_binary(raw) else self._json.decode(raw)
+        if is_binary(raw):
+            d = decode_binary(raw)
+            seq, stamp = d["seq"], d["host_mono_s"]
+        else:
+            d = self._json.decode(raw)
+            seq, stamp = d.seq, d.host_mono_s
         dev = str(s.key_expr).split("/")[1]
         with self.lock:
             prev = self.last_seq.get(dev)
-            self.last_seq[dev] = d["seq"]
+            self.last_seq[dev] = seq
             if not self.recording.is_set():
                 return
-            if prev is not None and d["seq"] != prev + 1:
-                self.gaps += max(0, d["seq"] - prev - 1)
+            if prev is not None and seq != prev + 1:
+                self.gaps += max(0, seq - prev - 1)
             self.received += 1
-            self.lat_s.append(now - d["host_mono_s"])
+            self.lat_s.append(now - stamp)
 
 
 def _status_all(sess, n: int, timeout_s: float = 2.0) -> dict[str, dict]:
