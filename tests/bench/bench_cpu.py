@@ -32,6 +32,15 @@ Everything in one run, so that the ratios compare figures taken under the same l
     difference of the two runs' CPU times (the start-up cancels), its ratio to (a); the
     long run's speed (recording seconds per wall second, start-up included); and the wall
     time of ``--help`` (start-up), best of 3.
+(f) with ``--instructions TREE ...`` (valgrind on PATH): instructions per sample, counted by
+    cachegrind (repeatable whatever the load, unlike (a)-(e)), of the daemon's per-sample
+    code of each source tree, on one thread: a fake VN-100's binary stream at 800 Hz
+    (``--instr-samples`` packets, in 5 ms bursts as the fake writes them) through the
+    serial device's ``_handle`` (protocol, time line, sample queue), the edge correction,
+    the filter, the output record, the Zenoh channel's write and its publisher's
+    ``_handle`` (attitude payload, JSON, put on a real session): total, and the filter's
+    own ``step`` alone on the same samples (so the rest is what surrounds the filter).
+    The threads' hand-offs are not in it (one thread).
 """
 
 from __future__ import annotations
@@ -55,9 +64,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from metrics import header, percentile  # noqa: E402
 
 import msgspec  # noqa: E402
+import zenoh  # noqa: E402
 
 from service.payloads import decode_binary, is_binary  # noqa: E402
-from service.testing import client_session, free_port, query_json  # noqa: E402
+from service.testing import client_session, free_port  # noqa: E402
 
 DEFAULT_SIM_URL = "sim://?rate=200&seed=1&scenario=mixed&realtime=1"  # service/default.toml
 VN_RATE_HZ = 800.0
@@ -172,11 +182,16 @@ class _Subscriber:
 
 
 def _status_all(sess, n: int, timeout_s: float = 2.0) -> dict[str, dict]:
+    """Every device's ``status`` (the ok replies; a query that timed out is asked again)."""
     got: dict[str, dict] = {}
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + 20.0
     while len(got) < n and time.monotonic() < deadline:
-        for st in query_json(sess, "ahrs/*/status", timeout_s=timeout_s):
-            got[st["device"]] = st
+        for r in sess.get("ahrs/*/status", timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is not None:
+                st = json.loads(r.ok.payload.to_bytes())
+                got[st["device"]] = st
+        if len(got) < n:
+            time.sleep(0.1)
     return got
 
 
@@ -333,6 +348,154 @@ def replay_cost(seconds: float, tmp: Path) -> dict:
             "command": shlex.join(base + [long_.name, "-o", "out.csv"])}
 
 
+# -- (f) instructions per sample under cachegrind -----------------------------------------------
+# Runs inside valgrind with the tree first on sys.path; the byte stream comes from this tree.
+_INSTR_HARNESS = textwrap.dedent("""
+    import sys, types
+    sys.path.insert(0, sys.argv[1])
+    import logging
+    import zenoh
+    from drivers.base import Counters, BASE_COUNTERS, Drops, RateLimitedLog, SampleQueue, Timeline
+    from drivers.serial_device import SerialDevice, ProtocolContext, SERIAL_COUNTERS
+    from drivers.vn100 import Vn100Protocol
+    from ahrs.filter import AhrsFilter
+    from service.edge import EdgeCorrection
+    from service.output import OutputPipeline
+    from service.zenoh_io import DeviceChannel
+    bursts = open(sys.argv[2], "rb").read().split(b"--BURST--")
+    n_bursts, mode, n_step = int(sys.argv[3]), sys.argv[4], int(sys.argv[5])
+    proto = Vn100Protocol(binary=True)
+    dev = object.__new__(SerialDevice)  # the real _handle on a device without a port or thread
+    dev.protocol = proto
+    dev.name = "vn100-binary bench"
+    dev._counters = Counters((*BASE_COUNTERS, *SERIAL_COUNTERS, *(c for c in proto.counters
+                              if c not in BASE_COUNTERS + SERIAL_COUNTERS)))
+    dev._queue = SampleQueue(dev._counters)
+    dev._timeline = Timeline(800.0)
+    dev._rlog = RateLimitedLog(logging.getLogger("bench"))
+    dev._drops = Drops(dev._counters, dev._rlog, dev.name)
+    proto.attach(ProtocolContext(dev.name, dev._counters, dev._drops, dev._rlog, lambda b: None, lambda: False))
+    f = AhrsFilter()
+    edge = EdgeCorrection()
+    pipe = OutputPipeline("imu0")
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    sess = zenoh.open(conf)
+    ch = DeviceChannel(sess, "imu0", "ahrs/imu0", binary=False, queue_size=4096, publish_imu=False,
+                       status_fn=dict, calibration_fn=dict, config_fn=dict, command_fn=lambda *a: None)
+    ch._stop.set()
+    ch.queue.put_priority(("stop", 0.0))
+    ch._thread.join(5.0)  # the publisher thread is gone: its _handle runs here, on this thread
+    many = getattr(ch, "write_many", None)
+    n = 0
+    if mode == "filter":  # every burst decoded first, the filter stepped over n_step of them
+        batches = []
+        for k in range(n_bursts):
+            dev._handle(bursts[k % len(bursts)], 1.0 + 0.005 * k)
+            batches.append(dev._queue.get(0.0))
+        for batch in batches[:n_step]:
+            for s in batch:
+                f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+        n_bursts = 0
+    for k in range(n_bursts):
+        dev._handle(bursts[k % len(bursts)], 1.0 + 0.005 * k)
+        batch = dev._queue.get(0.0)
+        recs = []
+        for s in batch:
+            s = edge.apply(s)
+            out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT, s.temp_C)
+            recs.append(pipe.step(s, out, 2.0, 3.0))
+        if many is not None:
+            many(recs)
+        else:
+            for r in recs:
+                ch.write(r)
+        while True:
+            item = ch.queue.get(0.0)
+            if item is None:
+                break
+            ch._handle(*item)
+        n += len(batch)
+    if n != 4 * n_bursts:
+        raise SystemExit(f"only {n} of {4 * n_bursts} samples went through")
+    sess.close()
+""")
+
+
+def fake_stream(path: Path, bursts: int) -> None:
+    """A fake VN-100's binary output (its ``imu`` preset) at 800 Hz: ``bursts`` bursts of 4
+    packets (the 5 ms the fake writes at once), separated by a marker."""
+    import numpy as np
+
+    from drivers.units import GAUSS_TO_UT
+    from drivers.vn100_binary import encode_packet
+
+    ch = Simulator_chunk(4 * bursts)
+    out = []
+    mag = None
+    for k in range(4 * bursts):
+        m = ch.mag_uT[k]
+        mag = m if not np.isnan(m[0]) else mag
+        out.append(encode_packet({(0, 0): (int(round(k * 1e9 / 800.0)),), (2, 1): tuple((mag / GAUSS_TO_UT).tolist()),
+                                  (2, 2): tuple(ch.accel_m_s2[k].tolist()), (2, 3): tuple(ch.gyro_rad_s[k].tolist()),
+                                  (2, 4): (float(ch.temp_C[k]),), (2, 5): (101.325,)}))
+    path.write_bytes(b"--BURST--".join(b"".join(out[i:i + 4]) for i in range(0, len(out), 4)))
+
+
+def Simulator_chunk(n: int):
+    from drivers.sim import SimSettings, Simulator
+
+    return Simulator(SimSettings(scenario="tumble", seed=1, rate_hz=VN_RATE_HZ)).generate(n)
+
+
+def _instructions(tree: str, harness: Path, data: Path, bursts: int, mode: str, steps: int) -> int:
+    import re
+
+    with tempfile.TemporaryDirectory() as t:
+        r = subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={t}/cg.out",
+                            sys.executable, str(harness), tree, str(data), str(bursts), mode, str(steps)],
+                           capture_output=True, text=True,
+                           env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0", PYTHONPATH=tree))
+    m = re.search(r"I\s+refs:\s+([\d,]+)", r.stderr)
+    if r.returncode != 0 or m is None:
+        raise RuntimeError(f"cachegrind run failed ({tree}, {mode}):\n{r.stderr[-2000:]}")
+    return int(m.group(1).replace(",", ""))
+
+
+def instructions(trees: list[str], samples: int, tmp: Path) -> list[dict]:
+    import shutil
+
+    if shutil.which("valgrind") is None:
+        print("(f) SKIPPED: valgrind is not on PATH")
+        return []
+    bursts = max(1, samples // 4)
+    data, harness = tmp / "vn100_stream.bin", tmp / "instr_harness.py"
+    fake_stream(data, bursts)
+    harness.write_text(_INSTR_HARNESS)
+    rows = []
+    for tree in trees:
+        r = {"tree": tree}
+        # all: I(everything over the bursts) - I(nothing); filter: I(decode all, step all) -
+        # I(decode all, step none)
+        r["all"] = (_instructions(tree, harness, data, bursts, "all", 0)
+                    - _instructions(tree, harness, data, 0, "all", 0)) / (4 * bursts)
+        r["filter"] = (_instructions(tree, harness, data, bursts, "filter", bursts)
+                       - _instructions(tree, harness, data, bursts, "filter", 0)) / (4 * bursts)
+        rows.append(r)
+        print(f"(f) {tree}: {r['all']:.0f} instructions per sample, the filter's step {r['filter']:.0f}", flush=True)
+    return rows
+
+
+def _print_instructions(rows: list[dict]) -> None:
+    if not rows:
+        return
+    print("\n(f) instructions per sample (cachegrind, one thread: serial _handle + edge + filter + record + Zenoh "
+          "channel write and publish)\n\n| tree | total | filter step | the rest |\n|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['tree']} | {r['all']:.0f} | {r['filter']:.0f} | {r['all'] - r['filter']:.0f} |")
+
+
 # -- main ---------------------------------------------------------------------------------------
 def _f(x, spec: str) -> str:
     return "-" if x is None else format(x, spec)
@@ -346,7 +509,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--replay-s", type=float, default=60.0, help="recording length for (e), s (default 60)")
     ap.add_argument("--madgwick-venv", type=Path, default=Path.home() / ".cache" / "ahrs-bench" / "madgwick-venv")
     ap.add_argument("--no-madgwick", action="store_true", help="skip (a)")
+    ap.add_argument("--instructions", nargs="+", metavar="TREE", help="(f): count instructions per sample of these "
+                                                                       "source trees (e.g. . /tmp/base)")
+    ap.add_argument("--instr-samples", type=int, default=4000, help="samples for (f) (default 4000)")
+    ap.add_argument("--only-instructions", action="store_true", help="run (f) only")
     args = ap.parse_args(argv)
+    if args.only_instructions:
+        if not args.instructions:
+            ap.error("--only-instructions needs --instructions TREE ...")
+        print(header("Instructions per sample of ahrsd's per-sample code (cachegrind), fake VN-100 stream at 800 Hz"))
+        with tempfile.TemporaryDirectory(prefix="ahrs-bench-cpu-") as d:
+            _print_instructions(instructions([str(Path(t).resolve()) for t in args.instructions], args.instr_samples,
+                                             Path(d)))
+        return 0
     print(header(f"CPU per sample: ahrsd (fake VN-100 at {VN_RATE_HZ:g} Hz x1, x{args.devices}; sim:// 200 Hz), "
                  f"ahrs-replay, against a Madgwick MARG update; {args.seconds:g} s per daemon run"))
     print(f"load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
@@ -374,6 +549,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("default sim://, 200 Hz real time", r))
         print(f"(d) done: {r['core_pct']:.1f} % of a core", flush=True)
         rp = replay_cost(args.replay_s, tmp)
+        instr = (instructions([str(Path(t).resolve()) for t in args.instructions], args.instr_samples, tmp)
+                 if args.instructions else [])
     print(f"\ndaemon: {rows[0][1]['command'].split(' --config')[0]} --config GENERATED.toml; subscriber on "
           f"ahrs/*/attitude in this process; fake devices: python -m service.sim_device_cli --binary --rate 800\n")
     print("| run | samples/s per device | ahrsd % of a core | CPU us per sample | / Madgwick | latency p50 / p99 / max ms "
@@ -392,6 +569,7 @@ def main(argv: list[str] | None = None) -> int:
           f"--help start-up {rp['help_wall_s']:.2f} s")
     if m_us is not None:
         print(f"Madgwick MARG update: {m_us:.1f} us per call")
+    _print_instructions(instr)
     print("\ntargets: VN-100 x1 and xN: CPU per sample <= 0.5x Madgwick, p99 <= 3 ms, no drops; sim:// 200 Hz <= 5 % "
           "of a core; ahrs-replay <= 0.5x Madgwick per sample, >= 50x real time, start-up <= 0.5 s")
     return 0
