@@ -84,6 +84,7 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
 
 
 Item = tuple[str, Any]  # (kind, payload) on the publisher queue
+PUBLISH_BATCH = 64  # most items the publisher thread takes from its queue at once
 
 
 class _KindCounter:
@@ -264,10 +265,11 @@ class DeviceChannel:
         table[kind] = table.get(kind, 0) + 1
 
     def _run(self) -> None:
-        # every item waiting at once (priority lane first, as one get() after another
-        # would give them): one lock and one wake-up per batch the device thread put
+        # the items waiting, up to PUBLISH_BATCH at once (priority lane first, as one get()
+        # after another would give them): one lock and one wake-up per batch the device
+        # thread put; a status put meanwhile waits at most one such batch
         while True:
-            items = self.queue.get_many(0.2)
+            items = self.queue.get_many(0.2, PUBLISH_BATCH)
             if not items:
                 if self._stop.is_set():
                     return

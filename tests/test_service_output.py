@@ -219,6 +219,76 @@ def test_the_three_sinks_implement_the_protocol(tmp_path):
         sess.close()
 
 
+
+def test_a_batch_written_at_once_publishes_what_record_by_record_writes_publish():
+    """DeviceChannel.write_many (the daemon's one call per read batch) and write (one call
+    per record) put the same messages on Zenoh, in the same order, with the same payloads:
+    attitude decimated to 50 Hz on sample time (over a gap and a time reset) and imu for
+    every record, received by a real subscriber on 127.0.0.1."""
+    import random
+
+    import zenoh
+
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    sess = zenoh.open(conf)
+    got: dict[str, list] = {"one": [], "many": []}
+    lock = threading.Lock()
+
+    def on_sample(s):
+        prefix, kind = str(s.key_expr).split("/")[1:3]
+        with lock:
+            got[prefix].append((kind, s.payload.to_bytes()))
+
+    times = [0.005 * k for k in range(400)] + [2.0 + 0.005 * k for k in range(500, 700)] + \
+            [0.005 * k for k in range(200)]  # a gap, then the time starts again
+    pipe = OutputPipeline("imu0")
+    recs = [pipe.step(_sample(t), None if k < 5 else _output(euler_deg_to_quat(k * 0.7, 0.0, 0.0), t=t), 1.0 + t,
+                      2.0 + t) for k, t in enumerate(times)]
+    client = client_session(port)
+    try:
+        sub = client.declare_subscriber("ahrs/**", on_sample)
+        chans = {name: DeviceChannel(sess, "imu0", f"ahrs/{name}", binary=False, queue_size=4096, publish_imu=True,
+                                     status_fn=dict, calibration_fn=dict, config_fn=dict, command_fn=lambda *a: None,
+                                     attitude_rate_hz=50.0) for name in ("one", "many")}
+        time.sleep(0.5)  # the subscriber known to the publishers
+        rng = random.Random(13)
+        for name in ("one", "many"):  # one channel after the other, paced: nothing dropped on the way
+            k = 0
+            while k < len(recs):
+                n = rng.randint(1, 9)
+                if name == "one":
+                    for r in recs[k:k + n]:
+                        chans[name].write(r)
+                else:
+                    chans[name].write_many(recs[k:k + n])
+                k += n
+                time.sleep(0.002)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                with lock:
+                    if len(got[name]) >= len(got["one"]) > len(recs):
+                        break
+                time.sleep(0.05)
+        time.sleep(0.3)
+        for ch in chans.values():
+            ch.close()
+        sub.undeclare()
+    finally:
+        client.close()
+        sess.close()
+    with lock:
+        one, many = list(got["one"]), list(got["many"])
+    for kind in ("attitude", "imu"):  # (each key's messages in order; the two keys interleave freely)
+        a, b = [p for k, p in one if k == kind], [p for k, p in many if k == kind]
+        assert a == b, kind
+    n_att = sum(1 for kind, _ in one if kind == "attitude")
+    assert sum(1 for kind, _ in one if kind == "imu") == len(recs)
+    assert 100 < n_att < len(recs) // 3  # decimated: 50 Hz of 200 Hz records, after the first five
+
 # -- end to end: the same body attitude in Zenoh, Rerun and ahrs-replay ------------------------
 def _rrd_rows(path) -> dict[str, list[tuple[float, dict]]]:
     return read_rrd(path)[0]
