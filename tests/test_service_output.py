@@ -156,6 +156,46 @@ def test_replay_writer_formats_the_record():
     assert w.rows == 2
 
 
+
+def test_replay_writer_rows_are_csv_writer_rows_of_the_nine_digit_cells():
+    """The writer formats a row in one %-format; the text is csv.writer's of each cell
+    formatted with 9 significant digits, for attitudes, sigmas and times of every size
+    (NaN, infinities, -0 and subnormals included) and for rows before initialisation."""
+    import io
+    import random
+
+    def fmt(v):
+        return f"{v:.9g}"
+
+    rng = random.Random(13)
+    special = [float("nan"), float("inf"), -float("inf"), -0.0, 5e-324, 1e-5, 123456789.5, 1e300]
+    buf, ref = io.StringIO(), io.StringIO()
+    w, ref_w = ReplayCsvWriter(buf), csv.writer(ref, lineterminator="\n")
+    ref_w.writerow(OUTPUT_COLUMNS)
+    pipe = OutputPipeline("r")
+    for k in range(300):
+        t = rng.choice(special) if k % 50 == 7 else rng.uniform(0, 1e5)
+        if k % 9 == 0:
+            rec = pipe.step(_sample(t), None)
+            ref_w.writerow([fmt(t)] + [""] * (len(OUTPUT_COLUMNS) - 1))
+        else:
+            out = _output(euler_deg_to_quat(rng.uniform(-180, 180), rng.uniform(-89, 89), rng.uniform(-180, 180)),
+                          t=t, status=rng.choice(list(CalStatus)), mag_disturbed=rng.random() < 0.3,
+                          declination=rng.choice([None, 3.5]))
+            sig = np.array([rng.choice(special) if k % 13 == 0 else rng.uniform(0, 10) ** rng.randint(-3, 3)
+                            for _ in range(3)])
+            object.__setattr__(out, "attitude_sigma_deg", sig)
+            rec = pipe.step(_sample(t), out)
+            heading = rec.heading_true_deg if rec.heading_true_deg is not None else rec.heading_mag_deg
+            q = rec.quat_wxyz
+            ref_w.writerow([fmt(t), fmt(q[0]), fmt(q[1]), fmt(q[2]), fmt(q[3]), fmt(rec.yaw_deg), fmt(rec.pitch_deg),
+                            fmt(rec.roll_deg), fmt(heading), int(out.calibration.status), int(out.mag_disturbed),
+                            fmt(sig[0]), fmt(sig[1]), fmt(sig[2])])
+        w.write(rec)
+    w.close()
+    assert buf.getvalue() == ref.getvalue()
+    assert w.rows == 300
+
 def test_the_three_sinks_implement_the_protocol(tmp_path):
     import io
 
@@ -178,6 +218,76 @@ def test_the_three_sinks_implement_the_protocol(tmp_path):
     finally:
         sess.close()
 
+
+
+def test_a_batch_written_at_once_publishes_what_record_by_record_writes_publish():
+    """DeviceChannel.write_many (the daemon's one call per read batch) and write (one call
+    per record) put the same messages on Zenoh, in the same order, with the same payloads:
+    attitude decimated to 50 Hz on sample time (over a gap and a time reset) and imu for
+    every record, received by a real subscriber on 127.0.0.1."""
+    import random
+
+    import zenoh
+
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    sess = zenoh.open(conf)
+    got: dict[str, list] = {"one": [], "many": []}
+    lock = threading.Lock()
+
+    def on_sample(s):
+        prefix, kind = str(s.key_expr).split("/")[1:3]
+        with lock:
+            got[prefix].append((kind, s.payload.to_bytes()))
+
+    times = [0.005 * k for k in range(400)] + [2.0 + 0.005 * k for k in range(500, 700)] + \
+            [0.005 * k for k in range(200)]  # a gap, then the time starts again
+    pipe = OutputPipeline("imu0")
+    recs = [pipe.step(_sample(t), None if k < 5 else _output(euler_deg_to_quat(k * 0.7, 0.0, 0.0), t=t), 1.0 + t,
+                      2.0 + t) for k, t in enumerate(times)]
+    client = client_session(port)
+    try:
+        sub = client.declare_subscriber("ahrs/**", on_sample)
+        chans = {name: DeviceChannel(sess, "imu0", f"ahrs/{name}", binary=False, queue_size=4096, publish_imu=True,
+                                     status_fn=dict, calibration_fn=dict, config_fn=dict, command_fn=lambda *a: None,
+                                     attitude_rate_hz=50.0) for name in ("one", "many")}
+        time.sleep(0.5)  # the subscriber known to the publishers
+        rng = random.Random(13)
+        for name in ("one", "many"):  # one channel after the other, paced: nothing dropped on the way
+            k = 0
+            while k < len(recs):
+                n = rng.randint(1, 9)
+                if name == "one":
+                    for r in recs[k:k + n]:
+                        chans[name].write(r)
+                else:
+                    chans[name].write_many(recs[k:k + n])
+                k += n
+                time.sleep(0.002)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                with lock:
+                    if len(got[name]) >= len(got["one"]) > len(recs):
+                        break
+                time.sleep(0.05)
+        time.sleep(0.3)
+        for ch in chans.values():
+            ch.close()
+        sub.undeclare()
+    finally:
+        client.close()
+        sess.close()
+    with lock:
+        one, many = list(got["one"]), list(got["many"])
+    for kind in ("attitude", "imu"):  # (each key's messages in order; the two keys interleave freely)
+        a, b = [p for k, p in one if k == kind], [p for k, p in many if k == kind]
+        assert a == b, kind
+    n_att = sum(1 for kind, _ in one if kind == "attitude")
+    assert sum(1 for kind, _ in one if kind == "imu") == len(recs)
+    assert 100 < n_att < len(recs) // 3  # decimated: 50 Hz of 200 Hz records, after the first five
 
 # -- end to end: the same body attitude in Zenoh, Rerun and ahrs-replay ------------------------
 def _rrd_rows(path) -> dict[str, list[tuple[float, dict]]]:
