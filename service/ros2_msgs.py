@@ -42,6 +42,8 @@ from __future__ import annotations
 import math
 import struct
 
+import numpy as np
+
 __all__ = [
     "IMU_TYPE",
     "MAG_TYPE",
@@ -56,6 +58,7 @@ __all__ = [
     "ImuPacker",
     "MagPacker",
     "StampMapper",
+    "RecordEncoder",
 ]
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
@@ -70,6 +73,7 @@ _RAD = math.pi / 180.0
 _NOT_PROVIDED = (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 _ZERO3 = (0.0, 0.0, 0.0)
 _ZERO9 = (0.0,) * 9
+_F64 = np.dtype(np.float64)
 
 
 def _floats(v) -> list:
@@ -257,8 +261,107 @@ class StampMapper:
         off, tp = self._offset, self._t_prev
         if off is None or tp is None or t <= tp or abs(d - off) > self.resync_s:
             off = d
-        else:
+        else:  # max(min(off + drift, d), off - dt / 2), written out (the same values, NaN included)
             dt = t - tp
-            off = max(min(off + self.drift_per_s * dt, d), off - 0.5 * dt)
+            up = off + self.drift_per_s * dt
+            if d < up:
+                up = d
+            down = off - 0.5 * dt
+            off = down if down > up else up
         self._offset, self._t_prev = off, t
         return t + off
+
+
+class RecordEncoder:
+    """The ROS 2 sink's per-sample path: ``Imu`` and ``MagneticField`` CDR bytes straight
+    from an :class:`service.output.OutputRecord`, stamped by a :class:`StampMapper`.
+
+    The bytes are those of :meth:`ImuPacker.pack` (the record's attitude, its sigma, its
+    ``gyro_rad_s`` and ``accel_m_s2``) and :meth:`MagPacker.pack` (its ``mag_uT``) at
+    ``stamps.stamp(t_s, host_unix_s)``, byte for byte (``tests/test_ros2_encoder.py``, on
+    random records, against those packers and the previous stamp mapping), in fewer steps:
+    one stamp and one (sec, nanosec) for both messages, Python floats, each message one
+    ``struct`` call.
+
+    When the record's mounting is the identity and the sample's vectors are float64 arrays
+    (what the drivers give), the body vectors are made here from the sample and the
+    filter's output rather than through the record's properties, with the same
+    floating-point operations: ``gyro - bias`` as three float subtractions, ``M = C (H -
+    b)`` as numpy's ``H - b`` and the same BLAS matrix-vector product (``ndarray.dot``:
+    what ``@`` calls for a matrix and a vector, at half the cost of the operator's dispatch;
+    scalar code does not reproduce BLAS's rounding). They are then not kept in the record:
+    a sink asking the record for them later computes them again.
+    Otherwise (a mounting, other arrays) the record's own vectors are taken.
+
+    Called from one thread; ``imu_packer`` may be replaced whole from another (one
+    attribute write: the gyro covariance once the sample interval is known).
+    """
+
+    __slots__ = ("imu_packer", "mag_packer", "stamps")
+
+    def __init__(self, imu_packer: ImuPacker, mag_packer: MagPacker, stamps: StampMapper | None = None):
+        if imu_packer.frame_id != mag_packer.frame_id:
+            raise ValueError(f"the Imu's frame id {imu_packer.frame_id!r} is not the MagneticField's "
+                             f"{mag_packer.frame_id!r}")
+        self.imu_packer = imu_packer
+        self.mag_packer = mag_packer
+        self.stamps = StampMapper() if stamps is None else stamps
+
+    def encode(self, rec, imu: bool = True, mag: bool = True) -> tuple[bytes | None, bytes | None]:
+        """``(Imu bytes, MagneticField bytes)`` of an initialised record (``rec.out`` set);
+        ``imu`` / ``mag`` False, or no magnetometer reading in the sample: None for it."""
+        stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
+        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec (of a float: round gives an int)
+        s, out = rec.sample, rec.out
+        try:
+            direct = rec._mounting.identity is True  # not public in service.output (yet)
+        except AttributeError:
+            direct = False
+        imu_b = mag_b = None
+        if imu:
+            p = self.imu_packer
+            fast = False
+            if direct:
+                gs, acc = s.gyro_rad_s, s.accel_m_s2
+                try:  # None or not an array: the record's vectors (float64: numpy's values, signs of zero)
+                    fast = gs.dtype is _F64 and acc.dtype is _F64
+                    bx, by, bz = out.gyro_bias_rad_s.tolist()
+                except AttributeError:
+                    fast = False
+            if fast:
+                gx, gy, gz = gs.tolist()
+                gx, gy, gz = gx - bx, gy - by, gz - bz  # the record's np.asarray(g) - np.asarray(bias)
+                ax, ay, az = acc.tolist()
+            else:
+                g, a = rec.gyro_rad_s, rec.accel_m_s2
+                q, sig = rec.quat_wxyz, out.attitude_sigma_deg
+                if g is None or a is None or q is None or sig is None:
+                    imu_b = p.pack(stamp, q, sig, g, a)
+                else:
+                    gx, gy, gz = _floats(g)
+                    ax, ay, az = _floats(a)
+            if imu_b is None:
+                w, x, y, z = _floats(rec.quat_wxyz)  # quat_ned_frd_to_enu_flu
+                qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
+                if qw < 0.0:
+                    qw, qx, qy, qz = -qw, -qx, -qy, -qz
+                sn, se, sd = _floats(out.attitude_sigma_deg)
+                imu_b = p._full.pack(CDR_LE_HEADER, sec, nsec, p._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
+                                     (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, p._gyro_cov, ax, -ay, -az,
+                                     p._accel_cov)
+        if mag:
+            H = s.mag_uT
+            if H is not None:
+                m = None
+                if direct:
+                    cal = out.calibration
+                    try:
+                        m = cal.C.dot(H - cal.b_uT)  # the record's mag_sensor_uT (see above)
+                    except (AttributeError, TypeError):  # not arrays: the record's, which makes them arrays
+                        m = None
+                if m is None:
+                    m = rec.mag_uT
+                mx, my, mz = _floats(m)
+                p = self.mag_packer
+                mag_b = p._full.pack(CDR_LE_HEADER, sec, nsec, p._tail, mx * 1e-6, -my * 1e-6, -mz * 1e-6, p._cov)
+        return imu_b, mag_b

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
+import struct
 import threading
 import time
 from typing import Any
@@ -33,7 +35,6 @@ import zenoh
 
 from ahrs.types import FilterSettings
 from drivers.base import RateLimitedLog
-from drivers.flow import DropOldestQueue
 from service.config import DeviceRos2Config, Ros2Config
 from service.output import OutputRecord
 from service.ros2_graph import (
@@ -55,7 +56,7 @@ from service.ros2_msgs import (
     MAG_TYPE_HASH,
     ImuPacker,
     MagPacker,
-    StampMapper,
+    RecordEncoder,
     dds_type_name,
 )
 
@@ -65,6 +66,8 @@ log = logging.getLogger("ahrsd.ros2")
 
 STALL_S = 1.0  # no record for this long: the device stopped streaming (as the worker's stall)
 RATE_SAMPLES = 50  # records over which the sample interval is measured for the gyro covariance
+_ATT = struct.Struct("<qq17s")  # ros2_graph.ATTACHMENT with the GID's length byte and the GID as one constant
+_STOP = object()  # close(): wakes the sink's thread
 
 
 def rmw_qos(cfg: Ros2Config) -> RmwQos:
@@ -119,6 +122,7 @@ class Ros2Topic:
                                           cfg.namespace or "/", cfg.node_name, self.name, self.type_name, type_hash,
                                           node.qos)
         self.gid = gid_of(self.token_key)
+        self._gid_field = attachment(0, 0, self.gid)[16:]  # its last two fields (length byte, GID), packed once
         self.seq = 0
         # as rmw_zenoh maps the QoS: keep-last history drops under congestion (never blocks),
         # best effort uses Zenoh's best-effort reliability (a reliable link still delivers)
@@ -131,11 +135,24 @@ class Ros2Topic:
         self.token: Any = None
 
     def put(self, payload: bytes) -> None:
-        if self.pub is not None:
-            self.seq += 1
-            self.pub.put(payload, attachment=attachment(self.seq, time.time_ns(), self.gid))
-        if self.bridge_pub is not None:
-            self.bridge_pub.put(payload)
+        self.send(payload, self.next_attachment())
+
+    def next_attachment(self) -> bytes | None:
+        """The next sample's rmw_zenoh attachment (:func:`service.ros2_graph.attachment`: the
+        sequence number counted here, the wall clock now), None without an rmw_zenoh publisher."""
+        if self.pub is None:
+            return None
+        self.seq += 1
+        return _ATT.pack(self.seq, time.time_ns(), self._gid_field)
+
+    def send(self, payload: bytes, att: bytes | None) -> None:
+        """``payload`` on the rmw_zenoh key with ``att``, and/or on the bridge's key without."""
+        pub = self.pub
+        if pub is not None:
+            pub.put(payload, attachment=att)
+        pub = self.bridge_pub
+        if pub is not None:
+            pub.put(payload)
 
     def set_alive(self, alive: bool) -> None:
         if not self.node.rmw:
@@ -163,10 +180,16 @@ class Ros2DeviceSink:
     filter's state: the gyro's white noise over the measured sample interval
     (``gyro_noise_rad_s_sqrt_hz^2 / (2 dt)``), ``accel_noise_m_s2^2`` and
     ``(mag_noise_uT * 1e-6)^2``; None leaves them unknown (zeros).
+
+    The hand-off to the sink's thread is a ``queue.SimpleQueue`` (C: a put is one call
+    without a Python lock, and wakes the thread only when it waits), bounded to
+    ``queue_size`` records by dropping the oldest (counted in :attr:`stats`).
     """
 
     def __init__(self, node: Ros2Node, device: str, dcfg: DeviceRos2Config, *, settings: FilterSettings | None = None,
                  queue_size: int = 512, stall_s: float = STALL_S):
+        if int(queue_size) != queue_size or queue_size <= 0:
+            raise ValueError(f"queue_size must be a positive integer, got {queue_size!r}")
         self.node = node
         self.device = device
         self.cfg = dcfg
@@ -174,29 +197,45 @@ class Ros2DeviceSink:
         self._settings = settings
         accel_var = None if settings is None else settings.accel_noise_m_s2 ** 2
         mag_var = None if settings is None else (settings.mag_noise_uT * 1e-6) ** 2
-        self.imu_packer = ImuPacker(dcfg.frame_id, None, accel_var)
-        self.mag_packer = MagPacker(dcfg.frame_id, mag_var)
+        self.encoder = RecordEncoder(ImuPacker(dcfg.frame_id, None, accel_var), MagPacker(dcfg.frame_id, mag_var))
         self.imu = Ros2Topic(node, dcfg.topic, IMU_TYPE, IMU_TYPE_HASH)
         self.mag = Ros2Topic(node, dcfg.mag_topic, MAG_TYPE, MAG_TYPE_HASH)
-        self.stamps = StampMapper()
+        self._rmw = self.imu.pub is not None  # attachments for rmw_zenoh's keys (both topics alike)
         self._period = None if dcfg.rate_hz is None else 1.0 / float(dcfg.rate_hz)
         self._next_t: float | None = None
         self._next_mag_t: float | None = None
         self._rate_t0: float | None = None
         self._rate_n = 0
-        self.dropped = 0
+        # the measurement of the sample interval still to make (device thread)
+        self._measuring = settings is not None
+        self.queue_size = int(queue_size)
+        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.dropped = 0  # written by the device thread only
         self.published = {"imu": 0, "mag": 0}
         self.errors = 0
         self._errlog = RateLimitedLog(log)
-        self.queue: DropOldestQueue[Any] = DropOldestQueue(queue_size, on_drop=self._on_drop)
         self._alive = False
         self._last_mono = 0.0
-        self._stop = threading.Event()
+        self._closing = False
         self._thread = threading.Thread(target=self._run, name=f"ahrsd-ros2-{device}", daemon=True)
         self._thread.start()
 
-    def _on_drop(self, gone: list) -> None:
-        self.dropped += len(gone)
+    @property
+    def imu_packer(self) -> ImuPacker:
+        return self.encoder.imu_packer
+
+    @property
+    def mag_packer(self) -> MagPacker:
+        return self.encoder.mag_packer
+
+    @property
+    def stamps(self):
+        return self.encoder.stamps
+
+    @property
+    def backlog(self) -> int:
+        """Records queued for the sink's thread."""
+        return self._q.qsize()
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -218,37 +257,52 @@ class Ros2DeviceSink:
     def write(self, record: OutputRecord) -> None:
         if record.out is None:
             return
-        t = record.t_s
-        if self._rate_n < RATE_SAMPLES and self._settings is not None:
-            self._gyro_rate(t)
+        if self._measuring:
+            self._gyro_rate(record.t_s)
         if self._period is None:  # every record: the fast path
-            self.queue.put((record, True, record.sample.mag_uT is not None))
+            item = (record, True, True)  # the sink's thread skips the MagneticField of a sample without a reading
+        else:
+            t = record.t_s
+            due, self._next_t = self._due(t, self._next_t)
+            mag_due = False
+            if record.sample.mag_uT is not None:
+                mag_due, self._next_mag_t = self._due(t, self._next_mag_t)
+            if not (due or mag_due):
+                return
+            item = (record, due, mag_due)
+        q = self._q
+        q.put(item)
+        if q.qsize() > self.queue_size:
+            self._drop_oldest()
+
+    def _drop_oldest(self) -> None:
+        try:
+            self._q.get_nowait()  # the sink's thread may have taken it meanwhile: nothing to drop then
+        except queue.Empty:
             return
-        due, self._next_t = self._due(t, self._next_t)
-        mag_due = False
-        if record.sample.mag_uT is not None:
-            mag_due, self._next_mag_t = self._due(t, self._next_mag_t)
-        if due or mag_due:
-            self.queue.put((record, due, mag_due))
+        self.dropped += 1
 
     # -- the sink's thread ---------------------------------------------------------------
     def _run(self) -> None:
+        get = self._q.get
+        publish = self._publish
+        monotonic = time.monotonic
         while True:
-            item = self.queue.get(0.1)
-            now = time.monotonic()
-            if item is None:
-                if self._alive and now - self._last_mono > self.stall_s:
+            try:
+                item = get(True, 0.1)
+            except queue.Empty:
+                if self._alive and monotonic() - self._last_mono > self.stall_s:
                     self._set_alive(False)
-                if self._stop.is_set():
+                if self._closing:
                     return
                 continue
-            if item == "stop":
+            if self._closing:
                 return
-            self._last_mono = now
+            self._last_mono = monotonic()
             if not self._alive:
                 self._set_alive(True)
             try:
-                self._publish(*item)
+                publish(*item)
             except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
                 self.errors += 1
                 self._errlog.warning("ros2", "%s: ROS 2 publishing failed (%d so far): %s", self.device, self.errors, e)
@@ -271,27 +325,48 @@ class Ros2DeviceSink:
             return
         self._rate_n += 1
         if self._rate_n == RATE_SAMPLES:
+            self._measuring = False
             dt = (t - self._rate_t0) / RATE_SAMPLES
             if dt > 0 and math.isfinite(dt):
                 var = self._settings.gyro_noise_rad_s_sqrt_hz ** 2 / (2.0 * dt)
-                self.imu_packer = ImuPacker(self.cfg.frame_id, var, self._settings.accel_noise_m_s2 ** 2)
+                self.encoder.imu_packer = ImuPacker(self.cfg.frame_id, var, self._settings.accel_noise_m_s2 ** 2)
+
+    def _encode(self, rec: OutputRecord, imu: bool, mag: bool) -> tuple[bytes | None, bytes | None,
+                                                                          bytes | None, bytes | None]:
+        """The messages of a record and their attachments: ``(Imu, its attachment,
+        MagneticField, its attachment)``, None for what is not sent."""
+        imu_b, mag_b = self.encoder.encode(rec, imu, mag)
+        imu_att = mag_att = None
+        if self._rmw:  # Ros2Topic.next_attachment, inline
+            if imu_b is not None:
+                t = self.imu
+                t.seq += 1
+                imu_att = _ATT.pack(t.seq, time.time_ns(), t._gid_field)
+            if mag_b is not None:
+                t = self.mag
+                t.seq += 1
+                mag_att = _ATT.pack(t.seq, time.time_ns(), t._gid_field)
+        return imu_b, imu_att, mag_b, mag_att
+
+    def _send(self, imu_b: bytes | None, imu_att: bytes | None, mag_b: bytes | None, mag_att: bytes | None) -> None:
+        if imu_b is not None:
+            self.imu.send(imu_b, imu_att)
+            self.published["imu"] += 1
+        if mag_b is not None:
+            self.mag.send(mag_b, mag_att)
+            self.published["mag"] += 1
 
     def _publish(self, rec: OutputRecord, imu: bool, mag: bool) -> None:
-        stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
-        if imu:
-            self.imu.put(self.imu_packer.pack(stamp, rec.quat_wxyz, rec.out.attitude_sigma_deg, rec.gyro_rad_s,
-                                              rec.accel_m_s2))
-            self.published["imu"] += 1
-        if mag:
-            m = rec.mag_uT
-            if m is not None:
-                self.mag.put(self.mag_packer.pack(stamp, m))
-                self.published["mag"] += 1
+        self._send(*self._encode(rec, imu, mag))
+
+    def _stop_thread(self, timeout_s: float) -> None:
+        """The sink's thread ends after the record it is publishing (what is queued is not sent)."""
+        self._closing = True
+        self._q.put(_STOP)
+        self._thread.join(timeout_s)
 
     def close(self, timeout_s: float = 0.5) -> None:
         """Stop the thread (what is still queued is not sent), undeclare tokens and publishers."""
-        self._stop.set()
-        self.queue.put_priority("stop")
-        self._thread.join(timeout_s)
+        self._stop_thread(timeout_s)
         for topic in (self.imu, self.mag):
             topic.close()

@@ -9,10 +9,12 @@ work is not counted, as with a ROS 2 node elsewhere).
 
 1. **Per sample, by part** (unpaced, wall time, this thread; mean and median over the run):
    the filter step (the budget); ``write`` (what the device thread pays: a decimation test
-   and a queue put); on the sink's thread, the record's body vectors (gyro without its
-   bias, specific force, ``M = C (H - b)``: computed once per record on first use, shared
-   with any other sink asking, paid here by ROS 2 alone) and the encoding (stamp, ``Imu``
-   and ``MagneticField`` CDR, rmw_zenoh attachments); the Zenoh ``put`` calls. The target,
+   and a queue put); on the sink's thread, the record's body vectors that the sink reads
+   (``M = C (H - b)``: computed once per record on first use, shared with any other sink
+   asking, paid here by ROS 2 alone; with the identity mounting the sink takes the gyro
+   without its bias and the specific force from the sample itself, in the encoding) and the
+   encoding (``Ros2DeviceSink._encode``: stamp, ``Imu`` and ``MagneticField`` CDR, rmw_zenoh
+   attachments); the Zenoh ``put`` calls (``Ros2DeviceSink._send``). The target,
    as for the Rerun sink (``bench_rerun_overhead.py``): what ROS 2 adds to the work per
    sample in this codebase, ``write`` + vectors + encoding, at most 10 % of the filter step.
    The ``put`` calls are Zenoh's and are shown beside it.
@@ -33,6 +35,7 @@ import os
 import platform
 import subprocess
 import sys
+import queue
 import time
 from pathlib import Path
 
@@ -48,7 +51,6 @@ from drivers.sample import Sample  # noqa: E402
 from drivers.sim import SimSettings, simulate  # noqa: E402
 from service.config import DeviceRos2Config, Ros2Config  # noqa: E402
 from service.output import OutputPipeline  # noqa: E402
-from service.ros2_graph import attachment  # noqa: E402
 from service.ros2_sink import Ros2DeviceSink, Ros2Node  # noqa: E402
 from service.testing import free_port  # noqa: E402
 from service.zenoh_io import DeviceChannel  # noqa: E402
@@ -128,8 +130,7 @@ def by_part(data: list[Sample], mode: str) -> dict:
     one after the other in this thread (the sink's own thread stopped: this one does its work)."""
     with Peer() as peer:
         node, sink = _sink(peer, mode)
-        sink.queue.put_priority("stop")
-        sink._thread.join(2.0)
+        sink._stop_thread(2.0)
         sink._set_alive(True)  # the tokens once, as when the device starts streaming
         f = AhrsFilter(FilterSettings())
         pipe = OutputPipeline("imu0")
@@ -138,7 +139,6 @@ def by_part(data: list[Sample], mode: str) -> dict:
         live = np.zeros(n, dtype=bool)
         clock = time.perf_counter_ns
         unix0 = time.time()
-        topics = (sink.imu, sink.mag)
         for i, s in enumerate(data):
             t0 = clock()
             out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
@@ -147,27 +147,18 @@ def by_part(data: list[Sample], mode: str) -> dict:
             t2 = clock()
             sink.write(rec)
             t3 = clock()
-            item = sink.queue.get(0.0)  # what the sink's thread takes
-            if item is None:
+            try:
+                item = sink._q.get_nowait()  # what the sink's thread takes
+            except queue.Empty:
                 t["filter"][i] = t1 - t0
                 continue
             t4 = clock()
-            rec.gyro_rad_s, rec.accel_m_s2, rec.mag_uT  # the record's body vectors, computed on first use
+            rec.mag_uT  # the record's body vector the sink reads, computed on first use
             t4b = clock()
-            # Ros2DeviceSink._publish, split in its encoding and its puts
-            stamp = sink.stamps.stamp(rec.t_s, rec.host_unix_s)
-            payloads = (sink.imu_packer.pack(stamp, rec.quat_wxyz, rec.out.attitude_sigma_deg, rec.gyro_rad_s,
-                                             rec.accel_m_s2), sink.mag_packer.pack(stamp, rec.mag_uT))
-            atts = []
-            for topic in topics:
-                topic.seq += 1
-                atts.append(attachment(topic.seq, time.time_ns(), topic.gid))
+            # Ros2DeviceSink._publish: its encoding, then its puts
+            msgs = sink._encode(*item)
             t5 = clock()
-            for topic, payload, att in zip(topics, payloads, atts):
-                if topic.pub is not None:
-                    topic.pub.put(payload, attachment=att)
-                if topic.bridge_pub is not None:
-                    topic.bridge_pub.put(payload)
+            sink._send(*msgs)
             t6 = clock()
             t["filter"][i], t["write"][i], t["put"][i] = t1 - t0, t3 - t2, t6 - t5
             t["vectors"][i], t["encode"][i] = t4b - t4, t5 - t4b
@@ -206,7 +197,7 @@ def paced(data: list[Sample], output: str | None) -> dict:
             rec = pipe.step(s, out, host_mono_s=time.monotonic(), host_unix_s=unix0 + s.t_s + 0.001)
             if sink is not None:
                 sink.write(rec)
-        while sink is not None and len(sink.queue):
+        while sink is not None and (sink.backlog if output == "ros2" else len(sink.queue)):
             time.sleep(0.01)
         time.sleep(0.2)  # the last puts leave
         cpu = time.process_time_ns() - cpu0
