@@ -57,6 +57,7 @@ from service.ros2_msgs import (
     ImuPacker,
     MagPacker,
     RecordEncoder,
+    StampMapper,
     dds_type_name,
 )
 
@@ -229,7 +230,7 @@ class Ros2DeviceSink:
         return self.encoder.mag_packer
 
     @property
-    def stamps(self):
+    def stamps(self) -> StampMapper:
         return self.encoder.stamps
 
     @property

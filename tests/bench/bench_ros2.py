@@ -9,15 +9,16 @@ work is not counted, as with a ROS 2 node elsewhere).
 
 1. **Per sample, by part** (unpaced, wall time, this thread; mean and median over the run):
    the filter step (the budget); ``write`` (what the device thread pays: a decimation test
-   and a queue put); on the sink's thread, the record's body vectors that the sink reads
-   (``M = C (H - b)``: computed once per record on first use, shared with any other sink
-   asking, paid here by ROS 2 alone; with the identity mounting the sink takes the gyro
-   without its bias and the specific force from the sample itself, in the encoding) and the
-   encoding (``Ros2DeviceSink._encode``: stamp, ``Imu`` and ``MagneticField`` CDR, rmw_zenoh
-   attachments); the Zenoh ``put`` calls (``Ros2DeviceSink._send``). The target,
-   as for the Rerun sink (``bench_rerun_overhead.py``): what ROS 2 adds to the work per
-   sample in this codebase, ``write`` + vectors + encoding, at most 10 % of the filter step.
-   The ``put`` calls are Zenoh's and are shown beside it.
+   and a queue put); on the sink's thread, the encoding (``Ros2DeviceSink._encode``: the
+   stamp, the body vectors, ``Imu`` and ``MagneticField`` CDR, rmw_zenoh attachments); the
+   Zenoh ``put`` calls (``Ros2DeviceSink._send``). The body vectors (gyro without its bias,
+   specific force, ``M = C (H - b)``) are made by the encoding from the sample, the mounting
+   being the identity here (with a mounting it reads the record's, computed once per record
+   and shared with any other sink asking; before, it always did and this bench showed them
+   in a column of their own). The target, as for the Rerun sink
+   (``bench_rerun_overhead.py``): what ROS 2 adds to the work per sample in this codebase,
+   ``write`` + encoding, at most 10 % of the filter step. The ``put`` calls are Zenoh's and
+   are shown beside it.
 2. **Whole process at 200 Hz** (paced on the wall clock, CPU time so that a shared
    machine's other load counts little): the process's CPU time per sample without any
    publication, with the native Zenoh ``attitude`` publication (:class:`DeviceChannel`,
@@ -135,7 +136,7 @@ def by_part(data: list[Sample], mode: str) -> dict:
         f = AhrsFilter(FilterSettings())
         pipe = OutputPipeline("imu0")
         n = len(data)
-        t = {k: np.zeros(n) for k in ("filter", "write", "vectors", "encode", "put")}
+        t = {k: np.zeros(n) for k in ("filter", "write", "encode", "put")}
         live = np.zeros(n, dtype=bool)
         clock = time.perf_counter_ns
         unix0 = time.time()
@@ -153,15 +154,13 @@ def by_part(data: list[Sample], mode: str) -> dict:
                 t["filter"][i] = t1 - t0
                 continue
             t4 = clock()
-            rec.mag_uT  # the record's body vector the sink reads, computed on first use
-            t4b = clock()
             # Ros2DeviceSink._publish: its encoding, then its puts
             msgs = sink._encode(*item)
             t5 = clock()
             sink._send(*msgs)
             t6 = clock()
             t["filter"][i], t["write"][i], t["put"][i] = t1 - t0, t3 - t2, t6 - t5
-            t["vectors"][i], t["encode"][i] = t4b - t4, t5 - t4b
+            t["encode"][i] = t5 - t4
             live[i] = True
         time.sleep(0.3)
         sink.close()
@@ -224,21 +223,21 @@ def main(argv=None) -> int:
     data = samples(args.seconds)
     print(f"\n1. per sample, by part: {len(data)} samples at {RATE_HZ:.0f} Hz, an Imu and a MagneticField each; "
           "us, mean (median)")
-    print(f"{'mode':<10} {'filter step':>16} {'write':>16} {'vectors':>16} {'encode':>16} {'ROS 2 (sum)':>18} "
+    print(f"{'mode':<10} {'filter step':>16} {'write':>16} {'encode':>16} {'ROS 2 (sum)':>18} "
           f"{'% filter':>16} {'Zenoh puts':>16} {'received':>9} {'verdict':>7}")
     ok = True
     for mode in ("rmw_zenoh", "bridge", "both"):
         r = by_part(data, mode)
-        ours = r["write"] + r["vectors"] + r["encode"]
+        ours = r["write"] + r["encode"]
         share = np.mean(ours) / np.mean(r["filter"])
         share_med = np.median(ours) / np.median(r["filter"])
         good = share <= TARGET
         ok &= good
-        print(f"{mode:<10} {_mm(r['filter']):>16} {_mm(r['write']):>16} {_mm(r['vectors']):>16} "
+        print(f"{mode:<10} {_mm(r['filter']):>16} {_mm(r['write']):>16} "
               f"{_mm(r['encode']):>16} {_mm(ours):>18} "
               f"{100 * share:>7.1f}% ({100 * share_med:4.1f}%) {_mm(r['put']):>16} {r['received']:>9} "
               f"{'ok' if good else 'OVER':>7}")
-    print(f"target: write + vectors + encoding <= {100 * TARGET:.0f} % of the filter step (ratio of the means): "
+    print(f"target: write + encoding <= {100 * TARGET:.0f} % of the filter step (ratio of the means): "
           f"{'met' if ok else 'NOT met'}")
     print(f"\n2. whole process, paced at {RATE_HZ:.0f} Hz, CPU time per sample (us)")
     base = paced(data, None)
