@@ -19,7 +19,8 @@ with the encapsulation header ``00 01 00 00``, packed here with ``struct``
 (:class:`ImuPacker`, :class:`MagPacker`): the layout is fixed but for ``frame_id``, so the
 constant parts are packed once and no message objects are built per sample; the tests
 decode our bytes with ``rosbags``' type store and compare them byte for byte with what it
-serialises.
+serialises. The ROS 2 sink's per-sample path, :class:`RecordEncoder`, writes the same bytes
+straight from an output record in fewer steps (tested against the packers on random records).
 
 * ``Imu``: orientation (ENU/FLU), its covariance as above; angular velocity with the
   filter's gyro bias removed, its covariance ``diag(gyro_var)``; linear acceleration (the
