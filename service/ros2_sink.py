@@ -286,7 +286,7 @@ class Ros2DeviceSink:
     # -- the sink's thread ---------------------------------------------------------------
     def _run(self) -> None:
         get = self._q.get
-        publish = self._publish
+        encode, send = self._encode, self._send  # _publish, one call fewer
         monotonic = time.monotonic
         while True:
             try:
@@ -303,7 +303,7 @@ class Ros2DeviceSink:
             if not self._alive:
                 self._set_alive(True)
             try:
-                publish(*item)
+                send(*encode(*item))
             except Exception as e:  # noqa: BLE001 - counted and logged, the thread goes on
                 self.errors += 1
                 self._errlog.warning("ros2", "%s: ROS 2 publishing failed (%d so far): %s", self.device, self.errors, e)
