@@ -321,8 +321,9 @@ class RecordEncoder:
         imu_b = mag_b = None
         if imu:
             p = self.imu_packer
+            q, sig = rec.quat_wxyz, out.attitude_sigma_deg
             fast = False
-            if direct:
+            if direct and q is not None and sig is not None:
                 gs, acc = s.gyro_rad_s, s.accel_m_s2
                 try:  # None or not an array: the record's vectors (float64: numpy's values, signs of zero)
                     fast = gs.dtype is _F64 and acc.dtype is _F64
@@ -335,18 +336,17 @@ class RecordEncoder:
                 ax, ay, az = acc.tolist()
             else:
                 g, a = rec.gyro_rad_s, rec.accel_m_s2
-                q, sig = rec.quat_wxyz, out.attitude_sigma_deg
                 if g is None or a is None or q is None or sig is None:
                     imu_b = p.pack(stamp, q, sig, g, a)
                 else:
                     gx, gy, gz = _floats(g)
                     ax, ay, az = _floats(a)
             if imu_b is None:
-                w, x, y, z = _floats(rec.quat_wxyz)  # quat_ned_frd_to_enu_flu
+                w, x, y, z = _floats(q)  # quat_ned_frd_to_enu_flu
                 qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
                 if qw < 0.0:
                     qw, qx, qy, qz = -qw, -qx, -qy, -qz
-                sn, se, sd = _floats(out.attitude_sigma_deg)
+                sn, se, sd = _floats(sig)
                 imu_b = p._full.pack(CDR_LE_HEADER, sec, nsec, p._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
                                      (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, p._gyro_cov, ax, -ay, -az,
                                      p._accel_cov)

@@ -110,7 +110,8 @@ def _records(rng, outputs, n, mounting):
         q /= np.linalg.norm(q)
         cal = dataclasses.replace(o.calibration, C=np.eye(3) + 0.2 * rng.normal(size=(3, 3)),
                                   b_uT=rng.normal(size=3) * 20.0)
-        o = dataclasses.replace(o, quat=q * np.sign(q[0]), attitude_sigma_deg=np.abs(rng.normal(size=3)) * 5.0,
+        sigma = None if rng.random() < 0.02 else np.abs(rng.normal(size=3)) * 5.0  # None: no orientation covariance
+        o = dataclasses.replace(o, quat=q * np.sign(q[0]), attitude_sigma_deg=sigma,
                                 gyro_bias_rad_s=rng.normal(size=3) * 0.01 * (rng.random() < 0.9),  # zeros too
                                 calibration=cal)
         s = Sample(t_s=t, gyro_rad_s=None if rng.random() < 0.05 else _vec(rng, 2.0),
