@@ -167,6 +167,11 @@ class OutputRecord:
         return self.out is not None
 
     @property
+    def mounting(self) -> Mounting:
+        """The body-from-sensor mounting the record's body vectors are rotated by."""
+        return self._mounting
+
+    @property
     def gyro_rad_s(self) -> np.ndarray | None:
         v = self._gyro
         if v is _UNSET:

@@ -314,10 +314,7 @@ class RecordEncoder:
         stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
         sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec (of a float: round gives an int)
         s, out = rec.sample, rec.out
-        try:
-            direct = rec._mounting.identity is True  # not public in service.output (yet)
-        except AttributeError:
-            direct = False
+        direct = rec.mounting.identity is True
         imu_b = mag_b = None
         if imu:
             p = self.imu_packer
