@@ -44,11 +44,12 @@ from ahrs.index import IDX
 from ahrs.models import attitude_transition
 from ahrs.quat import (
     heading_deg,
-    quat_mul,
-    quat_mul_exp,
-    quat_normalize,
+    quat_mul_exp_floats,
+    quat_mul_floats,
+    quat_normalize_floats,
     quat_to_euler_deg,
     quat_to_rotmat,
+    quat_to_rotmat_floats,
     rotmat_to_quat,
 )
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
@@ -91,6 +92,9 @@ _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (times
 _LEARNING = CalibratorState.LEARNING  # for the per-update checks (a global is cheaper than the enum's attribute)
 _ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
 _DIAG = np.diag_indices(IDX.dim)
+_ATT = IDX.attitude
+_F64 = np.dtype(np.float64)
+_ABSENT = (None, None)  # _vec of an absent or non-finite reading
 _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
 # records of a step without a measurement update (not due): accel by "sampled", mag by
 # "sampled", "repeated", "not sampled"
@@ -205,6 +209,11 @@ class AhrsFilter:
         self._base_ref = (self._ref, self._ref_final)
         self._learning_enabled = settings.online_calibration
         self._update_period = 1.0 / settings.update_rate_hz
+        # the per-sample path's settings and constants, looked up once
+        self._due_dt = self._update_period * _DUE_TOLERANCE
+        self._point_sampled = settings.gyro_point_sampled
+        self._max_dt = settings.max_dt_s
+        self._accel_lp_on = settings.accel_lp_tau_s > 0.0
         qd = np.zeros(IDX.dim)
         qd[IDX.attitude] = settings.gyro_noise_rad_s_sqrt_hz**2
         qd[IDX.gyro_bias] = settings.gyro_bias_walk_rad_s2_sqrt_hz**2
@@ -230,15 +239,22 @@ class AhrsFilter:
 
     # ------------------------------------------------------------------ state handling
     def _reset_state(self, calibration: HardSoftIron | None) -> None:
-        self._q: np.ndarray | None = None
+        # The per-sample state is kept in floats (tuples): on the path of a sample without
+        # a measurement update, building 3- and 4-element arrays would cost more than the
+        # arithmetic. ``_q`` and ``_bg`` are the array views of ``_qt`` and ``_bgt``.
+        self._qt: tuple[float, float, float, float] | None = None  # nominal quaternion
         self._bg = np.zeros(3)
         self._t: float | None = None
-        self._gyro: np.ndarray | None = None
-        self._gyro_interval: np.ndarray | None = None
+        self._gyro: list[float] | None = None  # the last gyro reading
+        self._gyro_interval: list[float] | None = None  # the mean rate over the last interval
         self._yaw_from_mag = False
         self._reinit_attitude = False
         self._pend_dt = 0.0
-        self._pend_w = np.zeros(3)
+        self._pend_w = (0.0, 0.0, 0.0)  # rotation (rad, body) since the last covariance prediction
+        # the output of the last sample advanced: built on demand (output())
+        self._out: AhrsOutput | None = None
+        self._out_t = 0.0
+        self._out_aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord] | None = None
         # the aiding sources, each with its own timers and low-pass states
         self._accel = AccelControl(self.settings)
         self._accel_lp = AccelLowPass(self.settings)
@@ -306,17 +322,38 @@ class AhrsFilter:
         self._misfit_since = None
 
     @property
+    def _q(self) -> np.ndarray | None:
+        """The nominal quaternion as an array (None before initialisation)."""
+        return None if self._qt is None else np.array(self._qt)
+
+    @_q.setter
+    def _q(self, q) -> None:
+        self._qt = None if q is None else (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+    @property
+    def _bg(self) -> np.ndarray:
+        """The gyro bias estimate (rad/s); ``_bgt`` holds it in floats."""
+        return self._bga
+
+    @_bg.setter
+    def _bg(self, bg: np.ndarray) -> None:
+        self._bga = np.array(bg, dtype=float)
+        self._bgt = tuple(self._bga.tolist())
+
+    @property
     def learning_enabled(self) -> bool:
         return self._learning_enabled
 
     def set_learning(self, enabled: bool) -> None:
         """Freeze (False) or resume (True) online calibration learning."""
+        self._settle_output()
         self._learning_enabled = bool(enabled)
         self._cal.freeze(not self._learning_enabled)
         self._estimate_cache = None
 
     def reset_calibration(self) -> None:
         """Forget the magnetometer calibration (identity, large uncertainty, collect anew)."""
+        self._settle_output()
         self._cal.reset()
         if not self._learning_enabled:
             self._cal.freeze(True)
@@ -334,6 +371,7 @@ class AhrsFilter:
         readings are averaged; the file holds no dip, so without a known field (WMM) the dip
         comes from the first reading and then from the same average (held after it): a
         default dip held fixed would tilt every heading while learning is off."""
+        self._settle_output()
         if field_uT is not None and not self._ref_final:
             dip = self._dip_deg() if self._ref is not None else _DEFAULT_DIP_DEG
             self._set_reference(float(field_uT), dip, None, FieldSource.LOADED, final=False)
@@ -436,20 +474,22 @@ class AhrsFilter:
         return self._cal
 
     # ------------------------------------------------------------------ helpers
-    def _vec(self, v) -> np.ndarray | None:
-        """Boundary check of one sensor vector: 3 values; NaN/inf count as not sampled."""
+    def _vec(self, v) -> tuple[np.ndarray, list[float]] | tuple[None, None]:
+        """Boundary check of one sensor vector: 3 values; NaN/inf count as not sampled.
+        The reading as an array and as a list of floats, or ``(None, None)``."""
         if v is None:
-            return None
-        if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,):
+            return _ABSENT
+        if type(v) is np.ndarray and v.dtype is _F64 and v.shape == (3,):
             a = v  # the common case, without asarray's and reshape's cost
         else:
             a = np.asarray(v, dtype=float).reshape(-1)
-        if a.shape != (3,):
-            raise ValueError(f"sensor vectors must have 3 values, got shape {np.shape(v)}")
-        if not math.isfinite(a[0] + a[1] + a[2]):
+            if a.shape != (3,):
+                raise ValueError(f"sensor vectors must have 3 values, got shape {np.shape(v)}")
+        f = a.tolist()
+        if not math.isfinite(f[0] + f[1] + f[2]):
             self.stats["nonfinite_inputs"] += 1
-            return None
-        return a
+            return _ABSENT
+        return a, f
 
     def _initialise(self, accel: np.ndarray, mag: np.ndarray | None) -> bool:
         na = float(np.linalg.norm(accel))
@@ -499,7 +539,7 @@ class AhrsFilter:
 
     def _snap_yaw_to_mag(self, mag: np.ndarray) -> None:
         """Set the heading directly from the magnetometer (first fix, or after a re-seed)."""
-        R = quat_to_rotmat(self._q)
+        R = quat_to_rotmat(self._qt)
         down = R[2, :]  # world z in body
         M = self._C @ (mag - self._b)
         h = M - (M @ down) * down
@@ -533,39 +573,60 @@ class AhrsFilter:
         Integrate the gyro; run the rest source (its own zero-rate update); when an update
         is due, predict the covariance, stack the rows of the accelerometer and
         magnetometer as their controls allow, run one masked Joseph update and inject it;
-        feed the batch-fit seeding; output.
+        feed the batch-fit seeding; output. The same as :meth:`advance` then :meth:`output`.
         """
+        if not self.advance(t_s, gyro_rad_s, accel_m_s2, mag_uT, temp_C):
+            return None
+        return self.output()
+
+    def advance(
+        self,
+        t_s: float,
+        gyro_rad_s=None,
+        accel_m_s2=None,
+        mag_uT=None,
+        temp_C: float | None = None,
+    ) -> bool:
+        """:meth:`step` without building its output: True once initialised (when
+        :meth:`step` would return an output), False before. :meth:`output` builds the
+        output of the sample advanced last, for the samples that are published."""
         if not math.isfinite(t_s):
             raise ValueError(f"time must be finite, got {t_s!r}")
-        gyro = self._vec(gyro_rad_s)
-        accel = self._vec(accel_m_s2)
-        mag = self._vec(mag_uT)
+        self._out = self._out_aiding = None
+        gyro, gyro_f = self._vec(gyro_rad_s)
+        accel, accel_f = self._vec(accel_m_s2)
+        mag, mag_f = self._vec(mag_uT)
         self.stats["steps"] += 1
         if temp_C is not None:
             self._temperature(temp_C)
         mag_repeated = False
-        if mag is not None and self._mag.is_repeat(mag):
+        if mag is not None and self._mag.is_repeat(mag_f):
             self.stats["mag_repeats"] += 1
             mag, mag_repeated = None, True
         if gyro is not None:
             # the rate over the interval ending now: this reading (IMUs deliver the mean
             # rate over the sample interval), or, for point-sampled rates, the mean of the
             # previous and this reading (trapezoid)
-            trapezoid = self.settings.gyro_point_sampled and self._gyro is not None
-            self._gyro_interval = 0.5 * (gyro + self._gyro) if trapezoid else gyro
-            self._gyro = gyro
+            prev = self._gyro
+            if self._point_sampled and prev is not None:
+                self._gyro_interval = [0.5 * (gyro_f[0] + prev[0]), 0.5 * (gyro_f[1] + prev[1]),
+                                       0.5 * (gyro_f[2] + prev[2])]
+            else:
+                self._gyro_interval = gyro_f
+            self._gyro = gyro_f
 
-        if self._q is None:
+        if self._qt is None:
             if accel is None or not self._initialise(accel, mag):
-                return None
+                return False
             self._t = t_s
-            return self._output(t_s, _INIT_RECORDS)
+            self._done(t_s, _INIT_RECORDS)
+            return True
 
         dt = t_s - self._t
         if dt < 0.0:
             self.stats["time_backwards"] += 1
             dt = 0.0
-        elif dt > self.settings.max_dt_s:
+        elif dt > self._max_dt:
             self.stats["gaps"] += 1
             self._gap()
             self._t = t_s
@@ -581,32 +642,33 @@ class AhrsFilter:
             P[IDX.attitude, IDX.attitude] = np.eye(3) * _INIT_ATTITUDE_SIGMA_RAD**2
 
         # ---- rest source: every sample, with its own zero-rate update of the gyro bias
-        zaru = self._rest.control(gyro, accel, dt, t_s, self._bg)
+        zaru = self._rest.control(gyro_f, accel_f, dt, t_s, self._bgt)
         if zaru is not None:
             self._zero_rate_update(*zaru)
 
         # the accel low-pass runs at every sample (decimating first would alias vibration)
-        accel_lp = accel
-        if accel is not None and self.settings.accel_lp_tau_s > 0.0:
-            accel_lp = self._accel_lp.update(accel, t_s)
+        accel_lp_on = accel is not None and self._accel_lp_on
+        if accel_lp_on:
+            self._accel_lp.feed(accel_f, t_s)
         # Covariance prediction and measurement updates run at most at update_rate_hz (as
         # PX4's EKF2 runs on a down-sampled IMU); the quaternion is integrated every sample.
-        period = self._update_period
-        due = self._pend_dt >= period * _DUE_TOLERANCE or (mag is not None and self._mag.forces_update(t_s, period))
+        due = self._pend_dt >= self._due_dt or (mag is not None and self._mag.forces_update(t_s, self._update_period))
         if not due and self._yaw_from_mag:
-            return self._output(t_s, (_ACCEL_NOT_DUE[accel is None],
-                                      _MAG_NOT_DUE[0 if mag is not None else 1 if mag_repeated else 2],
-                                      self._rest.record))
+            self._done(t_s, (_ACCEL_NOT_DUE[accel is None],
+                             _MAG_NOT_DUE[0 if mag is not None else 1 if mag_repeated else 2],
+                             self._rest.record))
+            return True
         if self._pend_dt > 0.0:
-            self._predict(self._pend_dt, self._pend_w)
+            self._predict(self._pend_dt, np.array(self._pend_w))
             self._pend_dt = 0.0
-            self._pend_w = np.zeros(3)
+            self._pend_w = (0.0, 0.0, 0.0)
         if mag is not None:
             self._mag.begin(t_s)
             if not self._yaw_from_mag:
                 self._snap_yaw_to_mag(mag)
 
         # ---- measurement update: accel and mag rows stacked, one masked update
+        accel_lp = self._accel_lp.value() if accel_lp_on else accel
         accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated)
 
         # ---- calibration seeding (background batch fits)
@@ -615,7 +677,33 @@ class AhrsFilter:
                                      self._ref.strength_uT if self._ref_final else None)
             if decision is not None:
                 self._apply_seed(decision, mag)
-        return self._output(t_s, (accel_rec, mag_rec, self._rest.record))
+        self._done(t_s, (accel_rec, mag_rec, self._rest.record))
+        return True
+
+    def _done(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> None:
+        """The sample is advanced: keep what its output is built from (on demand), and
+        refresh the calibration estimate of the outputs (at most every _ESTIMATE_CACHE_S,
+        at the samples where step() has always refreshed it, whichever are output)."""
+        self._out_t = t_s
+        self._out_aiding = aiding
+        if self._estimate_cache is None or t_s - self._estimate_t >= _ESTIMATE_CACHE_S or t_s < self._estimate_t:
+            self._estimate_cache = self.calibration_estimate()
+            self._estimate_t = t_s
+
+    def output(self) -> AhrsOutput | None:
+        """The output of the sample advanced last (what :meth:`step` returned or would have
+        returned for it), built on the first call and the same object on the next ones;
+        None before initialisation (or when the last :meth:`advance` returned False)."""
+        out = self._out
+        if out is None and self._out_aiding is not None:
+            out = self._out = self._output(self._out_t, self._out_aiding)
+        return out
+
+    def _settle_output(self) -> None:
+        """Build the pending output before a call that changes the state it is built from
+        (set_learning, reset_calibration, load_calibration), so that output() still gives
+        the advanced sample's."""
+        self.output()
 
     def _update(self, accel: np.ndarray | None, accel_lp: np.ndarray | None, mag: np.ndarray | None,
                 mag_repeated: bool) -> tuple[AidSourceRecord, AidSourceRecord]:
@@ -624,7 +712,7 @@ class AhrsFilter:
         s = self.settings
         ekf = self._ekf
         acc_ctl, mag_ctl = self._accel, self._mag
-        Rt = quat_to_rotmat(self._q).T
+        Rt = quat_to_rotmat(self._qt).T
         mag_obs = self._mag_observation(mag, Rt) if mag is not None else None
         n_rows = (3 if accel is not None else 0) + (3 if mag_obs is not None else 0)
         accel_rec = mag_rec = None
@@ -694,7 +782,8 @@ class AhrsFilter:
                 # the lag estimated online from an accepted calibration's undisturbed readings:
                 # the innovation of the reading as it came (not brought forward)
                 M0, _ = mag_fuse.calibrated_field(mag, self._C, self._b)
-                self._mag_delay.update(self._t, self._gyro_interval - self._bg, M0, M0 - Rt @ self._field_world())
+                self._mag_delay.update(self._t, np.array(self._gyro_interval) - self._bg, M0,
+                                       M0 - Rt @ self._field_world())
             mag_fused = mag_rec.fused
             if mag_fused:
                 keep.extend((r, r + 1, r + 2))
@@ -723,7 +812,8 @@ class AhrsFilter:
         reading only feeds the batch fit). Learns or averages the reference on the way."""
         delay = self.mag_delay_s
         if delay and self._gyro_interval is not None:
-            mag = mag_fuse.compensate_delay(mag, self._gyro_interval - self._bg, self._b, self._C, self._D, delay)
+            mag = mag_fuse.compensate_delay(mag, np.array(self._gyro_interval) - self._bg, self._b, self._C, self._D,
+                                            delay)
         M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
         if self._ref is None:
             self._learn_reference_from(mag, Rt[:, 2])
@@ -762,13 +852,17 @@ class AhrsFilter:
 
     def _integrate(self, dt: float) -> None:
         """Nominal attitude over one sample interval; the rotation is kept for the next
-        covariance prediction."""
-        if self._gyro_interval is not None:
-            wdt = (self._gyro_interval - self._bg) * dt
-            self._q = quat_mul_exp(self._q, wdt)
-            self._accel_lp.rotate(wdt)
-            self._motion_deg = self._motion_deg * math.exp(-dt / _MOTION_TAU_S) + math.sqrt(float(wdt @ wdt)) * _RAD2DEG
-            self._pend_w = self._pend_w + wdt
+        covariance prediction (in floats: this runs at every sample)."""
+        gi = self._gyro_interval
+        if gi is not None:
+            bg = self._bgt
+            wx, wy, wz = (gi[0] - bg[0]) * dt, (gi[1] - bg[1]) * dt, (gi[2] - bg[2]) * dt
+            self._qt = quat_mul_exp_floats(self._qt, wx, wy, wz)
+            self._accel_lp.rotate(wx, wy, wz)
+            self._motion_deg = (self._motion_deg * math.exp(-dt / _MOTION_TAU_S)
+                                + math.sqrt(wx * wx + wy * wy + wz * wz) * _RAD2DEG)
+            pw = self._pend_w
+            self._pend_w = (pw[0] + wx, pw[1] + wy, pw[2] + wz)
         self._pend_dt += dt
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
@@ -822,14 +916,14 @@ class AhrsFilter:
         self._reinit_attitude = True
         self._accel_lp.reset()
         self._pend_dt = 0.0
-        self._pend_w = np.zeros(3)
+        self._pend_w = (0.0, 0.0, 0.0)
         self._gyro = None
         self._gyro_interval = None
         self._rest.interrupt()
 
     def _inject(self, dx: np.ndarray) -> None:
         """Fold the error state into the nominal state and reset it."""
-        self._q = quat_mul_exp(self._q, dx[IDX.attitude])
+        self._qt = quat_mul_exp_floats(self._qt, *dx[IDX.attitude].tolist())
         self._bg = self._bg + dx[IDX.gyro_bias]
         if dx[IDX.calibration].any():
             ddip = float(dx[IDX.field_dip.start])
@@ -911,40 +1005,44 @@ class AhrsFilter:
         )
 
     def _output(self, t_s: float, aiding: tuple[AidSourceRecord, AidSourceRecord, AidSourceRecord]) -> AhrsOutput:
-        """The output of this step; the flat accel/mag fields are read off the records."""
-        if self._estimate_cache is None or t_s - self._estimate_t >= _ESTIMATE_CACHE_S or t_s < self._estimate_t:
-            self._estimate_cache = self.calibration_estimate()
-            self._estimate_t = t_s
-        dec = self._ref.declination_deg if self._ref is not None else None
-        q_mag = self._q
+        """The output of the sample advanced last; the flat accel/mag fields are read off
+        the records. Float arithmetic, four small arrays: the quaternion, the sigmas, the
+        gyro bias (a copy) and the calibration estimate's (refreshed by _done)."""
+        ref = self._ref
+        dec = ref.declination_deg if ref is not None else None
+        q_mag = self._qt
         if dec is not None:
             half = math.radians(dec) * 0.5
-            q_out = quat_normalize(quat_mul(np.array([math.cos(half), 0.0, 0.0, math.sin(half)]), q_mag))
+            q_out = quat_normalize_floats(quat_mul_floats((math.cos(half), 0.0, 0.0, math.sin(half)), q_mag))
         else:
             q_out = q_mag
         yaw, pitch, roll = quat_to_euler_deg(q_out)
         acc_rec, mag_rec, _ = aiding
         yaw_mag = yaw - dec if dec is not None else yaw  # ZYX yaw of Rz(dec) q is yaw(q) + dec
-        R = quat_to_rotmat(q_mag)
-        sig = np.sqrt(np.maximum(((R @ self._ekf.P[IDX.attitude, IDX.attitude]) * R).sum(axis=1), 0.0)) * _RAD2DEG
+        # attitude sigma about world north, east, down: sqrt(diag(R P_att R^T))
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self._ekf.P[_ATT, _ATT].tolist()
+        r = quat_to_rotmat_floats(q_mag)
+        sig = []
+        for i in (0, 3, 6):
+            a, b, c = r[i], r[i + 1], r[i + 2]
+            v = ((a * p00 + b * p10 + c * p20) * a + (a * p01 + b * p11 + c * p21) * b
+                 + (a * p02 + b * p12 + c * p22) * c)
+            sig.append(math.sqrt(max(v, 0.0)) * _RAD2DEG)
+        mag_ctl = self._mag
         if self._status == CalStatus.UNCALIBRATED and not self._as_is:
             # no calibration, and the readings cannot be used as they are: the heading is
             # the gyro's from an unproven start, i.e. unknown (uniform over 360 deg)
             sig[2] = max(sig[2], _UNKNOWN_HEADING_SIGMA_DEG)
-        elif self._mag.resid_ewma is not None and self._ref is not None:
+        elif mag_ctl.resid_ewma is not None and ref is not None:
             # the published heading sigma also holds what the filter does not model: a field
             # whose strength varies by r (RMS, relative; an indoor field, a residual
             # calibration error) varies in direction by about as much, which turns the
             # heading by r / cos(dip)
-            floor = math.sqrt(self._mag.resid_ewma) / max(math.cos(self._dip_rad), _MIN_COS_DIP) * _RAD2DEG
+            floor = math.sqrt(mag_ctl.resid_ewma) / max(math.cos(self._dip_rad), _MIN_COS_DIP) * _RAD2DEG
             sig[2] = math.sqrt(sig[2] * sig[2] + floor * floor)
         return AhrsOutput(
-            t_s=t_s, quat=q_out, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
-            heading_mag_deg=heading_deg(yaw_mag),
-            heading_true_deg=None if dec is None else heading_deg(yaw_mag + dec),
-            declination_deg=dec, attitude_sigma_deg=sig, gyro_bias_rad_s=self._bg.copy(),
-            calibration=self._estimate_cache, mag_disturbed=self._mag.disturbed, accel_disturbed=self._accel.disturbed,
-            mag_used=mag_rec.fused, accel_used=acc_rec.fused, mag_nis=mag_rec.nis, accel_nis=acc_rec.nis,
-            mag_innovation_uT=mag_rec.innovation, accel_innovation_m_s2=acc_rec.innovation, at_rest=self._rest.at_rest,
-            aiding=aiding,
+            t_s, np.array(q_out), yaw, pitch, roll, heading_deg(yaw_mag),
+            None if dec is None else heading_deg(yaw_mag + dec), dec, np.array(sig), self._bga.copy(),
+            self._estimate_cache, mag_ctl.disturbed, self._accel.disturbed, mag_rec.fused, acc_rec.fused,
+            mag_rec.nis, acc_rec.nis, mag_rec.innovation, acc_rec.innovation, self._rest.at_rest, aiding,
         )

@@ -9,7 +9,10 @@ Two kinds of function live here, on the same conventions:
 
 * **scalar kernels** (``quat_mul``, ``quat_to_rotmat``, ``quat_mul_exp``...) on one
   quaternion or vector in float arithmetic, for the filter's hot path (no numpy call
-  overhead per element);
+  overhead per element). Those with the suffix ``_floats`` take and return plain
+  sequences of floats (tuples), without any array: the filter's per-sample path keeps
+  its quaternion as a tuple (building a small array costs as much as the arithmetic).
+  The array kernels of the same name wrap them, so each formula is written once;
 * **array versions** (suffix ``_array``; ``quat_prefix_mul``) on ``(..., 4)`` quaternions and
   ``(..., 3)`` vectors with numpy broadcasting over the leading axes, for the simulator, the
   sinks, the benchmarks and the tests. They agree with the scalar kernels to rounding
@@ -41,6 +44,10 @@ __all__ = [
     "heading_deg",
     "rotate",
     "quat_mul_exp",
+    "quat_mul_floats",
+    "quat_normalize_floats",
+    "quat_to_rotmat_floats",
+    "quat_mul_exp_floats",
     "QUAT_CONJ_SIGNS",
     "quat_mul_array",
     "quat_conj_array",
@@ -77,22 +84,35 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
-def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product ``p * q`` (apply q first, then p, when rotating vectors)."""
+def quat_mul_floats(p, q) -> tuple[float, float, float, float]:
+    """Hamilton product ``p * q`` of two 4-sequences, as a tuple."""
     pw, px, py, pz = p
     qw, qx, qy, qz = q
-    return np.array(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ]
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
     )
+
+
+def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product ``p * q`` (apply q first, then p, when rotating vectors)."""
+    return np.array(quat_mul_floats(p, q))
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def quat_normalize_floats(q) -> tuple[float, float, float, float]:
+    """:func:`quat_normalize` of a 4-sequence of floats, as a tuple."""
+    w, x, y, z = q
+    n = math.sqrt(float(w * w + x * x + y * y + z * z))
+    if not n > 0.0 or not math.isfinite(n):
+        raise ValueError(f"cannot normalise quaternion {q!r}")
+    w, x, y, z = float(w) / n, float(x) / n, float(y) / n, float(z) / n
+    return (-w, -x, -y, -z) if w < 0.0 else (w, x, y, z)
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -104,16 +124,20 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0.0 else q
 
 
+def quat_to_rotmat_floats(q) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The entries of :func:`quat_to_rotmat` row by row (9 floats) of a 4-sequence."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )
+
+
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix R with ``v_world = R @ v_body`` for body-to-world ``q``."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    r = quat_to_rotmat_floats(q)
+    return np.array(((r[0], r[1], r[2]), (r[3], r[4], r[5]), (r[6], r[7], r[8])))
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -189,10 +213,10 @@ def euler_deg_to_quat(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.n
     )
 
 
-def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``normalize(q * exp(theta))`` in one pass of float arithmetic (the filter's hot path:
-    gyro integration and error injection), scalar part kept >= 0."""
-    tx, ty, tz = float(theta[0]), float(theta[1]), float(theta[2])
+def quat_mul_exp_floats(q, tx: float, ty: float, tz: float) -> tuple[float, float, float, float]:
+    """``normalize(q * exp(theta))`` of a 4-sequence ``q`` and the rotation vector
+    ``theta = (tx, ty, tz)`` (rad) in one pass of float arithmetic, as a tuple, scalar part
+    kept >= 0 (the filter's hot path: gyro integration and error injection)."""
     a2 = tx * tx + ty * ty + tz * tz
     if a2 < 1e-18:
         dw, s = 1.0 - a2 / 8.0, 0.5
@@ -200,7 +224,7 @@ def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
         angle = math.sqrt(a2)
         dw, s = math.cos(0.5 * angle), math.sin(0.5 * angle) / angle
     dx, dy, dz = s * tx, s * ty, s * tz
-    pw, px, py, pz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    pw, px, py, pz = q
     w = pw * dw - px * dx - py * dy - pz * dz
     x = pw * dx + px * dw + py * dz - pz * dy
     y = pw * dy - px * dz + py * dw + pz * dx
@@ -208,7 +232,13 @@ def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if w < 0.0:
         n = -n
-    return np.array([w / n, x / n, y / n, z / n])
+    return (w / n, x / n, y / n, z / n)
+
+
+def quat_mul_exp(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``normalize(q * exp(theta))`` (:func:`quat_mul_exp_floats` on arrays), scalar part >= 0."""
+    return np.array(quat_mul_exp_floats((float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                                        float(theta[0]), float(theta[1]), float(theta[2])))
 
 
 # ---------------------------------------------------------------------- array versions

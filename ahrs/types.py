@@ -269,6 +269,42 @@ class AhrsOutput:
     at_rest: bool
     aiding: tuple[AidSourceRecord, ...] = ()  # accel, mag, rest (AID_SOURCES order)
 
+    # Written out rather than generated: a frozen dataclass's generated __init__ sets each
+    # field through object.__setattr__, three times the cost of filling the instance's
+    # dict, and the filter builds one output per published sample. (A dataclass keeps an
+    # __init__ its class defines; tests/test_ahrs_filter_fastpath.py checks that this
+    # one's parameters are the fields, in order, with their defaults.)
+    def __init__(
+        self, t_s: float, quat: np.ndarray, yaw_deg: float, pitch_deg: float, roll_deg: float,
+        heading_mag_deg: float, heading_true_deg: float | None, declination_deg: float | None,
+        attitude_sigma_deg: np.ndarray, gyro_bias_rad_s: np.ndarray, calibration: CalibrationEstimate,
+        mag_disturbed: bool, accel_disturbed: bool, mag_used: bool, accel_used: bool, mag_nis: float | None,
+        accel_nis: float | None, mag_innovation_uT: np.ndarray | None, accel_innovation_m_s2: np.ndarray | None,
+        at_rest: bool, aiding: tuple[AidSourceRecord, ...] = (),
+    ) -> None:
+        d = self.__dict__
+        d["t_s"] = t_s
+        d["quat"] = quat
+        d["yaw_deg"] = yaw_deg
+        d["pitch_deg"] = pitch_deg
+        d["roll_deg"] = roll_deg
+        d["heading_mag_deg"] = heading_mag_deg
+        d["heading_true_deg"] = heading_true_deg
+        d["declination_deg"] = declination_deg
+        d["attitude_sigma_deg"] = attitude_sigma_deg
+        d["gyro_bias_rad_s"] = gyro_bias_rad_s
+        d["calibration"] = calibration
+        d["mag_disturbed"] = mag_disturbed
+        d["accel_disturbed"] = accel_disturbed
+        d["mag_used"] = mag_used
+        d["accel_used"] = accel_used
+        d["mag_nis"] = mag_nis
+        d["accel_nis"] = accel_nis
+        d["mag_innovation_uT"] = mag_innovation_uT
+        d["accel_innovation_m_s2"] = accel_innovation_m_s2
+        d["at_rest"] = at_rest
+        d["aiding"] = aiding
+
     def aid(self, name: str) -> AidSourceRecord | None:
         """The record of the aiding source ``name`` ("accel", "mag", "rest"); None when the
         output carries no records. An unknown name raises ValueError."""

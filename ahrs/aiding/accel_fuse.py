@@ -17,25 +17,32 @@ import numpy as np
 from ahrs.models import accel_rows
 from ahrs.types import FilterSettings
 
-__all__ = ["AccelLowPass", "fill_rows", "rotate_back"]
+__all__ = ["AccelLowPass", "fill_rows", "rotate_back", "rotate_back_floats"]
+
+
+def rotate_back_floats(v, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """:func:`rotate_back` of a 3-sequence of floats ``v`` by ``wdt = (x, y, z)``, as a tuple."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:
+        return v
+    th = math.sqrt(th2)
+    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    v0, v1, v2 = v
+    cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
+    d = x * v0 + y * v1 + z * v2
+    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
+    return (v0 - s * cx + c * (x * d - v0 * th2),
+            v1 - s * cy + c * (y * d - v1 * th2),
+            v2 - s * cz + c * (z * d - v2 * th2))
 
 
 def rotate_back(v: np.ndarray, wdt: np.ndarray) -> np.ndarray:
     """A world-fixed vector seen in the body after the body turned by ``wdt`` (rad):
     ``exp(-[wdt]x) v`` (Rodrigues)."""
     x, y, z = float(wdt[0]), float(wdt[1]), float(wdt[2])
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-16:
+    if x * x + y * y + z * z < 1e-16:
         return v
-    th = math.sqrt(th2)
-    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
-    cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
-    d = x * v0 + y * v1 + z * v2
-    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
-    return np.array([v0 - s * cx + c * (x * d - v0 * th2),
-                     v1 - s * cy + c * (y * d - v1 * th2),
-                     v2 - s * cz + c * (z * d - v2 * th2)])
+    return np.array(rotate_back_floats((float(v[0]), float(v[1]), float(v[2])), x, y, z))
 
 
 class AccelLowPass:
@@ -44,43 +51,54 @@ class AccelLowPass:
     Its state is held in the body frame and turned back by each gyro increment
     (:meth:`rotate`), which is the same as filtering in a gyro-propagated inertial frame,
     without a second strapdown quaternion. It runs at every sample (decimating first
-    would alias vibration).
+    would alias vibration); the state is kept in floats (tuples), the filter's
+    per-sample path building no array (:meth:`feed`, :meth:`rotate`); :meth:`value`
+    gives it as an array when an update reads it.
     """
 
-    __slots__ = ("_s", "lp", "lp1", "t")
+    __slots__ = ("_tau_s", "_second", "lp", "lp1", "t")
 
     def __init__(self, settings: FilterSettings) -> None:
-        self._s = settings
-        self.lp = np.zeros(3)
-        self.lp1 = np.zeros(3)  # first stage of a second-order low-pass
+        self._tau_s = settings.accel_lp_tau_s
+        self._second = settings.accel_lp_order == 2
+        self.lp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.lp1: tuple[float, float, float] = (0.0, 0.0, 0.0)  # first stage of a second-order low-pass
         self.t: float | None = None  # time of the last reading; None: restart from the next
 
     def reset(self) -> None:
         self.t = None
 
-    def rotate(self, wdt: np.ndarray) -> None:
-        """The body turned by ``wdt`` (rad): turn the state with it."""
+    def rotate(self, x: float, y: float, z: float) -> None:
+        """The body turned by ``wdt = (x, y, z)`` (rad): turn the state with it."""
         if self.t is not None:
-            self.lp = rotate_back(self.lp, wdt)
-            if self._s.accel_lp_order == 2:
-                self.lp1 = rotate_back(self.lp1, wdt)
+            self.lp = rotate_back_floats(self.lp, x, y, z)
+            if self._second:
+                self.lp1 = rotate_back_floats(self.lp1, x, y, z)
+
+    def feed(self, accel, t_s: float) -> None:
+        """Feed one reading (a 3-sequence of floats)."""
+        if self.t is None:
+            self.lp = self.lp1 = tuple(accel)
+            self.t = t_s
+            return
+        k = min(1.0, max(0.0, t_s - self.t) / self._tau_s)
+        self.t = t_s
+        x0, x1, x2 = accel
+        if self._second:
+            # two first-order stages: -40 dB/decade for vibration
+            l0, l1, l2 = self.lp1
+            x0, x1, x2 = self.lp1 = (l0 + k * (x0 - l0), l1 + k * (x1 - l1), l2 + k * (x2 - l2))
+        l0, l1, l2 = self.lp
+        self.lp = (l0 + k * (x0 - l0), l1 + k * (x1 - l1), l2 + k * (x2 - l2))
+
+    def value(self) -> np.ndarray:
+        """The low-passed specific force in the current body frame (a new array)."""
+        return np.array(self.lp)
 
     def update(self, accel: np.ndarray, t_s: float) -> np.ndarray:
         """Feed one reading; the low-passed specific force in the current body frame."""
-        if self.t is None:
-            self.lp = accel.copy()
-            self.lp1 = accel.copy()
-            self.t = t_s
-            return accel
-        k = min(1.0, max(0.0, t_s - self.t) / self._s.accel_lp_tau_s)
-        self.t = t_s
-        x = accel
-        if self._s.accel_lp_order == 2:
-            # two first-order stages: -40 dB/decade for vibration
-            self.lp1 += k * (x - self.lp1)
-            x = self.lp1
-        self.lp += k * (x - self.lp)
-        return self.lp.copy()
+        self.feed((float(accel[0]), float(accel[1]), float(accel[2])), t_s)
+        return self.value()
 
 
 def fill_rows(accel: np.ndarray, Rt: np.ndarray, gravity_m_s2: float, H: np.ndarray, y: np.ndarray) -> np.ndarray:

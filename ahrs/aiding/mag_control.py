@@ -80,7 +80,7 @@ class MagControl:
         self.resid_ewma: float | None = None  # EWMA of (|M| / F - 1)^2 over accepted readings
         self.disturbed = False  # the last reading was flagged disturbed
         self.last_update_t = -math.inf  # time of the last update with a reading
-        self._last: np.ndarray | None = None
+        self._last: tuple[float, float, float] | None = None
         self._reason: RejectReason | None = None
         self._usable = False
         self._idle = {r: idle_record(_NAME, r) for r in RejectReason}
@@ -93,11 +93,11 @@ class MagControl:
         return self._idle[reason]
 
     # -- before the update ------------------------------------------------------------
-    def is_repeat(self, mag: np.ndarray) -> bool:
-        """The reading repeats the previous one bit for bit (a held value)."""
+    def is_repeat(self, mag) -> bool:
+        """The reading (3 floats) repeats the previous one bit for bit (a held value)."""
         last = self._last
-        self._last = mag
-        return last is not None and mag[0] == last[0] and mag[1] == last[1] and mag[2] == last[2]
+        m = self._last = tuple(mag)
+        return last == m
 
     def forces_update(self, t_s: float, period_s: float) -> bool:
         """A reading at ``t_s`` forces a measurement update (none for a period)."""

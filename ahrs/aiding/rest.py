@@ -45,20 +45,23 @@ class RestControl:
     ``rest_gyro_rad_s``) and a steady specific force (within ``rest_accel_m_s2`` of its
     low-pass), for ``rest_min_s``; slow but real rotation must not become "bias". Then
     the readings are averaged over windows of at least 0.2 s and 5 samples, each window
-    one update.
+    one update. It runs at every sample: its states are floats (tuples), no array.
     """
 
-    __slots__ = ("_s", "rest_s", "at_rest", "_sum", "_n", "_t0", "_gyro_lp", "_accel_lp", "record")
+    __slots__ = ("_gyro_sq", "_accel_sq", "_min_s", "rest_s", "at_rest", "_sum", "_n", "_t0", "_gyro_lp",
+                 "_accel_lp", "record")
 
     def __init__(self, settings: FilterSettings) -> None:
-        self._s = settings
+        self._gyro_sq = settings.rest_gyro_rad_s**2
+        self._accel_sq = settings.rest_accel_m_s2**2
+        self._min_s = settings.rest_min_s
         self.rest_s = 0.0  # how long the body has been still, s
         self.at_rest = False  # still for rest_min_s
-        self._sum = np.zeros(3)
+        self._sum = (0.0, 0.0, 0.0)
         self._n = 0
         self._t0: float | None = None
-        self._gyro_lp: np.ndarray | None = None
-        self._accel_lp: np.ndarray | None = None
+        self._gyro_lp: tuple[float, float, float] | None = None
+        self._accel_lp: tuple[float, float, float] | None = None
         self.record: AidSourceRecord = _NOT_SAMPLED  # this step's record
 
     def interrupt(self) -> None:
@@ -67,28 +70,34 @@ class RestControl:
         self.at_rest = False
         self._n = 0
 
-    def control(self, gyro: np.ndarray | None, accel: np.ndarray | None, dt: float, t_s: float,
-                gyro_bias: np.ndarray) -> tuple[np.ndarray, float] | None:
-        """Run the rest test on this sample; ``(mean rate, window span)`` when a zero-rate
-        update is due now, else None (with this step's record set)."""
+    def control(self, gyro, accel, dt: float, t_s: float, gyro_bias) -> tuple[np.ndarray, float] | None:
+        """Run the rest test on this sample (``gyro``, ``accel`` and ``gyro_bias``:
+        3-sequences of floats, or None for an absent reading); ``(mean rate, window
+        span)`` when a zero-rate update is due now, else None (with this step's record
+        set)."""
         if gyro is None:
             self.record = _NOT_SAMPLED
             return None
-        s = self._s
         a_lp = min(1.0, dt / _LP_TAU_S) if dt > 0.0 else 0.0
-        if self._gyro_lp is None:
-            self._gyro_lp = gyro.copy()
+        g0, g1, g2 = gyro
+        lp = self._gyro_lp
+        if lp is None:
+            lp = self._gyro_lp = (g0, g1, g2)
         else:
-            self._gyro_lp += a_lp * (gyro - self._gyro_lp)
-        w = self._gyro_lp - gyro_bias
-        still = float(w @ w) < s.rest_gyro_rad_s**2
+            l0, l1, l2 = lp
+            lp = self._gyro_lp = (l0 + a_lp * (g0 - l0), l1 + a_lp * (g1 - l1), l2 + a_lp * (g2 - l2))
+        w0, w1, w2 = lp[0] - gyro_bias[0], lp[1] - gyro_bias[1], lp[2] - gyro_bias[2]
+        still = w0 * w0 + w1 * w1 + w2 * w2 < self._gyro_sq
         if accel is not None:
-            if self._accel_lp is None:
-                self._accel_lp = accel.copy()
+            a0, a1, a2 = accel
+            lp = self._accel_lp
+            if lp is None:
+                lp = self._accel_lp = (a0, a1, a2)
             else:
-                self._accel_lp += a_lp * (accel - self._accel_lp)
-            da = accel - self._accel_lp
-            still = still and float(da @ da) < s.rest_accel_m_s2**2
+                l0, l1, l2 = lp
+                lp = self._accel_lp = (l0 + a_lp * (a0 - l0), l1 + a_lp * (a1 - l1), l2 + a_lp * (a2 - l2))
+            d0, d1, d2 = a0 - lp[0], a1 - lp[1], a2 - lp[2]
+            still = still and d0 * d0 + d1 * d1 + d2 * d2 < self._accel_sq
         if not still:
             self.rest_s = 0.0
             self.at_rest = False
@@ -96,19 +105,21 @@ class RestControl:
             self.record = _MOVING
             return None
         self.rest_s += dt
-        self.at_rest = self.rest_s >= s.rest_min_s
+        self.at_rest = self.rest_s >= self._min_s
         if not self.at_rest:
             self._n = 0
             self.record = _SETTLING
             return None
         if self._n == 0:
             self._t0 = t_s
-            self._sum[:] = 0.0
-        self._sum += gyro
+            self._sum = (0.0, 0.0, 0.0)
+        s0, s1, s2 = self._sum
+        self._sum = (s0 + g0, s1 + g1, s2 + g2)
         self._n += 1
         span = t_s - self._t0
         if span >= _MIN_SPAN_S and self._n >= _MIN_SAMPLES:
-            mean = self._sum / self._n
+            n = self._n
+            mean = np.array((self._sum[0] / n, self._sum[1] / n, self._sum[2] / n))
             self._n = 0
             return mean, span
         self.record = _COLLECTING
