@@ -2,11 +2,14 @@
 machine's load, unlike the wall-clock figure of ``bench_speed.py``).
 
 Steps the default ``AhrsFilter`` over the first N samples of the simulator's ``mixed``
-scenario at 200 Hz (seed 1), once with N = 0 (the imports and the data) and once with N,
+scenario at 200 Hz (seed 1; ``--rate 800`` for a VN-100's binary rate, where most samples
+have no measurement update), once with N = 0 (the imports and the data) and once with N,
 and prints (I(N) - I(0)) / N for each source tree given (default: this one). Give an older
 checkout (``git worktree add /tmp/base COMMIT``) as a second tree to compare.
+``--mode advance`` counts ``AhrsFilter.advance`` (no output built) instead of ``step``
+(a tree without ``advance`` is counted with ``step`` and says so).
 
-Run:  python tests/bench/bench_instructions.py [--samples 8000] [TREE ...]
+Run:  python tests/bench/bench_instructions.py [--samples 8000] [--rate 200] [--mode step|advance] [TREE ...]
 Needs valgrind on PATH; skips (exit 0, says so) without it.
 """
 
@@ -35,17 +38,18 @@ import numpy as np
 d = np.load(sys.argv[2])
 from ahrs.filter import AhrsFilter
 f = AhrsFilter()
+call = getattr(f, sys.argv[4], f.step)
 t, g, a, m = d["t"], d["g"], d["a"], d["m"]
 for i in range(int(sys.argv[3])):
-    f.step(float(t[i]), g[i], a[i], None if m[i][0] != m[i][0] else m[i])
+    call(float(t[i]), g[i], a[i], None if m[i][0] != m[i][0] else m[i])
 """
 
 
-def _instructions(tree: str, data: str, stepper: str, n: int) -> int:
+def _instructions(tree: str, data: str, stepper: str, n: int, mode: str) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run(
             ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
-             sys.executable, stepper, tree, data, str(n)],
+             sys.executable, stepper, tree, data, str(n), mode],
             capture_output=True, text=True, check=True,
             # one BLAS thread and a fixed hash seed: the count repeats to ~0.1 % (it varied ~8 % without)
             env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0"))
@@ -58,6 +62,8 @@ def _instructions(tree: str, data: str, stepper: str, n: int) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=8000)
+    ap.add_argument("--rate", type=float, default=200.0, help="IMU sample rate, Hz")
+    ap.add_argument("--mode", choices=("step", "advance"), default="step")
     ap.add_argument("trees", nargs="*", default=[_ROOT])
     args = ap.parse_args(argv)
     if shutil.which("valgrind") is None:
@@ -68,10 +74,10 @@ def main(argv=None) -> int:
 
     from drivers.sim import SimSettings, simulate
 
-    ch = simulate(SimSettings(scenario="mixed", seed=1), args.samples / 200.0 + 1.0)
-    print(header(f"Instructions per filter step (cachegrind, mixed scenario, 200 Hz, {args.samples} samples)"))
-    print("| tree | commit | instructions/sample |")
-    print("|---|---|---|")
+    ch = simulate(SimSettings(scenario="mixed", seed=1, rate_hz=args.rate), args.samples / args.rate + 1.0)
+    print(header(f"Instructions per filter step (cachegrind, mixed scenario, {args.rate:g} Hz, {args.samples} samples)"))
+    print("| tree | commit | call | instructions/sample |")
+    print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         data = os.path.join(tmp, "samples.npz")
         np.savez(data, t=ch.t_s, g=ch.gyro_rad_s, a=ch.accel_m_s2, m=ch.mag_uT)
@@ -84,10 +90,13 @@ def main(argv=None) -> int:
                                     text=True).stdout.strip() or "?"
             dirty = subprocess.run(["git", "-C", tree, "status", "--porcelain", "--untracked-files=no"],
                                    capture_output=True, text=True).stdout.strip()
-            base = _instructions(tree, data, stepper, 0)
-            full = _instructions(tree, data, stepper, args.samples)
+            has_advance = "def advance(" in open(os.path.join(tree, "ahrs", "filter.py")).read()
+            mode = args.mode if has_advance else "step"
+            base = _instructions(tree, data, stepper, 0, mode)
+            full = _instructions(tree, data, stepper, args.samples, mode)
             label = commit + (" + changes" if dirty else "")
-            print(f"| {tree} | {label} | {(full - base) / args.samples:,.0f} |", flush=True)
+            call = f"{mode}()" + ("" if mode == args.mode else " (no advance in this tree)")
+            print(f"| {tree} | {label} | {call} | {(full - base) / args.samples:,.0f} |", flush=True)
     return 0
 
 
