@@ -47,9 +47,10 @@ from ahrs.quat import (
     quat_mul_exp_floats,
     quat_mul_floats,
     quat_normalize_floats,
-    quat_to_euler_deg,
+    quat_to_euler_deg_floats,
     quat_to_rotmat,
     quat_to_rotmat_floats,
+    rotmat_floats_to_euler_deg,
     rotmat_to_quat,
 )
 from ahrs.types import AhrsOutput, CalibrationEstimate, CalStatus, FilterSettings
@@ -90,8 +91,6 @@ _REF_AVERAGE_MIN_READINGS = 10  # ... at least this many
 _ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed at most this often
 _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
 _LEARNING = CalibratorState.LEARNING  # for the per-update checks (a global is cheaper than the enum's attribute)
-_ATT_DIAG = (np.arange(IDX.attitude.start, IDX.attitude.stop),) * 2
-_DIAG = np.diag_indices(IDX.dim)
 _ATT = IDX.attitude
 _F64 = np.dtype(np.float64)
 _ABSENT = (None, None)  # _vec of an absent or non-finite reading
@@ -101,6 +100,14 @@ _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("ac
 _ACCEL_NOT_DUE = (idle_record("accel", RejectReason.NOT_DUE), idle_record("accel", RejectReason.NOT_SAMPLED))
 _MAG_NOT_DUE = (idle_record("mag", RejectReason.NOT_DUE), idle_record("mag", RejectReason.REPEATED),
                 idle_record("mag", RejectReason.NOT_SAMPLED))
+
+
+def _diagonal(A: np.ndarray) -> np.ndarray:
+    """A writable view of the diagonal of the square ``A`` (``A[np.diag_indices(n)] += v``
+    costs three times as much as ``d = _diagonal(A); d += v``, the same sums)."""
+    if not A.flags.c_contiguous:
+        raise ValueError("_diagonal needs a C-contiguous matrix")  # reshape would copy
+    return A.reshape(-1)[:: A.shape[0] + 1]
 
 
 def _inv3(A: np.ndarray) -> np.ndarray:
@@ -167,7 +174,7 @@ class _ErrorStateEKF:
             K *= mask[:, None]
         if tilt_only_rows:
             Ka = K[IDX.attitude, 0:tilt_only_rows]
-            Ka -= np.outer(down_body, down_body @ Ka)
+            Ka -= down_body[:, None] * (down_body @ Ka)[None, :]  # np.outer's products, without its call
         self.x = K @ y
         # (I-KH) P (I-KH)^T + K R K^T expanded with PHT = P H^T and S = H P H^T + R:
         # P - K PHT^T - PHT K^T + K S K^T, the same for any K at (m x dim) cost instead of
@@ -762,7 +769,8 @@ class AhrsFilter:
             Rd[r:r + 3] = mag_fuse.noise_var(s, calibrated, ref.strength_uT, var_scale)
         PHT = ekf.P @ H.T
         S = H @ PHT
-        S[np.diag_indices(n_rows)] += Rd
+        noise = _diagonal(S)
+        noise += Rd
         S_diag = S.diagonal()  # read-only view: the records' innovation variances
 
         # ---- the controls' gates
@@ -888,12 +896,13 @@ class AhrsFilter:
         # process noise on the diagonal
         learning = self._learning_enabled and self._cal.state is _LEARNING
         qd = self._q_diag_learning if learning else self._q_diag_fixed
-        P[_DIAG] += qd * dt
+        diag = _diagonal(P)
+        diag += qd * dt
         k = self.settings.gyro_scale_noise_sqrt_s
         if k > 0.0 and dt > 0.0:
             # gyro scale-factor and misalignment errors grow with the rate: attitude noise
             # density proportional to |w| (as an angle random walk over this interval)
-            P[_ATT_DIAG] += (k * k) * float(wdt @ wdt) / dt
+            diag[_ATT] += (k * k) * float(wdt @ wdt) / dt
 
     def _learning_active(self) -> bool:
         """Calibration states move only while learning an accepted calibration, and while
@@ -1011,38 +1020,44 @@ class AhrsFilter:
         ref = self._ref
         dec = ref.declination_deg if ref is not None else None
         q_mag = self._qt
+        r = quat_to_rotmat_floats(q_mag)
         if dec is not None:
             half = math.radians(dec) * 0.5
             q_out = quat_normalize_floats(quat_mul_floats((math.cos(half), 0.0, 0.0, math.sin(half)), q_mag))
+            yaw, pitch, roll = quat_to_euler_deg_floats(q_out)
         else:
             q_out = q_mag
-        yaw, pitch, roll = quat_to_euler_deg(q_out)
+            yaw, pitch, roll = rotmat_floats_to_euler_deg(r)  # quat_to_euler_deg_floats(q_mag), cheaper
         acc_rec, mag_rec, _ = aiding
         yaw_mag = yaw - dec if dec is not None else yaw  # ZYX yaw of Rz(dec) q is yaw(q) + dec
         # attitude sigma about world north, east, down: sqrt(diag(R P_att R^T))
+        # (written out: a loop, max() and a list cost more than the arithmetic; "0 if v < 0
+        # else v" is max(v, 0) to the NaN)
         (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self._ekf.P[_ATT, _ATT].tolist()
-        r = quat_to_rotmat_floats(q_mag)
-        sig = []
-        for i in (0, 3, 6):
-            a, b, c = r[i], r[i + 1], r[i + 2]
-            v = ((a * p00 + b * p10 + c * p20) * a + (a * p01 + b * p11 + c * p21) * b
-                 + (a * p02 + b * p12 + c * p22) * c)
-            sig.append(math.sqrt(max(v, 0.0)) * _RAD2DEG)
+        a, b, c, d, e, f, g, h, k = r
+        v = (a * p00 + b * p10 + c * p20) * a + (a * p01 + b * p11 + c * p21) * b + (a * p02 + b * p12 + c * p22) * c
+        sig_n = math.sqrt(0.0 if v < 0.0 else v) * _RAD2DEG
+        v = (d * p00 + e * p10 + f * p20) * d + (d * p01 + e * p11 + f * p21) * e + (d * p02 + e * p12 + f * p22) * f
+        sig_e = math.sqrt(0.0 if v < 0.0 else v) * _RAD2DEG
+        v = (g * p00 + h * p10 + k * p20) * g + (g * p01 + h * p11 + k * p21) * h + (g * p02 + h * p12 + k * p22) * k
+        sig_d = math.sqrt(0.0 if v < 0.0 else v) * _RAD2DEG
         mag_ctl = self._mag
         if self._status == CalStatus.UNCALIBRATED and not self._as_is:
             # no calibration, and the readings cannot be used as they are: the heading is
             # the gyro's from an unproven start, i.e. unknown (uniform over 360 deg)
-            sig[2] = max(sig[2], _UNKNOWN_HEADING_SIGMA_DEG)
+            if _UNKNOWN_HEADING_SIGMA_DEG > sig_d:
+                sig_d = _UNKNOWN_HEADING_SIGMA_DEG
         elif mag_ctl.resid_ewma is not None and ref is not None:
             # the published heading sigma also holds what the filter does not model: a field
             # whose strength varies by r (RMS, relative; an indoor field, a residual
             # calibration error) varies in direction by about as much, which turns the
             # heading by r / cos(dip)
             floor = math.sqrt(mag_ctl.resid_ewma) / max(math.cos(self._dip_rad), _MIN_COS_DIP) * _RAD2DEG
-            sig[2] = math.sqrt(sig[2] * sig[2] + floor * floor)
+            sig_d = math.sqrt(sig_d * sig_d + floor * floor)
         return AhrsOutput(
             t_s, np.array(q_out), yaw, pitch, roll, heading_deg(yaw_mag),
-            None if dec is None else heading_deg(yaw_mag + dec), dec, np.array(sig), self._bga.copy(),
+            None if dec is None else heading_deg(yaw_mag + dec), dec, np.array((sig_n, sig_e, sig_d)),
+            self._bga.copy(),
             self._estimate_cache, mag_ctl.disturbed, self._accel.disturbed, mag_rec.fused, acc_rec.fused,
             mag_rec.nis, acc_rec.nis, mag_rec.innovation, acc_rec.innovation, self._rest.at_rest, aiding,
         )

@@ -48,6 +48,8 @@ __all__ = [
     "quat_normalize_floats",
     "quat_to_rotmat_floats",
     "quat_mul_exp_floats",
+    "quat_to_euler_deg_floats",
+    "rotmat_floats_to_euler_deg",
     "QUAT_CONJ_SIGNS",
     "quat_mul_array",
     "quat_conj_array",
@@ -125,8 +127,8 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotmat_floats(q) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """The entries of :func:`quat_to_rotmat` row by row (9 floats) of a 4-sequence."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    """The entries of :func:`quat_to_rotmat` row by row (9 floats) of a 4-sequence of floats."""
+    w, x, y, z = q
     return (
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
@@ -136,7 +138,7 @@ def quat_to_rotmat_floats(q) -> tuple[float, float, float, float, float, float, 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix R with ``v_world = R @ v_body`` for body-to-world ``q``."""
-    r = quat_to_rotmat_floats(q)
+    r = quat_to_rotmat_floats((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
     return np.array(((r[0], r[1], r[2]), (r[3], r[4], r[5]), (r[6], r[7], r[8])))
 
 
@@ -186,14 +188,31 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return quat_to_rotmat(q) @ v
 
 
-def quat_to_euler_deg(q: np.ndarray) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) in degrees, ZYX aerospace sequence; yaw in (-180, 180]."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+def quat_to_euler_deg_floats(q) -> tuple[float, float, float]:
+    """:func:`quat_to_euler_deg` of a 4-sequence of floats."""
+    w, x, y, z = q
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    sp = max(-1.0, min(1.0, 2 * (w * y - z * x)))
-    pitch = math.asin(sp)
+    sp = 2 * (w * y - z * x)
+    sp = sp if sp < 1.0 else 1.0  # clipped to [-1, 1] (min and max, NaN to 1, without their calls)
+    pitch = math.asin(sp if sp > -1.0 else -1.0)
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     return math.degrees(yaw), math.degrees(pitch), math.degrees(roll)
+
+
+def rotmat_floats_to_euler_deg(r) -> tuple[float, float, float]:
+    """:func:`quat_to_euler_deg_floats` of ``q`` from ``r = quat_to_rotmat_floats(q)``, the
+    same numbers (its terms are entries of R: yaw from R10 and R00, pitch from -R20, roll
+    from R21 and R22), for a caller that has R already (pitch's 0 - R20: an exact zero is
+    +0.0 as in the quaternion form)."""
+    sp = 0.0 - r[6]
+    sp = sp if sp < 1.0 else 1.0
+    pitch = math.asin(sp if sp > -1.0 else -1.0)
+    return math.degrees(math.atan2(r[3], r[0])), math.degrees(pitch), math.degrees(math.atan2(r[7], r[8]))
+
+
+def quat_to_euler_deg(q: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) in degrees, ZYX aerospace sequence; yaw in (-180, 180]."""
+    return quat_to_euler_deg_floats((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
 
 
 def euler_deg_to_quat(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:

@@ -4,6 +4,7 @@ and the float kernels it runs on against the array functions they replace there.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import gzip
 import inspect
 import json
@@ -24,10 +25,13 @@ from ahrs.quat import (
     quat_mul_floats,
     quat_normalize,
     quat_normalize_floats,
+    quat_to_euler_deg,
+    quat_to_euler_deg_floats,
     quat_to_rotmat,
     quat_to_rotmat_floats,
+    rotmat_floats_to_euler_deg,
 )
-from ahrs.types import AhrsOutput, FilterSettings
+from ahrs.types import AhrsOutput, FilterSettings, Location
 from calib.model import HardSoftIron
 from drivers.recording import RecordingReader
 from drivers.sim import SimSettings, simulate
@@ -129,6 +133,27 @@ def test_output_of_every_8th_sample_is_steps(name):
     _assert_identical(g.output(), want[-1], "last sample")
 
 
+def test_advance_then_output_is_step_with_a_declination_and_point_sampled_rates():
+    """The other branches of the fast path: a known location (true north, the declination
+    applied to the output quaternion), trapezoid integration of point-sampled rates, a
+    first-order accel low-pass; the Euler angles are those of the output quaternion."""
+    loc = Location(lat_deg=52.52, lon_deg=13.40, alt_m=40.0, date=datetime.date(2026, 6, 1))
+    settings = FilterSettings(location=loc, gyro_point_sampled=True, accel_lp_order=1)
+    ch = simulate(SimSettings(scenario="mixed", seed=3, rate_hz=400.0), 30.0)
+    a, b = AhrsFilter(settings), AhrsFilter(settings)
+    for i in range(len(ch.t_s)):
+        r = (float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i],
+             None if math.isnan(ch.mag_uT[i][0]) else ch.mag_uT[i])
+        want = a.step(*r)
+        assert b.advance(*r) is (want is not None)
+        if want is not None and i % 3 == 0:
+            out = b.output()
+            _assert_identical(out, want, f"sample {i}")
+            assert (out.yaw_deg, out.pitch_deg, out.roll_deg) == quat_to_euler_deg(out.quat)
+            assert out.declination_deg is not None and out.heading_true_deg is not None
+    assert out.calibration.status > 0
+
+
 def test_output_is_none_before_initialisation_and_after_a_sample_that_does_not_initialise():
     f = AhrsFilter()
     assert f.output() is None
@@ -202,6 +227,7 @@ def test_float_quaternion_kernels_are_the_array_ones_to_the_last_bit():
         assert quat_mul_floats(pt, qt) == tuple(quat_mul(p, q).tolist())
         assert quat_normalize_floats(tuple((3.0 * p).tolist())) == tuple(quat_normalize(3.0 * p).tolist())
         assert quat_to_rotmat_floats(qt) == tuple(quat_to_rotmat(q).reshape(-1).tolist())
+        assert quat_to_euler_deg_floats(qt) == quat_to_euler_deg(q) == rotmat_floats_to_euler_deg(quat_to_rotmat_floats(qt))
         for scale in (0.0, 1e-12, 1e-4, 0.05, 2.0):
             th = rng.standard_normal(3) * scale
             got = quat_mul_exp_floats(qt, *th.tolist())

@@ -26,11 +26,15 @@ def rotate_back_floats(v, x: float, y: float, z: float) -> tuple[float, float, f
     if th2 < 1e-16:
         return v
     th = math.sqrt(th2)
-    s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return _rodrigues_back(v, x, y, z, th2, math.sin(th) / th, (1.0 - math.cos(th)) / th2)
+
+
+def _rodrigues_back(v, x: float, y: float, z: float, th2: float, s: float, c: float) -> tuple[float, float, float]:
+    """``R^T v = v - s (w x v) + c (w x (w x v))`` with ``w x (w x v) = w (w.v) - v th^2``,
+    ``s = sin(th) / th`` and ``c = (1 - cos(th)) / th^2`` (``th2 = th^2 = |w|^2``)."""
     v0, v1, v2 = v
     cx, cy, cz = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0  # wdt x v
     d = x * v0 + y * v1 + z * v2
-    # R^T v = v - s (w x v) + c (w x (w x v)),  w x (w x v) = w (w.v) - v th^2
     return (v0 - s * cx + c * (x * d - v0 * th2),
             v1 - s * cy + c * (y * d - v1 * th2),
             v2 - s * cz + c * (z * d - v2 * th2))
@@ -70,10 +74,16 @@ class AccelLowPass:
 
     def rotate(self, x: float, y: float, z: float) -> None:
         """The body turned by ``wdt = (x, y, z)`` (rad): turn the state with it."""
-        if self.t is not None:
-            self.lp = rotate_back_floats(self.lp, x, y, z)
-            if self._second:
-                self.lp1 = rotate_back_floats(self.lp1, x, y, z)
+        if self.t is None:
+            return
+        th2 = x * x + y * y + z * z
+        if th2 < 1e-16:
+            return
+        th = math.sqrt(th2)
+        s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2  # once for both stages
+        self.lp = _rodrigues_back(self.lp, x, y, z, th2, s, c)
+        if self._second:
+            self.lp1 = _rodrigues_back(self.lp1, x, y, z, th2, s, c)
 
     def feed(self, accel, t_s: float) -> None:
         """Feed one reading (a 3-sequence of floats)."""
@@ -81,7 +91,10 @@ class AccelLowPass:
             self.lp = self.lp1 = tuple(accel)
             self.t = t_s
             return
-        k = min(1.0, max(0.0, t_s - self.t) / self._tau_s)
+        k = t_s - self.t
+        k = (k if k > 0.0 else 0.0) / self._tau_s
+        if not k < 1.0:  # min(1, max(0, dt) / tau) without the calls
+            k = 1.0
         self.t = t_s
         x0, x1, x2 = accel
         if self._second:

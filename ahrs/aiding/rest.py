@@ -78,7 +78,9 @@ class RestControl:
         if gyro is None:
             self.record = _NOT_SAMPLED
             return None
-        a_lp = min(1.0, dt / _LP_TAU_S) if dt > 0.0 else 0.0
+        a_lp = dt / _LP_TAU_S if dt > 0.0 else 0.0
+        if not a_lp < 1.0:  # min(1, a) without its call
+            a_lp = 1.0
         g0, g1, g2 = gyro
         lp = self._gyro_lp
         if lp is None:
