@@ -302,6 +302,7 @@ class AhrsFilter:
         bias learned so far no longer applies: it restarts at zero, uncorrelated, with the
         prior of ``gyro_bias_init_sigma_modelled_rad_s`` (a fitted model leaves only the
         bias's run-to-run change) or ``gyro_bias_init_sigma_rad_s``."""
+        self._settle_output()
         self._gyro_modelled = bool(modelled)
         g = IDX.gyro_bias
         self._bg = np.zeros(3)
@@ -734,7 +735,7 @@ class AhrsFilter:
 
     def _settle_output(self) -> None:
         """Build the pending output before a call that changes the state it is built from
-        (set_learning, reset_calibration, load_calibration), so that output() still gives
+        (set_learning, reset_calibration, load_calibration, set_gyro_modelled), so that output() still gives
         the advanced sample's."""
         self.output()
 
