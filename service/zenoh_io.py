@@ -131,16 +131,23 @@ class DeviceChannel:
         self.published: dict[str, int] = {}
         self.errors: dict[str, int] = {}
         self._errlog = RateLimitedLog(log)  # one line per kind every 5 s
-        self._seq: dict[str, int] = {"attitude": 0, "imu": 0}
+        self._seq: dict[str, int] = {"attitude": 0, "imu": 0, "status": 0, "calibration": 0}
         self._token: Any = None
         self._stop = threading.Event()
         self.ros2_stats: SnapshotFn | None = None  # set by the daemon: shown under status.publish.ros2
         data_enc = BINARY if binary else JSON
         cc = zenoh.CongestionControl.DROP
+        # status and calibration: Zenoh's default (DROP) let the transport discard a put
+        # when its queue was full of attitude behind a slow subscriber, after it was counted
+        # as published (bench_soak lost 1 in ~1,800). BLOCK waits for room instead (Zenoh
+        # closes a link blocked for 5 s), and DATA_HIGH gives them their own transmit queue,
+        # served before the attitude's, so the wait is short.
+        ctl = {"encoding": JSON, "congestion_control": zenoh.CongestionControl.BLOCK,
+               "priority": zenoh.Priority.DATA_HIGH, "reliability": zenoh.Reliability.RELIABLE}
         self._pubs: dict[str, Any] = {
             "attitude": session.declare_publisher(f"{prefix}/attitude", encoding=data_enc, congestion_control=cc),
-            "calibration": session.declare_publisher(f"{prefix}/calibration", encoding=JSON),
-            "status": session.declare_publisher(f"{prefix}/status", encoding=JSON),
+            "calibration": session.declare_publisher(f"{prefix}/calibration", **ctl),
+            "status": session.declare_publisher(f"{prefix}/status", **ctl),
         }
         if publish_imu:
             self._pubs["imu"] = session.declare_publisher(f"{prefix}/imu", encoding=data_enc, congestion_control=cc)
@@ -292,7 +299,10 @@ class DeviceChannel:
             self._seq["imu"] = seq + 1
             self._pubs["imu"].put(encode_imu(imu_dict(payload, seq), self.binary))
         elif kind in ("calibration", "status"):
-            self._pubs[kind].put(to_json(payload))
+            # numbered when put (a replaced pending one takes no number): a gap is a loss
+            seq = self._seq[kind]
+            self._seq[kind] = seq + 1
+            self._pubs[kind].put(to_json(dict(payload, seq=seq)))
         elif kind == "alive":
             if payload and self._token is None:
                 self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
