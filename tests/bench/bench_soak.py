@@ -1,6 +1,7 @@
 """Soak: ahrsd fed fast file:// replays of long simulated recordings, with a subscriber.
 
     python tests/bench/bench_soak.py [--hours 24] [--devices 2] [--rate 100] [--rerun on|off|both]
+                                     [--max-wall-s S] [--log soak.jsonl]
 
 Writes ``--devices`` recordings of ``--hours`` simulated hours each (the simulator's
 ``mixed`` scenario, seeds 1..N, at ``--rate`` Hz), then runs ``ahrsd`` as a real
@@ -10,13 +11,21 @@ fast as the filter goes) and Zenoh on a free loopback port; this process subscri
 (``--rerun both``, the default). While it runs: the daemon's resident memory
 (``/proc/PID/status`` VmRSS) against the simulated hours done (from ``status``), and the
 attitude latency (``host_mono_s`` of each message: the host clock right after the
-device read). At the end, every ``status`` and ``calibration`` message the daemon counts
-as published must have arrived.
+device read). ``--max-wall-s`` stops a run (SIGTERM, a clean stop) after that much wall
+time, for the hours a machine can give; ``--log`` writes each memory sample as it is
+taken, so a run cut short still leaves its curve.
+
+Lost messages: the daemon numbers each ``status`` and ``calibration`` message when it
+puts it (``seq``, per device and kind; a pending one replaced by a newer one is never put
+and takes no number), so a gap in the numbers received is a message lost between the
+daemon and this subscriber. Also checked: the count received before each device's last
+status against what that status says was published before it, and that the last status
+of each device (``ended``, or ``stopped`` after ``--max-wall-s``) arrived.
 
 Printed per run: simulated hours, wall time, memory after warm-up (the first 20 % of the
 run) and at the end, its growth per simulated hour (least-squares slope after warm-up;
-target < 1 MB per simulated hour), status/calibration messages published vs received,
-latency p99 over the first and the last third of the run, the .rrd size.
+target < 1 MB per simulated hour), status/calibration received and lost, latency p99 over
+the first and the last third of the run, the .rrd size.
 """
 
 from __future__ import annotations
@@ -30,13 +39,16 @@ import sys
 import tempfile
 import threading
 import time
+from array import array
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from metrics import header, percentile  # noqa: E402
+from metrics import header  # noqa: E402
 
 from service.payloads import decode_binary, is_binary  # noqa: E402
 from service.testing import free_port, query_json  # noqa: E402
@@ -75,9 +87,39 @@ def write_recording(path: Path, hours: float, rate_hz: float, seed: int) -> int:
     return n_total
 
 
-def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path) -> dict:
+class _Received:
+    """What the subscriber saw of one device's ``status`` and ``calibration``: the ``seq``
+    numbers (given when the daemon puts the message: a gap is a message lost on the way),
+    the count before the last status and what that status says was published before it
+    (the check without numbers), and the last status's ``state``."""
+
+    def __init__(self) -> None:
+        self.seqs: dict[str, set[int]] = {"status": set(), "calibration": set()}
+        self.count: dict[str, int] = {"status": 0, "calibration": 0}
+        self.audit: tuple[dict[str, int], dict[str, int]] | None = None
+        self.last_state: str | None = None
+
+    def add(self, kind: str, d: dict) -> None:
+        if kind == "status":
+            pub = d.get("publish", {}).get("published", {})
+            self.audit = (dict(self.count), {k: int(pub.get(k, 0)) for k in self.count})
+            self.last_state = d.get("state")
+        self.count[kind] += 1
+        if isinstance(d.get("seq"), int):
+            self.seqs[kind].add(d["seq"])
+
+    def lost(self, kind: str) -> int | None:
+        """Numbers missing up to the highest received (None: the daemon numbers none)."""
+        s = self.seqs[kind]
+        return max(s) + 1 - len(s) if s else None
+
+
+def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path, *,
+         max_wall_s: float | None = None, log_path: Path | None = None) -> dict:
     port = free_port()
     rrd = tmp / "soak.rrd"
+    for old in tmp.glob("soak*.rrd"):
+        old.unlink()
     devices = "".join(f'\n[[devices]]\nname = "imu{i}"\nurl = "file://{p}?realtime=0"\nstatus_interval_s = 1.0\n'
                       f'save_interval_s = 60\n' for i, p in enumerate(recs))
     cfg = tmp / "soak.toml"
@@ -89,26 +131,23 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
     cmd = [sys.executable, "-m", "service.daemon_cli", "--config", str(cfg)]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     lock = threading.Lock()
-    got: dict[str, dict[str, int]] = {}  # device -> kind -> messages received
-    # device -> (received before the last status, what that status says was published before it)
-    audit: dict[str, tuple[dict[str, int], dict[str, int]]] = {}
-    lat: list[tuple[float, float]] = []  # (receipt time, latency s)
+    rx: dict[str, _Received] = {}
+    lat_t = array("d")  # receipt time of each attitude message (monotonic s)
+    lat_s = array("d")  # its latency (s)
 
     def on_sample(s) -> None:
         now = time.monotonic()
         dev, _, kind = str(s.key_expr).removeprefix("ahrs/").partition("/")
         if kind in ("status", "calibration"):
+            d = json.loads(s.payload.to_bytes())
             with lock:
-                g = got.setdefault(dev, {"status": 0, "calibration": 0})
-                if kind == "status":
-                    pub = json.loads(s.payload.to_bytes()).get("publish", {}).get("published", {})
-                    audit[dev] = (dict(g), {k: int(pub.get(k, 0)) for k in ("status", "calibration")})
-                g[kind] += 1
+                rx.setdefault(dev, _Received()).add(kind, d)
         elif kind == "attitude":
             raw = s.payload.to_bytes()
             d = decode_binary(raw) if is_binary(raw) else json.loads(raw)
             with lock:
-                lat.append((now, now - d["host_mono_s"]))
+                lat_t.append(now)
+                lat_s.append(now - d["host_mono_s"])
 
     import zenoh
 
@@ -117,8 +156,14 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
     sess = zenoh.open(client_config([], listen=[f"tcp/127.0.0.1:{port}"]))
     sub = sess.declare_subscriber("ahrs/**", on_sample)
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stderr=subprocess.PIPE)
+    # stderr to a file: a pipe nobody reads during hours would fill and block the daemon
+    err_path = tmp / f"daemon-{'on' if rerun else 'off'}.err"
+    err_f = open(err_path, "wb")
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stderr=err_f)
     mem: list[tuple[float, float]] = []  # (simulated hours done, RSS MB)
+    logf = open(log_path, "a") if log_path is not None else None
+    stopped_at_budget = False
+    n_logged = 0
     try:
         while proc.poll() is None:
             time.sleep(2.0)
@@ -127,6 +172,19 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
             if rss is not None and replies:
                 done_h = sum(st.get("samples", 0) for st in replies) / rate_hz / 3600.0 / max(1, len(recs))
                 mem.append((done_h, rss))
+                if logf is not None:
+                    with lock:
+                        window = lat_s[n_logged:]
+                        n_logged = len(lat_s)
+                    p99 = float(np.percentile(np.frombuffer(window), 99)) * 1e3 if len(window) else None
+                    logf.write(json.dumps({"rerun": rerun, "wall_s": round(time.monotonic() - t0, 1),
+                                           "sim_h": round(done_h, 4), "rss_mb": round(rss, 2),
+                                           "attitude_p99_ms_since_last": p99}) + "\n")
+                    logf.flush()
+            if max_wall_s is not None and time.monotonic() - t0 > max_wall_s and proc.poll() is None:
+                stopped_at_budget = True
+                proc.terminate()
+                proc.wait(30)
         wall = time.monotonic() - t0
         time.sleep(1.0)  # the last messages in flight
     finally:
@@ -135,15 +193,27 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
             proc.wait(10)
         sub.undeclare()
         sess.close()
-    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        err_f.close()
+        if logf is not None:
+            logf.close()
+    err = err_path.read_text(errors="replace")
     # the last status each device sent says how many of each kind were published before
     # it; the subscriber must have received as many before it
     published = {"status": 0, "calibration": 0}
     received = {"status": 0, "calibration": 0}
-    for before, pub in audit.values():
-        for k in published:
-            published[k] += pub[k]
-            received[k] += before[k]
+    lost: dict[str, int | None] = {"status": None, "calibration": None}
+    for r in rx.values():
+        if r.audit is not None:
+            before, pub = r.audit
+            for k in published:
+                published[k] += pub[k]
+                received[k] += before[k]
+        for k in lost:
+            n = r.lost(k)
+            if n is not None:
+                lost[k] = (lost[k] or 0) + n
+    seq_received = {k: sum(len(r.seqs[k]) for r in rx.values()) for k in lost}
+    final = "ended" if stopped_at_budget is False else "stopped"
     warm = [m for m in mem if m[0] >= 0.2 * (mem[-1][0] if mem else 0.0)]
     slope = None
     if len(warm) >= 3:
@@ -151,15 +221,18 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path)
         mx, my = statistics.fmean(xs), statistics.fmean(ys)
         sxx = sum((x - mx) ** 2 for x in xs)
         slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx if sxx > 0 else None
-    third = max(1, len(lat) // 3)
-    lats = [x[1] * 1e3 for x in lat]
+    lats = np.frombuffer(lat_s) * 1e3
+    third = max(1, len(lats) // 3)
     return {
-        # exit 0: every file was replayed to its end
-        "rerun": rerun, "exit": proc.returncode, "wall_s": wall,
-        "sim_hours": hours if proc.returncode == 0 else (mem[-1][0] if mem else 0.0),
+        # exit 0: every file was replayed to its end (or the budget stopped it: SIGTERM)
+        "rerun": rerun, "exit": proc.returncode, "wall_s": wall, "stopped_at_budget": stopped_at_budget,
+        "sim_hours": hours if proc.returncode == 0 and not stopped_at_budget else (mem[-1][0] if mem else 0.0),
         "rss_warm_mb": warm[0][1] if warm else None, "rss_end_mb": mem[-1][1] if mem else None,
         "growth_mb_per_h": slope, "published": published, "received": received,
-        "p99_first_ms": percentile(lats[:third], 99) if lats else None, "p99_last_ms": percentile(lats[-third:], 99) if lats else None,
+        "lost_by_seq": lost, "seq_received": seq_received,
+        "final_status": sum(1 for r in rx.values() if r.last_state == final), "final_expected": final,
+        "p99_first_ms": float(np.percentile(lats[:third], 99)) if len(lats) else None,
+        "p99_last_ms": float(np.percentile(lats[-third:], 99)) if len(lats) else None,
         "attitude_received": len(lats),
         # the file being written and the earlier segments kept beside it (rerun.segment_mb)
         "rrd_mb": sum(f.stat().st_size for f in tmp.glob("soak*.rrd")) / 1e6 if rerun and rrd.exists() else None,
@@ -174,6 +247,12 @@ def main(argv=None) -> int:
     ap.add_argument("--devices", type=int, default=2)
     ap.add_argument("--rate", type=float, default=100.0, help="sample rate of the recordings, Hz")
     ap.add_argument("--rerun", choices=("on", "off", "both"), default="both")
+    ap.add_argument("--max-wall-s", type=float, default=None,
+                    help="stop the daemon (SIGTERM) after this much wall time per run and report the "
+                         "simulated hours done (default: replay to the end)")
+    ap.add_argument("--log", type=Path, default=None,
+                    help="append one JSON line per memory sample (wall s, simulated h, RSS, attitude p99 "
+                         "since the line before) while it runs")
     args = ap.parse_args(argv)
     print(header(f"Soak: ahrsd on {args.devices} fast file:// replays of {args.hours:g} simulated h at {args.rate:g} Hz"))
     ok = True
@@ -185,29 +264,36 @@ def main(argv=None) -> int:
             p = tmp / f"rec{i}.csv"
             write_recording(p, args.hours, args.rate, seed=i + 1)
             recs.append(p)
-        print(f"recordings written in {time.monotonic() - t0:.0f} s ({sum(p.stat().st_size for p in recs) / 1e6:.0f} MB)\n")
+        print(f"recordings written in {time.monotonic() - t0:.0f} s ({sum(p.stat().st_size for p in recs) / 1e6:.0f} MB)"
+              + ("" if args.max_wall_s is None else f"; each run stopped after {args.max_wall_s:g} s of wall time")
+              + "\n", flush=True)
         print("| Rerun | exit | simulated h per device | wall s | RSS after warm-up / end (MB) | growth (MB per simulated h) "
-              "| status pub / recv | calibration pub / recv | attitude recv | latency p99 first / last third (ms) "
-              "| .rrd MB kept (files) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+              "| status / calibration received (numbered) | lost (gaps in seq) | last status before it: pub / recv "
+              "| final status received | attitude recv | latency p99 first / last third (ms) | .rrd MB kept (files) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for rerun in {"on": (True,), "off": (False,), "both": (False, True)}[args.rerun]:
-            r = soak(recs, args.hours, args.rate, rerun, tmp)
+            r = soak(recs, args.hours, args.rate, rerun, tmp, max_wall_s=args.max_wall_s, log_path=args.log)
             growth = "n/a" if r["growth_mb_per_h"] is None else f"{r['growth_mb_per_h']:+.2f}"
-            lost = {k: r["published"][k] - r["received"][k] for k in r["published"]}
+            lost_audit = {k: r["published"][k] - r["received"][k] for k in r["published"]}
+            lost = r["lost_by_seq"]
             rrd = "-" if r["rrd_mb"] is None else f"{r['rrd_mb']:.0f} ({r['rrd_files']})"
             print(f"| {'on' if rerun else 'off'} | {r['exit']} | {r['sim_hours']:.2f} | {r['wall_s']:.0f} | "
                   f"{r['rss_warm_mb']:.0f} / {r['rss_end_mb']:.0f} | {growth} | "
-                  f"{r['published']['status']} / {r['received']['status']} | "
-                  f"{r['published']['calibration']} / {r['received']['calibration']} | {r['attitude_received']} | "
+                  f"{r['seq_received']['status']} / {r['seq_received']['calibration']} | "
+                  f"{lost['status']} / {lost['calibration']} | "
+                  f"{r['published']['status']} / {r['received']['status']}, "
+                  f"{r['published']['calibration']} / {r['received']['calibration']} | "
+                  f"{r['final_status']} of {args.devices} ({r['final_expected']}) | {r['attitude_received']} | "
                   f"{r['p99_first_ms']:.1f} / {r['p99_last_ms']:.1f} | "
                   f"{rrd} |",
                   flush=True)
             if r["exit"] != 0:
                 print(f"daemon stderr: {r['stderr_tail']}")
-            ok = ok and r["exit"] == 0 and all(v <= 0 for v in lost.values()) and (
+            ok = ok and r["exit"] == 0 and all(v <= 0 for v in lost_audit.values()) and all(
+                v == 0 for v in lost.values()) and r["final_status"] == args.devices and (
                 r["growth_mb_per_h"] is None or r["growth_mb_per_h"] < 1.0)
-    print("\ntargets: growth < 1 MB per simulated hour after warm-up, no status or calibration message lost, "
-          "latency p99 unchanged from start to end")
+    print("\ntargets: growth < 1 MB per simulated hour after warm-up, no status or calibration message lost "
+          "(no gap in their seq, the last status of each device received), latency p99 unchanged from start to end")
     return 0 if ok else 1
 
 
