@@ -465,6 +465,8 @@ class RerunSink:
         self.rows_sent = 0
         self._viewer: subprocess.Popen | None = None  # a viewer this sink started (spawn)
         self.segments_started = 1  # files started (save: only; more than 1 once rotation began)
+        self._app_id = app_id
+        self._blueprint_fallback_logged = False
         self._rec = rr.RecordingStream(application_id=app_id, recording_id=recording_id)
         if self.spec.kind == "save":
             self._rec.save(self.spec.path)
@@ -646,12 +648,46 @@ class RerunSink:
             except Exception as exc:
                 self._error("static entities", exc)
             st.last_expected = None  # its row is sent on change only: send it again in this file
-        try:
-            self._rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
-        except Exception as exc:
-            self._error("blueprint", exc)
+        self._guarded("blueprint", self._send_blueprint)
         log.info("Rerun sink: %s reached %.0f MB; segment %d started (previous in %s)", self.spec.path,
                  self.settings.segment_mb, self.segments_started, self.segment_path(1) if keep > 1 else "none")
+
+    def _send_blueprint(self) -> None:
+        """The layout (:meth:`_blueprint`) to the stream, active and default.
+
+        Not ``RecordingStream.send_blueprint``: in rerun-sdk 0.41 each call builds the
+        blueprint in a new blueprint stream with a memory sink, and that stream is never
+        freed (its sink's storage holds it; cleaning up orphaned recordings does not reach
+        it): two threads and 0.25-1.5 MB of resident memory per call, measured. Sent at
+        every segment, that was the daemon's remaining growth (+14 MB per simulated hour
+        of two devices, issue 10). The same steps with the blueprint stream disconnected
+        after the send (which drops its memory sink) and the orphans cleaned up free
+        everything. The SDK's own call
+        is kept as the fallback should these internals change (the rerun-sdk pin is
+        0.41.x; ``tests/test_service_rerun.py`` counts the threads)."""
+        bp = self._blueprint()
+        try:
+            import rerun_bindings as bindings
+
+            stream = rr.RecordingStream._from_native(bindings.new_blueprint(
+                application_id=self._app_id, make_default=False, make_thread_default=False, default_enabled=True))
+            log_to_stream = bp.to_blueprint()._log_to_stream
+            send = bindings.send_blueprint
+        except (ImportError, AttributeError, TypeError) as exc:
+            if not self._blueprint_fallback_logged:
+                self._blueprint_fallback_logged = True
+                log.warning("Rerun sink: sending the blueprint with the SDK's send_blueprint (%s); each segment "
+                            "then keeps two threads and about 1 MB", exc)
+            self._rec.send_blueprint(bp, make_active=True, make_default=True)
+            return
+        try:
+            stream.set_time("blueprint", sequence=0)
+            log_to_stream(stream)
+            send(stream.memory_recording().storage, True, True, recording=self._rec.to_native())
+        finally:
+            stream.disconnect()
+            del stream  # the last reference: the SDK can now let the orphan go
+            bindings.flush_and_cleanup_orphaned_recordings()
 
     def _guarded(self, what: str, fn, *args) -> None:
         try:
@@ -679,10 +715,7 @@ class RerunSink:
         except Exception as exc:
             self._error("static entities", exc)
         self._devices[device] = st
-        try:
-            self._rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
-        except Exception as exc:
-            self._error("blueprint", exc)
+        self._guarded("blueprint", self._send_blueprint)
         return st
 
     def _log_static(self, st: _Device) -> None:

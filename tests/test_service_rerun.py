@@ -413,6 +413,45 @@ def test_save_rotates_into_segments_that_each_open_alone(tmp_path):
     assert c1 > 39.0
 
 
+def _os_threads() -> int:
+    """Threads of this process, the SDK's native ones included (``threading`` sees Python's only)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("Threads:"):
+            return int(line.split()[1])
+    raise RuntimeError("no Threads line in /proc/self/status")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
+def test_segments_keep_no_blueprint_streams(tmp_path):
+    """Issue 10: rerun-sdk 0.41's send_blueprint leaves a blueprint stream alive per call (two
+    native threads, up to 1.5 MB), and a blueprint goes into every segment: the daemon grew
+    ~14 MB per simulated hour of two devices. The sink's own send frees it: no thread more
+    after rotations than after the first file, and every file still has the layout."""
+    path = tmp_path / "run.rrd"
+    settings = RerunSettings(pose_rate_hz=30.0, cloud_rate_hz=200.0, cloud_max_points=2000,
+                             ellipsoid_period_s=0.25, series_send_period_s=0.5, segment_mb=1.0, keep_segments=3)
+    sink = RerunSink(f"save:{path}", settings=settings)
+    records = synthetic(40.0, 200.0)
+    pipe = OutputPipeline("imu0")
+    feed(sink, pipe, records[:200])  # the device known, its blueprint sent, the first file written
+    sink._rec.flush(timeout_sec=2.0)
+    before = _os_threads()
+    feed(sink, pipe, records[200:])
+    sink._rec.flush(timeout_sec=2.0)
+    after = _os_threads()
+    rotations = sink.segments_started - 1
+    sink.close()
+    assert sink.errors == 0
+    assert rotations >= 4
+    assert after - before <= 1, f"{after - before} threads more after {rotations} segments"
+    for f in (path, tmp_path / "run.1.rrd", tmp_path / "run.2.rrd"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from rerun.chunk import RrdReader
+
+            assert len(RrdReader(f).blueprints()) >= 1, f"{f.name} has no blueprint"
+
+
 def test_no_rotation_when_segment_mb_is_none(tmp_path):
     path = tmp_path / "run.rrd"
     settings = RerunSettings(cloud_rate_hz=200.0, ellipsoid_period_s=0.25, series_send_period_s=0.5, segment_mb=None)
