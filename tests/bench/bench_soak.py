@@ -213,7 +213,8 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path,
             if n is not None:
                 lost[k] = (lost[k] or 0) + n
     seq_received = {k: sum(len(r.seqs[k]) for r in rx.values()) for k in lost}
-    final = "ended" if stopped_at_budget is False else "stopped"
+    # a worker's last message: ended (its file done) or stopped (SIGTERM: the budget or a user)
+    finals = ("ended", "stopped")
     warm = [m for m in mem if m[0] >= 0.2 * (mem[-1][0] if mem else 0.0)]
     slope = None
     if len(warm) >= 3:
@@ -226,11 +227,13 @@ def soak(recs: list[Path], hours: float, rate_hz: float, rerun: bool, tmp: Path,
     return {
         # exit 0: every file was replayed to its end (or the budget stopped it: SIGTERM)
         "rerun": rerun, "exit": proc.returncode, "wall_s": wall, "stopped_at_budget": stopped_at_budget,
-        "sim_hours": hours if proc.returncode == 0 and not stopped_at_budget else (mem[-1][0] if mem else 0.0),
+        "sim_hours": (hours if proc.returncode == 0 and all(r.last_state == "ended" for r in rx.values())
+                      else (mem[-1][0] if mem else 0.0)),
         "rss_warm_mb": warm[0][1] if warm else None, "rss_end_mb": mem[-1][1] if mem else None,
         "growth_mb_per_h": slope, "published": published, "received": received,
         "lost_by_seq": lost, "seq_received": seq_received,
-        "final_status": sum(1 for r in rx.values() if r.last_state == final), "final_expected": final,
+        "final_status": sum(1 for r in rx.values() if r.last_state in finals),
+        "final_states": sorted({str(r.last_state) for r in rx.values()}),
         "p99_first_ms": float(np.percentile(lats[:third], 99)) if len(lats) else None,
         "p99_last_ms": float(np.percentile(lats[-third:], 99)) if len(lats) else None,
         "attitude_received": len(lats),
@@ -250,6 +253,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-wall-s", type=float, default=None,
                     help="stop the daemon (SIGTERM) after this much wall time per run and report the "
                          "simulated hours done (default: replay to the end)")
+    ap.add_argument("--recordings", type=Path, default=None,
+                    help="keep the recordings in this directory and reuse the ones already there "
+                         "(rec0.csv ...; written for the same --hours and --rate)")
     ap.add_argument("--log", type=Path, default=None,
                     help="append one JSON line per memory sample (wall s, simulated h, RSS, attitude p99 "
                          "since the line before) while it runs")
@@ -260,10 +266,16 @@ def main(argv=None) -> int:
         tmp = Path(d)
         t0 = time.monotonic()
         recs = []
+        reused = 0
         for i in range(args.devices):
-            p = tmp / f"rec{i}.csv"
-            write_recording(p, args.hours, args.rate, seed=i + 1)
+            p = (args.recordings or tmp) / f"rec{i}.csv"
+            if args.recordings is not None and p.exists():
+                reused += 1
+            else:
+                write_recording(p, args.hours, args.rate, seed=i + 1)
             recs.append(p)
+        if reused:
+            print(f"{reused} recording(s) reused from {args.recordings}")
         print(f"recordings written in {time.monotonic() - t0:.0f} s ({sum(p.stat().st_size for p in recs) / 1e6:.0f} MB)"
               + ("" if args.max_wall_s is None else f"; each run stopped after {args.max_wall_s:g} s of wall time")
               + "\n", flush=True)
@@ -283,7 +295,7 @@ def main(argv=None) -> int:
                   f"{lost['status']} / {lost['calibration']} | "
                   f"{r['published']['status']} / {r['received']['status']}, "
                   f"{r['published']['calibration']} / {r['received']['calibration']} | "
-                  f"{r['final_status']} of {args.devices} ({r['final_expected']}) | {r['attitude_received']} | "
+                  f"{r['final_status']} of {args.devices} ({', '.join(r['final_states'])}) | {r['attitude_received']} | "
                   f"{r['p99_first_ms']:.1f} / {r['p99_last_ms']:.1f} | "
                   f"{rrd} |",
                   flush=True)
