@@ -369,9 +369,10 @@ class _Device:
 def _release_freed_memory() -> None:
     """Hand the heap memory the closed file sink freed back to the system (glibc's
     ``malloc_trim``). Measured with two devices (``bench_soak.py``, one 3 h run each): the
-    daemon's memory grew 16.3 MB per simulated hour without it and 13.9 with it, so most of
-    that growth is something else (issue 10). A no-op where the C library has no
-    ``malloc_trim``."""
+    daemon's memory grew 16.3 MB per simulated hour without it and 13.9 with it; the rest
+    was the blueprint streams the SDK kept (:meth:`RerunSink._send_blueprint`), which live
+    in the SDK's own allocator (mimalloc, linked into rerun_bindings), out of glibc's reach.
+    A no-op where the C library has no ``malloc_trim``."""
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:
         try:
