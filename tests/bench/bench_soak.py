@@ -267,6 +267,8 @@ def main(argv=None) -> int:
         t0 = time.monotonic()
         recs = []
         reused = 0
+        if args.recordings is not None:
+            args.recordings.mkdir(parents=True, exist_ok=True)
         for i in range(args.devices):
             p = (args.recordings or tmp) / f"rec{i}.csv"
             if args.recordings is not None and p.exists():
