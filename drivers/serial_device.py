@@ -52,6 +52,7 @@ from drivers.base import (
 from drivers.flow import Backoff
 from drivers.sample import Sample
 from drivers.serial_link import OPEN_ERRORS, SerialLink
+from drivers.threadname import name_os_thread
 
 __all__ = ["SerialDevice", "Protocol", "ProtocolContext", "SERIAL_COUNTERS", "BACKOFF_MIN_S", "BACKOFF_MAX_S"]
 
@@ -207,6 +208,7 @@ class SerialDevice(Device):
 
     # -- reader thread -------------------------------------------------------------------
     def _run(self) -> None:
+        name_os_thread()
         backoff = Backoff(BACKOFF_MIN_S, BACKOFF_MAX_S)
         try:
             while not self._stop.is_set():

@@ -47,6 +47,7 @@ from calib.persistence import (
     load_calibration,
     save_calibration,
 )
+from drivers.threadname import name_os_thread
 
 __all__ = ["CalibrationStore", "BackgroundSaver", "utc_now_iso"]
 
@@ -224,6 +225,7 @@ class BackgroundSaver:
         self._q.put((store, record, on_done))
 
     def _run(self) -> None:
+        name_os_thread()
         while True:
             item = self._q.get()
             if item is None:

@@ -48,6 +48,7 @@ from calib.persistence import CalibrationFileError, CalibrationRecord, check_usa
 from calib.sensor_model import ImuCalibration, MagModel, refine_mag_model
 from drivers.base import Counters, Drops
 from drivers.flow import Backoff
+from drivers.threadname import name_os_thread
 from service.calstore import BackgroundSaver, CalibrationStore, utc_now_iso
 from service.config import DeviceConfig
 from service.edge import EdgeCorrection
@@ -481,6 +482,7 @@ class DeviceWorker:
             self._stop.wait(min(0.1, end - now))
 
     def _run(self) -> None:
+        name_os_thread()
         try:
             self._loop()
         except Exception as e:  # noqa: BLE001 - a bug in one device never takes the daemon down

@@ -35,6 +35,7 @@ import zenoh
 
 from ahrs.types import FilterSettings
 from drivers.base import RateLimitedLog
+from drivers.threadname import name_os_thread
 from service.config import DeviceRos2Config, Ros2Config
 from service.output import OutputRecord
 from service.ros2_graph import (
@@ -285,6 +286,7 @@ class Ros2DeviceSink:
 
     # -- the sink's thread ---------------------------------------------------------------
     def _run(self) -> None:
+        name_os_thread()
         get = self._q.get
         encode, send = self._encode, self._send  # _publish, one call fewer
         monotonic = time.monotonic

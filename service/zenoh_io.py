@@ -30,6 +30,7 @@ import zenoh
 
 from drivers.base import RateLimitedLog
 from drivers.flow import DropOldestQueue
+from drivers.threadname import name_os_thread
 from service.config import ConfigError, ZenohConfig
 from service.output import OutputRecord
 from service.payloads import attitude_dict, encode_attitude, encode_imu, imu_dict, to_json
@@ -272,6 +273,7 @@ class DeviceChannel:
         table[kind] = table.get(kind, 0) + 1
 
     def _run(self) -> None:
+        name_os_thread()
         # the items waiting, up to PUBLISH_BATCH at once (priority lane first, as one get()
         # after another would give them): one lock and one wake-up per batch the device
         # thread put; a status put meanwhile waits at most one such batch

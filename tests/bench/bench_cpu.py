@@ -22,7 +22,8 @@ Everything in one run, so that the ratios compare figures taken under the same l
     returned the sample, against ``time.monotonic()`` at receipt, as in bench_latency.py)
     p50 / p99 / max; drops: the ``status.drops`` counters (driver, publication queue,
     filter and sensor-model errors) gained during the window plus the sequence gaps the
-    subscriber saw.
+    subscriber saw; and the same CPU time split by thread (``/proc/PID/task``: the daemon's
+    threads carry their names to the OS, see :mod:`drivers.threadname`).
 (c) the same with ``--devices`` fake VN-100s at once (one process each): the daemon's share
     of a core, CPU per sample, p99, drops.
 (d) the default ``sim://`` device (``service/default.toml``'s URL: 200 Hz, real time, the
@@ -102,6 +103,46 @@ def _cpu_s(pid: int) -> float | None:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return None
+
+
+def _thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
+    """Each thread's ``(OS name, CPU s)`` (``/proc/PID/task/TID``); the daemon's threads carry
+    their Python names (:mod:`drivers.threadname`), Zenoh's and Rerun's their own."""
+    out = {}
+    tck = os.sysconf("SC_CLK_TCK")
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            name = (task / "comm").read_text().rstrip("\n")
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            out[int(task.name)] = (name, (int(fields[11]) + int(fields[12])) / tck)
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def _thread_group(tid: int, pid: int, name: str) -> str:
+    """A thread's group for the split: the daemon's own by role, the others by their OS
+    name with the digits taken out (Zenoh's runtime threads)."""
+    if tid == pid:
+        return "main"
+    for prefix, group in (("ahrsd-dev-", "device (filter, outputs)"), ("ahrsd-pub-", "publisher (JSON, put)"),
+                          ("ahrsd-ros2-", "ROS 2 sink"), ("ahrsd-saver", "saver")):
+        if name.startswith(prefix):
+            return group
+    if name.endswith("-reader"):
+        return "reader (serial, parse)"
+    return "other: " + ("".join(c if not c.isdigit() else "#" for c in name) or "?")
+
+
+def thread_split(before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]], pid: int,
+                 samples: int) -> list[tuple[str, float]]:
+    """CPU us per sample by thread group over the window, largest first."""
+    groups: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        d = cpu - before.get(tid, (name, 0.0))[1]
+        g = _thread_group(tid, pid, name)
+        groups[g] = groups.get(g, 0.0) + d
+    return sorted(((g, v / samples * 1e6) for g, v in groups.items() if v > 0), key=lambda kv: -kv[1])
 
 
 # -- (a) Madgwick -------------------------------------------------------------------------------
@@ -240,11 +281,13 @@ def run_daemon(urls: list[str], seconds: float, warmup_s: float, tmp: Path) -> d
             time.sleep(0.2)
         time.sleep(warmup_s)
         st0 = _status_all(sess, len(urls))
+        th0 = _thread_cpu_s(proc.pid)
         cpu0, t0 = _cpu_s(proc.pid), time.monotonic()
         sub.recording.set()
         time.sleep(seconds)
         st1 = _status_all(sess, len(urls))
         cpu1, t1 = _cpu_s(proc.pid), time.monotonic()
+        th1 = _thread_cpu_s(proc.pid)
         sub.recording.clear()
         zsub.undeclare()
     finally:
@@ -273,6 +316,7 @@ def run_daemon(urls: list[str], seconds: float, warmup_s: float, tmp: Path) -> d
         "max_ms": lats_ms[-1] if lats_ms else None,
         "command": shlex.join(cmd),
         "load_avg": os.getloadavg()[0],
+        "threads": thread_split(th0, th1, proc.pid, samples) if samples else [],
     }
 
 
@@ -563,6 +607,10 @@ def main(argv: list[str] | None = None) -> int:
               f" {r['load_avg']:.1f} |")
         if r["drops_by_kind"]:
             print(f"|   drops by kind: {r['drops_by_kind']} |")
+    print("\nCPU us per sample by thread (/proc/PID/task over the same window; the daemon's threads by role, "
+          "the others by OS name, digits as #):")
+    for name, r in rows:
+        print(f"- {name}: " + ", ".join(f"{g} {v:.0f}" for g, v in r["threads"]))
     print(f"\n(e) ahrs-replay ({rp['command']}, 200 Hz mixed, {rp['n']} samples): {rp['us_per_sample']:.0f} us CPU per "
           f"sample ({ratio(rp['us_per_sample'])} Madgwick), {rp['samples_per_s']:.0f} samples/s = "
           f"{rp['x_realtime']:.1f}x real time with start-up ({rp['wall_s']:.2f} s wall); "
