@@ -182,16 +182,20 @@ class ImuPacker:
         if quat_wxyz_ned_frd is None or sigma_ned_deg is None or gyro_frd_rad_s is None or accel_frd_m_s2 is None:
             return self._pack_partial(stamp_s, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2)
         sec, nsec = stamp_sec_nanosec(stamp_s)
+        w, x, y, z = _floats(quat_wxyz_ned_frd)
+        sn, se, sd = _floats(sigma_ned_deg)
         gx, gy, gz = _floats(gyro_frd_rad_s)
         ax, ay, az = _floats(accel_frd_m_s2)
-        return self._pack_full(sec, nsec, quat_wxyz_ned_frd, sigma_ned_deg, gx, gy, gz, ax, ay, az)
+        return self._pack_full(sec, nsec, w, x, y, z, sn, se, sd, gx, gy, gz, ax, ay, az)
 
-    def _pack_full(self, sec: int, nsec: int, quat_wxyz_ned_frd, sigma_ned_deg, gx: float, gy: float, gz: float,
-                   ax: float, ay: float, az: float) -> bytes:
-        """The whole message from its stamp, the attitude and sigma (as for :meth:`pack`)
-        and the FRD rate and specific force as floats: the frame conversion, in one place."""
-        qx, qy, qz, qw = quat_ned_frd_to_enu_flu(quat_wxyz_ned_frd)
-        sn, se, sd = _floats(sigma_ned_deg)
+    def _pack_full(self, sec: int, nsec: int, w: float, x: float, y: float, z: float, sn: float, se: float,
+                   sd: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float) -> bytes:
+        """The whole message from its stamp, the attitude FRD -> NED ``w, x, y, z``, its
+        sigma about north, east, down (deg), the FRD rate and specific force, all floats:
+        the frame conversion in one place (:func:`quat_ned_frd_to_enu_flu`, written out)."""
+        qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
+        if qw < 0.0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
         return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
                                (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, self._gyro_cov, ax, -ay, -az,
                                self._accel_cov)
@@ -322,7 +326,7 @@ class RecordEncoder:
         """``(Imu bytes, MagneticField bytes)`` of an initialised record (``rec.out`` set);
         ``imu`` / ``mag`` False, or no magnetometer reading in the sample: None for it."""
         stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
-        sec, nsec = stamp_sec_nanosec(stamp)
+        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec, inline
         s, out = rec.sample, rec.out
         direct = rec.mounting.identity is True
         imu_b = mag_b = None
@@ -349,7 +353,9 @@ class RecordEncoder:
                     gx, gy, gz = _floats(g)
                     ax, ay, az = _floats(a)
             if imu_b is None:
-                imu_b = p._pack_full(sec, nsec, q, sig, gx, gy, gz, ax, ay, az)
+                w, x, y, z = _floats(q)
+                sn, se, sd = _floats(sig)
+                imu_b = p._pack_full(sec, nsec, w, x, y, z, sn, se, sd, gx, gy, gz, ax, ay, az)
         if mag:
             H = s.mag_uT
             if H is not None:

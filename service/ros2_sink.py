@@ -340,15 +340,16 @@ class Ros2DeviceSink:
         MagneticField, its attachment)``, None for what is not sent."""
         imu_b, mag_b = self.encoder.encode(rec, imu, mag)
         imu_att = mag_att = None
-        if self._rmw:  # Ros2Topic.next_attachment, inline
+        if self._rmw:  # Ros2Topic.next_attachment, inline; one source timestamp for both
+            now_ns = time.time_ns()
             if imu_b is not None:
                 t = self.imu
                 t.seq += 1
-                imu_att = _ATT.pack(t.seq, time.time_ns(), t._gid_field)
+                imu_att = _ATT.pack(t.seq, now_ns, t._gid_field)
             if mag_b is not None:
                 t = self.mag
                 t.seq += 1
-                mag_att = _ATT.pack(t.seq, time.time_ns(), t._gid_field)
+                mag_att = _ATT.pack(t.seq, now_ns, t._gid_field)
         return imu_b, imu_att, mag_b, mag_att
 
     def _send(self, imu_b: bytes | None, imu_att: bytes | None, mag_b: bytes | None, mag_att: bytes | None) -> None:
