@@ -167,7 +167,8 @@ def _open_sim(spec: DeviceSpec) -> Device:
         settings = settings.with_temperature_dependence()
     if not spec.value("noise"):
         settings = settings.without_noise()
-    return SimDevice(spec.url, settings, realtime=spec.value("realtime"), duration_s=spec.value("duration"))  # type: ignore[arg-type]
+    return SimDevice(spec.url, settings, realtime=spec.value("realtime"), duration_s=spec.value("duration"),  # type: ignore[arg-type]
+                     release_s=spec.value("release") / 1000.0)  # type: ignore[operator]
 
 
 register(Scheme(
@@ -195,6 +196,8 @@ register(Scheme(
               "bias instability, 10 ms magnetometer delay at half rate (unless mag_rate is given), quantisation, "
               "room field, light vibration", default=False),
         Param("realtime", boolean, "pace samples in real time", default=True),
+        Param("release", float_range(0.0, 1000.0), "real time: release the samples due together every this many "
+              "ms, as a USB-serial adapter's latency timer would (0: each at its own time)", default=20.0),
         Param("duration", float_range(0.0, 1e9, lo_open=True), "end of data after this many simulated seconds "
               "(default: never)"),
     ),

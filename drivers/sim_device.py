@@ -6,7 +6,11 @@ device's clock: the host's monotonic clock unless another is given) (a
 consumer that falls behind receives the backlog in the next reads, as from a device's
 buffer); the simulator is run :data:`AHEAD_S` ahead, in blocks, and the samples are held
 until they fall due (one ``generate`` call costs about as much as a hundred samples, so
-generating one sample per read cost ~0.6 ms a sample); with ``realtime=False`` every
+generating one sample per read cost ~0.6 ms a sample). ``release`` (ms, URL parameter;
+default 20) releases the samples due together every so often, as a USB-serial adapter's
+latency timer delivers a real IMU's bytes in bursts: the daemon then wakes 50 times a
+second instead of once per sample, and each wake-up costs about as much as the work it
+does (``tests/bench/bench_cpu.py``); ``release=0`` gives each sample at its own time. With ``realtime=False`` every
 ``read()`` returns the next chunk at once.  Time
 stamps are the simulator's (device time, starting at 0 s).  Magnetometer rows the
 simulator did not sample (``mag_rate_hz`` below ``rate_hz``) have ``mag_uT = None``.
@@ -62,16 +66,24 @@ class SimDevice(Device):
         chunk: samples per ``read()`` when not real time.
         clock: the clock real time is paced on (default: the host's monotonic clock; a
             :class:`~drivers.flow.VirtualClock` in tests).
+        release_s: real time: samples are released together every ``release_s`` of device
+            time (each at the first multiple of it at or after its own time, so never
+            early), as a USB-serial adapter's latency timer delivers a real IMU's bytes;
+            0: each sample at its own time.
     """
 
     def __init__(self, url: str, settings: SimSettings, realtime: bool = True,
-                 duration_s: float | None = None, chunk: int = 200, clock: Clock = REAL_CLOCK) -> None:
+                 duration_s: float | None = None, chunk: int = 200, clock: Clock = REAL_CLOCK,
+                 release_s: float = 0.0) -> None:
+        if not (math.isfinite(release_s) and 0.0 <= release_s <= 1.0):
+            raise ValueError(f"release_s must be within [0, 1] s, not {release_s!r}")
         self.url = url
         self.name = "sim"
         self.settings = settings
         self._sim = Simulator(settings)
         self._realtime = realtime
         self._rate = float(settings.rate_hz)
+        self._release = float(release_s)
         self._end = None if duration_s is None else int(round(duration_s * self._rate))
         self._chunk = chunk
         self._counters = Counters(BASE_COUNTERS)
@@ -106,17 +118,26 @@ class SimDevice(Device):
                 n = self._chunk
                 break
             now = clock.now()
-            due = math.floor((now - self._start) * self._rate) + 1 - i
-            if due > 0:
+            release = self._release_time(i)
+            due = math.floor((now - self._start) * self._rate + 1e-9) + 1 - i  # 1e-9: a clock's rounding
+            if due > 0 and now >= release:
                 n = min(due, _MAX_PER_READ)
                 break
-            wait = min(deadline, self._start + i / self._rate) - now
+            wait = min(deadline, release) - now
             if wait <= 0 and now >= deadline:
                 return []
             clock.wait(self._wake, max(wait, 0.0))
         if self._end is not None:
             n = min(n, self._end - i)
         return self._take(n)
+
+    def _release_time(self, i: int) -> float:
+        """When sample ``i`` (device time ``i / rate``) may be given out, host time."""
+        t = i / self._rate
+        T = self._release
+        if T > 0.0:
+            t = math.ceil(t / T - 1e-9) * T
+        return self._start + t
 
     def _take(self, n: int) -> list[Sample]:
         """The next ``n`` samples: from the block generated ahead, generating the next

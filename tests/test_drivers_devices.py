@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from drivers.sim import SimSettings, Simulator
 from drivers import DeviceClosed, open_device
-from drivers.base import ParseError, Timeline
+from drivers.base import DeviceUrlError, ParseError, Timeline
 from drivers.csv_serial import CsvLineParser
 from drivers.file_device import FileDevice
 from drivers.flow import VirtualClock
@@ -400,6 +400,45 @@ def test_sim_realtime_timeout_and_backlog():
     clock.advance(30.0)  # a very late one gets it in reads of at most 1000
     assert len(dev.read(0.0)) == 1000 and len(dev.read(0.0)) == 1000 and len(dev.read(0.0)) == 1000
     assert dev.stats["time_gaps"] == 0
+
+
+def test_sim_realtime_releases_the_samples_due_together_every_release_period():
+    """release_s = 20 ms at 200 Hz: after sample 0 (due at start), the samples come four at a
+    time at multiples of 20 ms, none before its own time and none more than 20 ms after it;
+    the same samples in the same order as without the grouping."""
+    clock = VirtualClock()
+    dev = _sim(clock, release_s=0.02)
+    start = clock.now()
+    reads: list[tuple[float, list[Sample]]] = []
+    while clock.now() - start < 0.5:
+        got = dev.read(0.1)
+        if got:
+            reads.append((clock.now() - start, got))
+    sizes = [len(b) for _, b in reads]
+    assert sizes[0] == 1 and set(sizes[1:]) == {4} and sum(sizes) == 101
+    for when, batch in reads:
+        assert when == pytest.approx(round(when / 0.02) * 0.02, abs=1e-9)  # at a multiple of 20 ms
+        for s in batch:
+            assert s.t_s - 1e-9 <= when <= s.t_s + 0.02 + 1e-9
+    t = np.array([s.t_s for _, b in reads for s in b])
+    np.testing.assert_allclose(t, np.arange(101) / 200.0, atol=1e-12)
+    plain = _sim(VirtualClock())
+    ref = []
+    while len(ref) < 101:
+        ref += plain.read(0.1)
+    np.testing.assert_array_equal(np.array([s.gyro_rad_s for _, b in reads for s in b]),
+                                  np.array([s.gyro_rad_s for s in ref[:101]]))
+
+
+def test_sim_release_period_in_the_url():
+    assert open_device("sim://?rate=200")._release == pytest.approx(0.020)  # the default: 20 ms
+    assert open_device("sim://?rate=200&release=0")._release == 0.0
+    assert open_device("sim://?rate=200&release=5")._release == pytest.approx(0.005)
+    for bad in ("-1", "2000", "nan", "x"):
+        with pytest.raises(DeviceUrlError):
+            open_device(f"sim://?rate=200&release={bad}")
+    with pytest.raises(ValueError):
+        SimDevice("sim://", SimSettings(), release_s=-0.1)
 
 
 def test_sim_duration_ends_on_device_time():
