@@ -25,7 +25,15 @@ work is not counted, as with a ROS 2 node elsewhere).
    JSON), and with the ROS 2 sink (``rmw_zenoh``) instead; the differences are what each
    output costs the machine, thread wake-ups and Zenoh's transport included.
 
-Run: ``cd /work/main && .venv/bin/python tests/bench/bench_ros2.py [--seconds 20]``
+3. With ``--instructions [TREE ...]`` (valgrind on PATH) instead: **instructions**, counted
+   by cachegrind (repeatable whatever the machine's load, unlike 1 and 2), per record of
+   what ROS 2 adds (``write``, the hand-off's ``get``, ``_encode``: the stamp, both
+   messages' CDR, the rmw_zenoh attachments; not the puts), on records the filter made
+   beforehand (so the difference of a run with N records and one with none is the sink's
+   alone), and per filter step on the same samples; each source tree in turn (give an older
+   checkout, ``git worktree add /tmp/base COMMIT``, to compare).
+
+Run: ``cd /work/main && .venv/bin/python tests/bench/bench_ros2.py [--seconds 20] [--instructions [TREE ...]]``
 """
 
 from __future__ import annotations
@@ -208,6 +216,98 @@ def paced(data: list[Sample], output: str | None) -> dict:
     return {"cpu": cpu / n / 1e3, "filter": filt / n / 1e3, "received": peer.received}
 
 
+# Run under cachegrind with the tree first on sys.path: argv TREE WHAT N. Makes every record
+# first (filter steps, the output pipeline), then does WHAT for the first N: "ros2" (the
+# sink's per-record path without the puts, as part 1 times it) or "filter" (N more steps of
+# a fresh filter on the same samples).
+_COUNTER = """
+import sys
+sys.path.insert(0, sys.argv[1])
+sys.path.insert(0, sys.argv[1] + "/tests/bench")
+import zenoh
+from bench_ros2 import samples
+from ahrs.filter import AhrsFilter
+from ahrs.types import FilterSettings
+from service.config import DeviceRos2Config, Ros2Config
+from service.output import OutputPipeline
+from service.ros2_sink import Ros2DeviceSink, Ros2Node
+what, n = sys.argv[2], int(sys.argv[3])
+data = samples(10.0)
+f = AhrsFilter(FilterSettings())
+pipe = OutputPipeline("imu0")
+recs = []
+for s in data:
+    out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
+    recs.append(pipe.step(s, out, host_mono_s=s.t_s, host_unix_s=1.7e9 + s.t_s))
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", "[]")
+c.insert_json5("connect/endpoints", "[]")
+sess = zenoh.open(c)
+node = Ros2Node(sess, Ros2Config(enabled=True, mode="rmw_zenoh"))
+sink = Ros2DeviceSink(node, "imu0", DeviceRos2Config().resolved("imu0"), settings=FilterSettings())
+sink._stop_thread(2.0)
+if what == "ros2":
+    for rec in recs[:n]:
+        sink.write(rec)
+        sink._encode(*sink._q.get_nowait())
+else:
+    g = AhrsFilter(FilterSettings())
+    for s in data[:n]:
+        g.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
+sink.close()
+node.close()
+sess.close()
+"""
+
+
+def _count(tree: str, counter: str, what: str, n: int) -> int:
+    import re
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run(
+            ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
+             sys.executable, counter, tree, what, str(n)],
+            capture_output=True, text=True, check=True,
+            env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0"))
+    m = re.search(r"I\s+refs:\s+([\d,]+)", out.stderr)
+    if m is None:
+        raise SystemExit(f"no instruction count in valgrind's output:\n{out.stderr[-2000:]}")
+    return int(m.group(1).replace(",", ""))
+
+
+def instructions(trees: list[str], n: int = 1000) -> int:
+    """Part 3: instructions per record of the ROS 2 sink's path and per filter step."""
+    import shutil
+    import tempfile
+
+    if shutil.which("valgrind") is None:
+        print("valgrind not found: skipped")
+        return 0
+    print(f"\n3. instructions (cachegrind), {n} records of 200 Hz data (an Imu and a MagneticField each), "
+          "rmw_zenoh mode")
+    print("| tree | commit | ROS 2 per record (write, hand-off, encoding) | filter step per sample | % of the filter |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        counter = os.path.join(tmp, "count.py")
+        with open(counter, "w") as fh:
+            fh.write(_COUNTER)
+        for tree in trees:
+            tree = os.path.abspath(tree)
+            commit = subprocess.run(["git", "-C", tree, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True).stdout.strip() or "?"
+            dirty = subprocess.run(["git", "-C", tree, "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True).stdout.strip()
+            base = _count(tree, counter, "ros2", 0)
+            ros2 = (_count(tree, counter, "ros2", n) - base) / n
+            filt = (_count(tree, counter, "filter", n) - base) / n
+            print(f"| {tree} | {commit + (' + changes' if dirty else '')} | {ros2:,.0f} | {filt:,.0f} | "
+                  f"{100 * ros2 / filt:.1f} % |", flush=True)
+    return 0
+
+
 def _mm(v: np.ndarray) -> str:
     return f"{np.mean(v):7.2f} ({np.median(v):6.2f})"
 
@@ -215,11 +315,15 @@ def _mm(v: np.ndarray) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds of 200 Hz data per run (default 20)")
+    ap.add_argument("--instructions", nargs="*", metavar="TREE", default=None,
+                    help="part 3 only: instructions per record (cachegrind) for these source trees (default: this one)")
     args = ap.parse_args(argv)
     print(f"bench_ros2: {' '.join([os.path.relpath(sys.argv[0])] + (argv if argv is not None else sys.argv[1:]))}")
     print(f"date {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')}, {platform.node()}, "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f}")
+    if args.instructions is not None:
+        return instructions(args.instructions or [str(Path(__file__).resolve().parents[2])])
     data = samples(args.seconds)
     print(f"\n1. per sample, by part: {len(data)} samples at {RATE_HZ:.0f} Hz, an Imu and a MagneticField each; "
           "us, mean (median)")
