@@ -494,17 +494,9 @@ def Simulator_chunk(n: int):
 
 
 def _instructions(tree: str, harness: Path, data: Path, bursts: int, mode: str, steps: int) -> int:
-    import re
+    from metrics import cachegrind_instructions
 
-    with tempfile.TemporaryDirectory() as t:
-        r = subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={t}/cg.out",
-                            sys.executable, str(harness), tree, str(data), str(bursts), mode, str(steps)],
-                           capture_output=True, text=True,
-                           env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0", PYTHONPATH=tree))
-    m = re.search(r"I\s+refs:\s+([\d,]+)", r.stderr)
-    if r.returncode != 0 or m is None:
-        raise RuntimeError(f"cachegrind run failed ({tree}, {mode}):\n{r.stderr[-2000:]}")
-    return int(m.group(1).replace(",", ""))
+    return cachegrind_instructions([str(harness), tree, str(data), str(bursts), mode, str(steps)], {"PYTHONPATH": tree})
 
 
 def instructions(trees: list[str], samples: int, tmp: Path) -> list[dict]:

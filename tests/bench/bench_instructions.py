@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -25,7 +24,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from metrics import header  # noqa: E402
+from metrics import cachegrind_instructions, header  # noqa: E402
 
 _ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 
@@ -46,17 +45,7 @@ for i in range(int(sys.argv[3])):
 
 
 def _instructions(tree: str, data: str, stepper: str, n: int, mode: str) -> int:
-    with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run(
-            ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
-             sys.executable, stepper, tree, data, str(n), mode],
-            capture_output=True, text=True, check=True,
-            # one BLAS thread and a fixed hash seed: the count repeats to ~0.1 % (it varied ~8 % without)
-            env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0"))
-    m = re.search(r"I\s+refs:\s+([\d,]+)", out.stderr)
-    if m is None:
-        raise SystemExit(f"no instruction count in valgrind's output:\n{out.stderr[-2000:]}")
-    return int(m.group(1).replace(",", ""))
+    return cachegrind_instructions([stepper, tree, data, str(n), mode])
 
 
 def main(argv=None) -> int:

@@ -224,13 +224,13 @@ _COUNTER = """
 import sys
 sys.path.insert(0, sys.argv[1])
 sys.path.insert(0, sys.argv[1] + "/tests/bench")
-import zenoh
-from bench_ros2 import samples
+from bench_ros2 import _session, samples
 from ahrs.filter import AhrsFilter
 from ahrs.types import FilterSettings
 from service.config import DeviceRos2Config, Ros2Config
 from service.output import OutputPipeline
 from service.ros2_sink import Ros2DeviceSink, Ros2Node
+from service.testing import free_port
 what, n = sys.argv[2], int(sys.argv[3])
 data = samples(10.0)
 f = AhrsFilter(FilterSettings())
@@ -239,12 +239,7 @@ recs = []
 for s in data:
     out = f.step(s.t_s, s.gyro_rad_s, s.accel_m_s2, s.mag_uT)
     recs.append(pipe.step(s, out, host_mono_s=s.t_s, host_unix_s=1.7e9 + s.t_s))
-c = zenoh.Config()
-c.insert_json5("mode", '"peer"')
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints", "[]")
-c.insert_json5("connect/endpoints", "[]")
-sess = zenoh.open(c)
+sess = _session(free_port())  # nothing connects: the puts are not counted anyway
 node = Ros2Node(sess, Ros2Config(enabled=True, mode="rmw_zenoh"))
 sink = Ros2DeviceSink(node, "imu0", DeviceRos2Config().resolved("imu0"), settings=FilterSettings())
 sink._stop_thread(2.0)
@@ -263,19 +258,9 @@ sess.close()
 
 
 def _count(tree: str, counter: str, what: str, n: int) -> int:
-    import re
-    import tempfile
+    from metrics import cachegrind_instructions
 
-    with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run(
-            ["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
-             sys.executable, counter, tree, what, str(n)],
-            capture_output=True, text=True, check=True,
-            env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0"))
-    m = re.search(r"I\s+refs:\s+([\d,]+)", out.stderr)
-    if m is None:
-        raise SystemExit(f"no instruction count in valgrind's output:\n{out.stderr[-2000:]}")
-    return int(m.group(1).replace(",", ""))
+    return cachegrind_instructions([counter, tree, what, str(n)])
 
 
 def instructions(trees: list[str], n: int = 1000) -> int:

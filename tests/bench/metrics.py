@@ -82,3 +82,22 @@ def parse_overrides(items: list[str], defaults) -> dict:
         else:
             raise SystemExit(f"--set {key}: only numeric and boolean fields can be set")
     return out
+
+
+def cachegrind_instructions(argv: list[str], env: dict[str, str] | None = None) -> int:
+    """Instructions executed by ``python ARGV...`` (this interpreter) under valgrind's
+    cachegrind. One BLAS thread and a fixed hash seed, so that the count repeats to about
+    0.1 % (it varied by about 8 % without); ``env`` adds to the environment. Raises
+    RuntimeError with valgrind's output when the run fails."""
+    import re
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        r = subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={tmp}/cg.out",
+                            sys.executable, *argv], capture_output=True, text=True,
+                           env=dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0", **(env or {})))
+    m = re.search(r"I\s+refs:\s+([\d,]+)", r.stderr)
+    if r.returncode != 0 or m is None:
+        raise RuntimeError(f"cachegrind run failed ({' '.join(argv)}):\n{r.stderr[-2000:]}")
+    return int(m.group(1).replace(",", ""))
