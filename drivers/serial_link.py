@@ -62,7 +62,15 @@ class SerialLink:
         ser = self._ser
         if ser is None:
             return None
-        return ser.read(ser.in_waiting or 1)
+        n = ser.in_waiting
+        if n:
+            return ser.read(n)
+        data = ser.read(1)  # waits for the first byte (up to the timeout)
+        if data:  # and takes the rest of what came with it: one hand-off per burst, not two
+            n = ser.in_waiting
+            if n:
+                data += ser.read(n)
+        return data
 
     def write(self, data: bytes) -> None:
         """Send bytes; raises :class:`~drivers.base.DeviceNotConnected` while the port is closed or lost."""

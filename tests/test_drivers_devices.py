@@ -511,3 +511,28 @@ def test_close_returns_promptly_while_read_blocks(kind, tmp_path):
             assert len(dev.read(1.0)) == 1  # the second row is 100 s away
         _assert_close_is_prompt(dev)
         assert not dev.connected
+
+
+def test_a_burst_that_arrives_while_the_link_waits_is_read_in_one_piece():
+    """The read that waited for the first byte takes the rest of the burst with it (one
+    hand-off to the parser per burst, not one for the first byte and one for the rest)."""
+    from drivers.serial_link import SerialLink
+
+    burst = bytes(range(256)) * 2
+    with pty_pair() as (master, path):
+        link = SerialLink(path)
+        link.open()
+        try:
+            assert link.read() == b""  # nothing yet: the timeout
+            got: list[bytes] = []
+            t = threading.Thread(target=lambda: got.append(link.read()))
+            t.start()
+            time.sleep(0.01)  # the read is waiting for its first byte
+            os.write(master, burst)
+            t.join(2.0)
+            assert got == [burst]
+            os.write(master, b"abc")  # already waiting: read at once, whole
+            assert wait_until(lambda: link._ser.in_waiting == 3, 2.0)
+            assert link.read() == b"abc"
+        finally:
+            link.close()
