@@ -208,7 +208,7 @@ class SerialDevice(Device):
 
     # -- reader thread -------------------------------------------------------------------
     def _run(self) -> None:
-        name_os_thread()
+        name_os_thread("rd-" + (self.link.port.rstrip("/").rsplit("/", 1)[-1] or self.link.port))  # rd-ttyUSB0
         backoff = Backoff(BACKOFF_MIN_S, BACKOFF_MAX_S)
         try:
             while not self._stop.is_set():

@@ -66,3 +66,17 @@ def test_the_daemons_device_and_publisher_threads_are_named(tmp_path):
     with running_daemon(load_config(p)):
         want = {"ahrsd-dev-imu7", "ahrsd-pub-imu7"}
         assert wait_until(lambda: want <= _os_names(), 5.0), sorted(_os_names())
+
+
+@linux
+def test_a_serial_devices_reader_thread_is_named_after_its_port():
+    from drivers import open_device
+    from service.testing import pty_pair
+
+    with pty_pair() as (_master, path):
+        dev = open_device(f"vn100+binary://{path}?rate=800")
+        try:
+            want = "rd-" + path.rsplit("/", 1)[-1]
+            assert wait_until(lambda: want in _os_names(), 5.0), sorted(_os_names())
+        finally:
+            dev.close()

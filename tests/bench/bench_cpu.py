@@ -129,7 +129,7 @@ def _thread_group(tid: int, pid: int, name: str) -> str:
                           ("ahrsd-ros2-", "ROS 2 sink"), ("ahrsd-saver", "saver")):
         if name.startswith(prefix):
             return group
-    if name.endswith("-reader"):
+    if name.startswith("rd-"):
         return "reader (serial, parse)"
     return "other: " + ("".join(c if not c.isdigit() else "#" for c in name) or "?")
 
