@@ -120,7 +120,7 @@ class SimDevice(Device):
             now = clock.now()
             release = self._release_time(i)
             due = math.floor((now - self._start) * self._rate + 1e-9) + 1 - i  # 1e-9: a clock's rounding
-            if due > 0 and now >= release:
+            if due > 0 and now >= release - 1e-9:  # the same tolerance: never a wait of nothing
                 n = min(due, _MAX_PER_READ)
                 break
             wait = min(deadline, release) - now

@@ -430,6 +430,24 @@ def test_sim_realtime_releases_the_samples_due_together_every_release_period():
                                   np.array([s.gyro_rad_s for s in ref[:101]]))
 
 
+@pytest.mark.parametrize("rate, release_s", [(286.0, 0.02), (300.0, 0.02), (800.0, 0.005), (100.0, 0.013)])
+def test_sim_release_at_rates_that_do_not_divide_the_period(rate, release_s):
+    """Whatever the rate and period: every sample, in order, none early, none later than one
+    period after its time, in reads at multiples of the period; the loop always ends."""
+    clock = VirtualClock()
+    dev = _sim(clock, rate=rate, release_s=release_s)
+    start = clock.now()
+    got: list[tuple[float, Sample]] = []
+    while clock.now() - start < 1.0:
+        got += [(clock.now() - start, s) for s in dev.read(0.1)]
+    n = len(got)
+    assert n >= math.floor(1.0 * rate) - math.ceil(release_s * rate)
+    np.testing.assert_allclose([s.t_s for _, s in got], np.arange(n) / rate, atol=1e-12)
+    for when, s in got:
+        assert s.t_s - 1e-9 <= when <= s.t_s + release_s + 1e-9
+        assert when == pytest.approx(round(when / release_s) * release_s, abs=1e-9)
+
+
 def test_sim_release_period_in_the_url():
     assert open_device("sim://?rate=200")._release == pytest.approx(0.020)  # the default: 20 ms
     assert open_device("sim://?rate=200&release=0")._release == 0.0
