@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -208,7 +209,7 @@ class SerialDevice(Device):
 
     # -- reader thread -------------------------------------------------------------------
     def _run(self) -> None:
-        name_os_thread("rd-" + (self.link.port.rstrip("/").rsplit("/", 1)[-1] or self.link.port))  # rd-ttyUSB0
+        name_os_thread("rd-" + (os.path.basename(self.link.port.rstrip("/")) or self.link.port))  # rd-ttyUSB0
         backoff = Backoff(BACKOFF_MIN_S, BACKOFF_MAX_S)
         try:
             while not self._stop.is_set():

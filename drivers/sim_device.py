@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 _MAX_PER_READ = 1000
 #: real time: how far ahead (s of device time) the simulator runs, in one ``generate`` call
 AHEAD_S = 0.25
+_EPS = 1e-9  # a clock's rounding, in the due count and the release instant alike
 
 
 class SimDevice(Device):
@@ -119,8 +120,8 @@ class SimDevice(Device):
                 break
             now = clock.now()
             release = self._release_time(i)
-            due = math.floor((now - self._start) * self._rate + 1e-9) + 1 - i  # 1e-9: a clock's rounding
-            if due > 0 and now >= release - 1e-9:  # the same tolerance: never a wait of nothing
+            due = math.floor((now - self._start) * self._rate + _EPS) + 1 - i
+            if due > 0 and now >= release - _EPS:  # never a wait of nothing
                 n = min(due, _MAX_PER_READ)
                 break
             wait = min(deadline, release) - now
@@ -136,7 +137,7 @@ class SimDevice(Device):
         t = i / self._rate
         T = self._release
         if T > 0.0:
-            t = math.ceil(t / T - 1e-9) * T
+            t = math.ceil(t / T - _EPS) * T
         return self._start + t
 
     def _take(self, n: int) -> list[Sample]:
