@@ -96,11 +96,7 @@ def dds_type_name(ros_type: str) -> str:
 def quat_ned_frd_to_enu_flu(q_wxyz) -> tuple[float, float, float, float]:
     """Body FRD -> world NED ``[w, x, y, z]`` to body FLU -> world ENU, as ``(x, y, z, w)``
     (geometry_msgs' field order); scalar part kept >= 0."""
-    return _enu_flu_xyzw(*_floats(q_wxyz))
-
-
-def _enu_flu_xyzw(w: float, x: float, y: float, z: float) -> tuple[float, float, float, float]:
-    """:func:`quat_ned_frd_to_enu_flu` on the quaternion's four floats (the packers' path)."""
+    w, x, y, z = _floats(q_wxyz)
     qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
     if qw < 0.0:
         qw, qx, qy, qz = -qw, -qx, -qy, -qz
@@ -125,7 +121,9 @@ def vec_frd_to_flu(v) -> tuple[float, float, float]:
 
 def stamp_sec_nanosec(t_s: float) -> tuple[int, int]:
     """Seconds to ``builtin_interfaces/Time`` (sec, nanosec), nanosec in [0, 1e9)."""
-    return divmod(round(t_s * 1e9), 1_000_000_000)  # round() of a float is an int
+    ns = int(round(t_s * 1e9))
+    sec, nsec = divmod(ns, 1_000_000_000)
+    return sec, nsec
 
 
 def _string_cdr(s: str) -> bytes:
@@ -193,8 +191,11 @@ class ImuPacker:
     def _pack_full(self, sec: int, nsec: int, w: float, x: float, y: float, z: float, sn: float, se: float,
                    sd: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float) -> bytes:
         """The whole message from its stamp, the attitude FRD -> NED ``w, x, y, z``, its
-        sigma about north, east, down (deg), the FRD rate and specific force, all floats."""
-        qx, qy, qz, qw = _enu_flu_xyzw(w, x, y, z)
+        sigma about north, east, down (deg), the FRD rate and specific force, all floats:
+        the frame conversion in one place (:func:`quat_ned_frd_to_enu_flu`, written out)."""
+        qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
+        if qw < 0.0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
         return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
                                (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, self._gyro_cov, ax, -ay, -az,
                                self._accel_cov)
@@ -325,7 +326,7 @@ class RecordEncoder:
         """``(Imu bytes, MagneticField bytes)`` of an initialised record (``rec.out`` set);
         ``imu`` / ``mag`` False, or no magnetometer reading in the sample: None for it."""
         stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
-        sec, nsec = stamp_sec_nanosec(stamp)
+        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec, inline
         s, out = rec.sample, rec.out
         direct = rec.mounting.identity is True
         imu_b = mag_b = None
