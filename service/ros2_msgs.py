@@ -191,8 +191,10 @@ class ImuPacker:
     def _pack_full(self, sec: int, nsec: int, w: float, x: float, y: float, z: float, sn: float, se: float,
                    sd: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float) -> bytes:
         """The whole message from its stamp, the attitude FRD -> NED ``w, x, y, z``, its
-        sigma about north, east, down (deg), the FRD rate and specific force, all floats:
-        the frame conversion in one place (:func:`quat_ned_frd_to_enu_flu`, written out)."""
+        sigma about north, east, down (deg), the FRD rate and specific force, all floats.
+        The frame change is :func:`quat_ned_frd_to_enu_flu` written out (a call and its
+        tuple cost about 5 % of the sink's work per record, counted by ``bench_ros2.py
+        --instructions``); ``tests/test_ros2_msgs.py`` holds the two equal to the bit."""
         qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
         if qw < 0.0:
             qw, qx, qy, qz = -qw, -qx, -qy, -qz
@@ -326,7 +328,7 @@ class RecordEncoder:
         """``(Imu bytes, MagneticField bytes)`` of an initialised record (``rec.out`` set);
         ``imu`` / ``mag`` False, or no magnetometer reading in the sample: None for it."""
         stamp = self.stamps.stamp(rec.t_s, rec.host_unix_s)
-        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec, inline
+        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)  # stamp_sec_nanosec written out (the call's cost)
         s, out = rec.sample, rec.out
         direct = rec.mounting.identity is True
         imu_b = mag_b = None

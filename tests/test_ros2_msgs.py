@@ -85,6 +85,25 @@ def test_conversion_is_M_R_Rx_at_random_poses_and_inverts():
         assert R_enu @ np.array(vec_frd_to_flu(v)) == pytest.approx(NED_TO_ENU @ quat_to_rotmat(q) @ v, abs=1e-12)
 
 
+def test_the_packers_written_out_frame_change_equals_the_function():
+    """ImuPacker._pack_full writes quat_ned_frd_to_enu_flu out (its call costs on the
+    per-record path): the same values, to the bit, at random poses, both signs of the ENU
+    scalar part. (RecordEncoder's written-out stamp_sec_nanosec is held to the packers'
+    bytes by tests/test_ros2_encoder.py.)"""
+    rng = np.random.default_rng(3)
+    packer = ImuPacker("f")
+    flipped = 0
+    for _ in range(2000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        want = quat_ned_frd_to_enu_flu(q)
+        flipped += (q[0] + q[3]) < 0.0
+        b = packer._pack_full(1, 2, *q.tolist(), 1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+        o = TS.deserialize_cdr(b, IMU_TYPE).orientation
+        assert (o.x, o.y, o.z, o.w) == want
+    assert 500 < flipped < 1500  # both branches taken
+
+
 def test_type_hashes_are_rosbags_rihs01_of_the_definitions():
     assert TS.hash_rihs01(IMU_TYPE) == IMU_TYPE_HASH
     assert TS.hash_rihs01(MAG_TYPE) == MAG_TYPE_HASH
