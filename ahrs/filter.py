@@ -7,7 +7,9 @@ state of :mod:`ahrs.index`. The update is filterpy's Joseph form (its
 ``ExtendedKalmanFilter.update``, against which ``tests/test_ahrs_filter.py`` checks it;
 the same ``x``, ``P`` and diagnostics ``y``, ``S``, ``SI``, ``K``), extended with a gain mask
 so that calibration states which the motion does not excite are *considered* but not
-moved (Schmidt-Kalman filter). filterpy itself is not imported here: importing it takes
+moved (Schmidt-Kalman filter). The dense arithmetic of the prediction, the rows and the
+update is :mod:`ahrs.kernel`'s (a numpy reference and its C twin, the same output to
+float rounding). filterpy itself is not imported here: importing it takes
 over a second (it loads scipy.stats), a third of what a replay of a minute costs.
 
 The measurements come from aiding sources (:mod:`ahrs.aiding`, after PX4 EKF2's
@@ -30,6 +32,7 @@ import math
 
 import numpy as np
 
+from ahrs import kernel
 from ahrs.aiding import accel_fuse, mag_fuse
 from ahrs.aiding.accel_control import AccelControl
 from ahrs.aiding.accel_fuse import AccelLowPass
@@ -41,7 +44,6 @@ from ahrs.calhealth import BankMatch, CalibrationHealth, CalibrationMemory
 from ahrs.calibrator import CalibratorSettings, CalibratorState, MagCalibrator, SeedDecision
 from ahrs.field import FieldReference, FieldSource, wmm_reference
 from ahrs.index import IDX
-from ahrs.models import attitude_transition
 from ahrs.quat import (
     heading_deg,
     quat_mul_exp_floats,
@@ -102,14 +104,6 @@ _MAG_NOT_DUE = (idle_record("mag", RejectReason.NOT_DUE), idle_record("mag", Rej
                 idle_record("mag", RejectReason.NOT_SAMPLED))
 
 
-def _diagonal(A: np.ndarray) -> np.ndarray:
-    """A writable view of the diagonal of the square ``A`` (``A[np.diag_indices(n)] += v``
-    costs three times as much as ``d = _diagonal(A); d += v``, the same sums)."""
-    if not A.flags.c_contiguous:
-        raise ValueError("_diagonal needs a C-contiguous matrix")  # reshape would copy
-    return A.reshape(-1)[:: A.shape[0] + 1]
-
-
 def _inv3(A: np.ndarray) -> np.ndarray:
     """Inverse of a 3x3 matrix by cofactors (cheaper than LAPACK for one small matrix)."""
     a, b, c = float(A[0, 0]), float(A[0, 1]), float(A[0, 2])
@@ -155,35 +149,30 @@ class _ErrorStateEKF:
         self.nis = 0.0
 
     def innovation_cov(self, H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        PHT = self.P @ H.T
-        return PHT, H @ PHT + R
+        """``P H^T`` and ``H P H^T + R`` for a diagonal ``R`` given as its (m,) diagonal."""
+        m = H.shape[0]
+        PHT = np.empty((IDX.dim, m))
+        S = np.empty((m, m))
+        kernel.innovation(self.P, H, R, PHT, S)
+        return PHT, S
 
     def update_masked(
         self, y: np.ndarray, H: np.ndarray, R: np.ndarray, PHT: np.ndarray, S: np.ndarray, mask: np.ndarray | None,
         tilt_only_rows: int = 0, down_body: np.ndarray | None = None,
     ) -> None:
-        """Joseph-form update ``P = (I-KH) P (I-KH)^T + K R K^T`` valid for any gain.
+        """Joseph-form update ``P = (I-KH) P (I-KH)^T + K R K^T`` valid for any gain
+        (:func:`ahrs.kernel.joseph_update`; ``S`` already holds ``R``).
 
         ``mask`` (dim,) of 0/1 zeroes the gain rows of considered states. The first
         ``tilt_only_rows`` measurement rows (the accelerometer) may not turn the heading:
         their attitude gain is projected off ``down_body`` (the world vertical in the body).
         """
-        SI = np.linalg.inv(S)
-        K = PHT @ SI
-        if mask is not None:
-            K *= mask[:, None]
-        if tilt_only_rows:
-            Ka = K[IDX.attitude, 0:tilt_only_rows]
-            Ka -= down_body[:, None] * (down_body @ Ka)[None, :]  # np.outer's products, without its call
-        self.x = K @ y
-        # (I-KH) P (I-KH)^T + K R K^T expanded with PHT = P H^T and S = H P H^T + R:
-        # P - K PHT^T - PHT K^T + K S K^T, the same for any K at (m x dim) cost instead of
-        # two (dim x dim) products
-        KPHt = K @ PHT.T
-        P = self.P - KPHt - KPHt.T + (K @ S) @ K.T
-        self.P = 0.5 * (P + P.T)
-        self.y, self.S, self.SI, self.K = y, S, SI, K
-        self.nis = float(y @ SI @ y)
+        m = y.shape[0]
+        x = np.empty(IDX.dim)
+        SI = np.empty((m, m))
+        K = np.empty((IDX.dim, m))
+        self.nis = kernel.joseph_update(self.P, PHT, S, y, mask, tilt_only_rows, down_body, x, SI, K)
+        self.x, self.y, self.S, self.SI, self.K = x, y, S, SI, K
 
 
 class AhrsFilter:
@@ -746,7 +735,7 @@ class AhrsFilter:
         s = self.settings
         ekf = self._ekf
         acc_ctl, mag_ctl = self._accel, self._mag
-        Rt = quat_to_rotmat(self._qt).T
+        Rt = np.ascontiguousarray(quat_to_rotmat(self._qt).T)  # the kernel's rows take C-contiguous arrays
         mag_obs = self._mag_observation(mag, Rt) if mag is not None else None
         n_rows = (3 if accel is not None else 0) + (3 if mag_obs is not None else 0)
         accel_rec = mag_rec = None
@@ -794,10 +783,7 @@ class AhrsFilter:
                 Hm[:, IDX.calibration] = 0.0
             mag_y = y[r:r + 3].copy()
             Rd[r:r + 3] = mag_fuse.noise_var(s, calibrated, ref.strength_uT, var_scale)
-        PHT = ekf.P @ H.T
-        S = H @ PHT
-        noise = _diagonal(S)
-        noise += Rd
+        PHT, S = ekf.innovation_cov(H, Rd)
         S_diag = S.diagonal()  # read-only view: the records' innovation variances
 
         # ---- the controls' gates
@@ -832,10 +818,11 @@ class AhrsFilter:
         if keep:
             if len(keep) != n_rows:
                 H, y, Rd = H[keep], y[keep], Rd[keep]
-                PHT = PHT[:, keep]
-                S = S[np.ix_(keep, keep)]
+                PHT = np.ascontiguousarray(PHT[:, keep])  # the kernel takes C-contiguous arrays
+                S = np.ascontiguousarray(S[np.ix_(keep, keep)])
             mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is)
-            ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, Rt[:, 2])
+            ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0,
+                              np.ascontiguousarray(Rt[:, 2]) if accel_fused else None)
             self._inject(ekf.x)
         if mag_watch is not None:
             self._watch_calibration(self._t, *mag_watch)
@@ -901,35 +888,16 @@ class AhrsFilter:
         self._pend_dt += dt
 
     def _predict(self, dt: float, wdt: np.ndarray) -> None:
-        """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)."""
-        P = self._ekf.P
-        a, g = IDX.attitude, IDX.gyro_bias
-        # first-order exp(-[w dt]x): the angle per prediction is small (< 0.05 rad)
-        Ftt = attitude_transition(wdt)
-        A = Ftt @ P[a, :] - dt * P[g, :]
-        Aa = A[:, a] @ Ftt.T - dt * A[:, g]
-        # structured F P F^T: F = I except the attitude rows [Ftt, -I dt, 0]
-        P[a, :] = A
-        P[:, a] = A.T
-        P[a, a] = Aa
+        """Covariance over ``dt`` during which the body turned by ``wdt`` (rad, body)
+        (:func:`ahrs.kernel.predict_cov`); the hard iron moved by its temperature slope."""
         dT = self._pend_dT
         if dT:
             # b moves with the temperature by its slope: F = I + dT E(hard iron, slope)
             self._pend_dT = 0.0
-            h, k = IDX.hard_iron, IDX.hard_iron_tempco
             self._b = self._b + self._kT * dT
-            P[h, :] += dT * P[k, :]
-            P[:, h] += dT * P[:, k]
-        # process noise on the diagonal
         learning = self._learning_enabled and self._cal.state is _LEARNING
         qd = self._q_diag_learning if learning else self._q_diag_fixed
-        diag = _diagonal(P)
-        diag += qd * dt
-        k = self.settings.gyro_scale_noise_sqrt_s
-        if k > 0.0 and dt > 0.0:
-            # gyro scale-factor and misalignment errors grow with the rate: attitude noise
-            # density proportional to |w| (as an angle random walk over this interval)
-            diag[_ATT] += (k * k) * float(wdt @ wdt) / dt
+        kernel.predict_cov(self._ekf.P, wdt, dt, dT, qd, self.settings.gyro_scale_noise_sqrt_s)
 
     def _learning_active(self) -> bool:
         """Calibration states move only while learning an accepted calibration, and while

@@ -371,7 +371,7 @@ def test_the_masked_update_is_the_joseph_form_for_any_gain(seed):
     down /= np.linalg.norm(down)
     ekf = _ErrorStateEKF()
     ekf.P = P0.copy()
-    PHT, S = ekf.innovation_cov(H, np.diag(R))
+    PHT, S = ekf.innovation_cov(H, R)
     ekf.update_masked(y, H, R, PHT, S, mask, 3, down)
 
     K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + np.diag(R)) * mask[:, None]
@@ -403,7 +403,7 @@ def test_the_update_with_every_gain_is_filterpys_ekf_update():
     ref.update(z.reshape(m, 1), lambda x: H, lambda x: H @ x, R=np.diag(R))
     ekf = _ErrorStateEKF()
     ekf.P = P0.copy()
-    PHT, S = ekf.innovation_cov(H, np.diag(R))
+    PHT, S = ekf.innovation_cov(H, R)
     ekf.update_masked(z, H, R, PHT, S, None)
     np.testing.assert_allclose(ekf.x, ref.x.reshape(-1), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(ekf.P, ref.P, rtol=1e-10, atol=1e-10)

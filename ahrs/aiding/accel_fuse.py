@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ahrs.models import accel_rows
+from ahrs import kernel
 from ahrs.types import FilterSettings
 
 __all__ = ["AccelLowPass", "fill_rows", "rotate_back", "rotate_back_floats"]
@@ -118,8 +118,9 @@ def fill_rows(accel: np.ndarray, Rt: np.ndarray, gravity_m_s2: float, H: np.ndar
     """Fill the accelerometer rows (``H`` 3 x dim, zeroed by the caller; ``y`` (3,) view)
     for the (low-passed) specific force ``accel``; returns the innovation.
 
-    ``Rt`` is ``R(q_nom)^T`` (world to body); the prediction is gravity seen in the body.
+    ``Rt`` is ``R(q_nom)^T`` (world to body); the prediction is gravity seen in the body
+    (:func:`ahrs.models.accel_rows`, through :func:`ahrs.kernel.accel_rows`: C-contiguous
+    arrays).
     """
-    innovation = accel - accel_rows(Rt, gravity_m_s2, H)
-    y[:] = innovation
-    return innovation
+    kernel.accel_rows(accel, Rt, gravity_m_s2, H, y)
+    return y.copy()

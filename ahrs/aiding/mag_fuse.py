@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from ahrs.models import mag_rows
+from ahrs import kernel
 from ahrs.quat import cross3
 from ahrs.types import FilterSettings
 
@@ -43,8 +43,10 @@ def dip_deg(M: np.ndarray, F: float, down_body: np.ndarray) -> float:
 
 def fill_rows(mag: np.ndarray, Rt: np.ndarray, D: np.ndarray, b_uT: np.ndarray, strength_uT: float, dip_rad: float,
               tilt_coupling: bool, H: np.ndarray, y: np.ndarray) -> None:
-    """Fill the magnetometer rows (``H`` 3 x dim zeroed by the caller, ``y`` (3,) view)."""
-    y[:] = mag - mag_rows(Rt, D, b_uT, strength_uT, dip_rad, H, tilt_coupling)
+    """Fill the magnetometer rows (``H`` 3 x dim zeroed by the caller, ``y`` (3,) view):
+    :func:`ahrs.models.mag_rows`, through :func:`ahrs.kernel.mag_rows` (C-contiguous
+    arrays)."""
+    kernel.mag_rows(mag, Rt, D, b_uT, strength_uT, dip_rad, tilt_coupling, H, y)
 
 
 def noise_var(settings: FilterSettings, calibrated: bool, strength_uT: float, scale: float = 1.0) -> float:

@@ -35,7 +35,6 @@ REST_GAIN_MASK.setflags(write=False)
 _H = np.zeros((3, IDX.dim))
 _H[:, IDX.gyro_bias] = np.eye(3)
 _H.setflags(write=False)
-_I3 = np.eye(3)
 
 
 class RestControl:
@@ -134,7 +133,8 @@ class RestControl:
 
 def zaru_rows(mean_rate: np.ndarray, gyro_bias: np.ndarray, span_s: float,
               settings: FilterSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Innovation, Jacobian (read-only) and noise of the zero-rate update: the mean rate
-    over ``span_s`` observes the gyro bias, with white-noise variance ``N^2 / span``."""
+    """Innovation, Jacobian (read-only) and noise variances (the diagonal of ``R``) of the
+    zero-rate update: the mean rate over ``span_s`` observes the gyro bias, with
+    white-noise variance ``N^2 / span``."""
     var = settings.gyro_noise_rad_s_sqrt_hz**2 / span_s + _RATE_FLOOR_RAD_S**2
-    return mean_rate - gyro_bias, _H, _I3 * var
+    return mean_rate - gyro_bias, _H, np.full(3, var)

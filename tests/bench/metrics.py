@@ -57,12 +57,25 @@ def machine_line() -> str:
     return f"{platform.node()} / {cpu_model()} / {os.cpu_count()} cores / Python {platform.python_version()}"
 
 
+def kernel_line() -> str:
+    """Which covariance kernel the filter runs on (:mod:`ahrs.kernel`): the compiled one,
+    or the numpy reference and why."""
+    from ahrs import kernel
+
+    if kernel.KERNEL == "c":
+        return "c (ahrs/_kernel.c)"
+    if os.environ.get("AHRS_KERNEL", "").strip().lower() == "python":
+        return "python (the numpy reference, AHRS_KERNEL=python)"
+    return "python (the numpy reference: the extension is not built)"
+
+
 def header(title: str) -> str:
     return (
         f"# {title}\n"
         f"command: {shlex.join([os.path.basename(sys.executable)] + sys.argv)}\n"
         f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}\n"
         f"machine: {machine_line()}\n"
+        f"kernel: {kernel_line()}\n"
     )
 
 
