@@ -45,6 +45,7 @@ from ahrs.profiles import DEFAULT_PROFILE, get_profile, profile_settings, settin
 from ahrs.quat import euler_deg_to_quat, quat_normalize
 from ahrs.types import FilterSettings, Location, SettingError, check_bool, check_choice, check_int, check_number
 from drivers.url import DeviceUrlError, parse_device_url
+from service.config_error import ConfigError
 from service.ros2_graph import validate_namespace, validate_node_name, validate_topic_name
 
 __all__ = [
@@ -81,25 +82,6 @@ ROS2_RELIABILITY = ("best_effort", "reliable")
 ROS2_DURABILITY = ("volatile",)
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 _KEY_CHUNK_RE = re.compile(r"^[^*$?#/]+$")
-
-
-class ConfigError(ValueError):
-    """A configuration problem; ``str()`` names the key and, when known, the file line."""
-
-    def __init__(self, message: str, key: str | None = None, line: int | None = None, source: str | None = None):
-        self.message = message
-        self.key = key
-        self.line = line
-        self.source = source
-        where = ""
-        if source is not None and line is not None:
-            where = f"{source}:{line}: "
-        elif source is not None:
-            where = f"{source}: "
-        elif line is not None:
-            where = f"line {line}: "
-        keypart = f"key '{key}': " if key else ""
-        super().__init__(f"{where}{keypart}{message}")
 
 
 # ---------------------------------------------------------------------------------------

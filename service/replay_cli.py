@@ -179,12 +179,12 @@ def resolve_setup(args: argparse.Namespace, today: dt.date | None = None) -> Rep
 
     Raises ConfigError for a bad config file and _UsageError for bad arguments.
     """
-    from service.config import load_config
-
     device = None
     source = None
     state_dir = None
     if args.config is not None:
+        from service.config import load_config  # only here: a fifth of the start-up without a config
+
         cfg = load_config(args.config)
         device = _pick_device(cfg.devices, args.device_name, cfg.source)
         source, state_dir = cfg.source, cfg.state_dir
@@ -388,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ahrs-replay: {e}", file=sys.stderr)
         return 2
     from drivers.recording import RecordingError
-    from service.config import ConfigError
+    from service.config_error import ConfigError
     from service.ros2_bag import BagError
 
     try:
