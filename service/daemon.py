@@ -97,8 +97,10 @@ class Daemon:
             raise
         self._started = True
         names = ", ".join(f"{w.name} ({w.cfg.url})" for w in self.workers.values())
-        log.info("ahrsd started: %d device(s): %s; zenoh %s", len(self.workers), names,
-                 cfg.zenoh.effective().get("listen"))
+        from ahrs import kernel
+
+        log.info("ahrsd started: %d device(s): %s; zenoh %s; filter kernel %s", len(self.workers), names,
+                 cfg.zenoh.effective().get("listen"), kernel.KERNEL)
         self.notifier.ready(status=f"running {len(self.workers)} device(s)")
 
     def _start(self, cfg: DaemonConfig) -> None:

@@ -365,10 +365,16 @@ def write_recording(path: Path, seconds: float, rate_hz: float, seed: int = 1) -
     return len(ch.t_s)
 
 
-def _timed(cmd: list[str]) -> tuple[float, float, int]:
+# ahrs-replay runs as a user runs it: Python's bytecode cache on (an environment with
+# PYTHONDONTWRITEBYTECODE set, as some sandboxes have, compiles every module at every start:
+# about 0.1 s of the start-up here), the cache written by a first run before the timed ones.
+REPLAY_ENV = {k: v for k, v in ENV.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def _timed(cmd: list[str], env: dict[str, str] = ENV) -> tuple[float, float, int]:
     """(wall s, CPU s of the child, exit code)."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     p.returncode = os.waitstatus_to_exitcode(status)
@@ -381,9 +387,10 @@ def replay_cost(seconds: float, tmp: Path) -> dict:
     short, long_ = tmp / "rec_short.csv", tmp / "rec_long.csv"
     n_s = write_recording(short, 2.0, rate)
     n_l = write_recording(long_, seconds, rate)
-    help_wall = min(_timed(base + ["--help"])[0] for _ in range(3))
-    w_s, c_s, rc_s = _timed(base + [str(short), "-o", str(tmp / "out_short.csv")])
-    w_l, c_l, rc_l = _timed(base + [str(long_), "-o", str(tmp / "out_long.csv")])
+    _timed(base + [str(short), "-o", str(tmp / "out_short.csv")], REPLAY_ENV)  # writes the bytecode cache
+    help_wall = min(_timed(base + ["--help"], REPLAY_ENV)[0] for _ in range(3))
+    w_s, c_s, rc_s = _timed(base + [str(short), "-o", str(tmp / "out_short.csv")], REPLAY_ENV)
+    w_l, c_l, rc_l = _timed(base + [str(long_), "-o", str(tmp / "out_long.csv")], REPLAY_ENV)
     if rc_s or rc_l:
         raise RuntimeError(f"ahrs-replay failed (exit {rc_s}, {rc_l})")
     per = (c_l - c_s) / (n_l - n_s)
@@ -606,7 +613,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n(e) ahrs-replay ({rp['command']}, 200 Hz mixed, {rp['n']} samples): {rp['us_per_sample']:.0f} us CPU per "
           f"sample ({ratio(rp['us_per_sample'])} Madgwick), {rp['samples_per_s']:.0f} samples/s = "
           f"{rp['x_realtime']:.1f}x real time with start-up ({rp['wall_s']:.2f} s wall); "
-          f"--help start-up {rp['help_wall_s']:.2f} s")
+          f"--help start-up {rp['help_wall_s']:.2f} s (bytecode cache on"
+          f"{'' if 'PYTHONDONTWRITEBYTECODE' not in os.environ else ', PYTHONDONTWRITEBYTECODE lifted for these runs'})")
     if m_us is not None:
         print(f"Madgwick MARG update: {m_us:.1f} us per call")
     _print_instructions(instr)
