@@ -46,6 +46,11 @@ static int get_f64(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t n, P
     return 0;
 }
 
+/* In a function with ``Py_buffer b[]``, ``int held`` and a ``done:`` label that releases
+ * b[0..held): take the next buffer or jump to done with the error set. */
+#define TAKE(obj, wr, len, lenout, nm) \
+    do { if (get_f64((obj), &b[held], (wr), (len), (lenout), (nm))) goto done; held++; } while (0)
+
 static int layout_ready(void)
 {
     if (g_dim <= 0) {
@@ -226,8 +231,6 @@ static PyObject *joseph_update(PyObject *self, PyObject *args)
     int held = 0;
     Py_ssize_t m;
     PyObject *result = NULL;
-#define TAKE(obj, wr, len, lenout, nm) \
-    do { if (get_f64((obj), &b[held], (wr), (len), (lenout), (nm))) goto done; held++; } while (0)
     TAKE(oy, 0, -1, &m, "y");
     if (m < 1 || m > MAXDIM) { PyErr_SetString(PyExc_ValueError, "y: 1..32 rows"); goto done; }
     if (tilt < 0 || tilt > m) { PyErr_SetString(PyExc_ValueError, "tilt_rows outside 0..rows"); goto done; }
@@ -254,7 +257,6 @@ static PyObject *joseph_update(PyObject *self, PyObject *args)
     double *SI = (double *)b[held - 1].buf;
     TAKE(oK, 1, m * n, NULL, "K");
     double *K = (double *)b[held - 1].buf;
-#undef TAKE
     if (!invert(S, (int)m, SI)) {
         PyErr_SetString(g_singular, "singular innovation covariance");
         goto done;
@@ -327,15 +329,12 @@ static PyObject *mag_rows(PyObject *self, PyObject *args)
     Py_buffer b[6];
     int held = 0;
     PyObject *result = NULL;
-#define TAKE(obj, wr, len, nm) \
-    do { if (get_f64((obj), &b[held], (wr), (len), NULL, (nm))) goto done; held++; } while (0)
-    TAKE(omag, 0, 3, "mag");
-    TAKE(oRt, 0, 9, "Rt");
-    TAKE(oD, 0, 9, "D");
-    TAKE(ob, 0, 3, "b");
-    TAKE(oH, 1, 3 * n, "H");
-    TAKE(oy, 1, 3, "y");
-#undef TAKE
+    TAKE(omag, 0, 3, NULL, "mag");
+    TAKE(oRt, 0, 9, NULL, "Rt");
+    TAKE(oD, 0, 9, NULL, "D");
+    TAKE(ob, 0, 3, NULL, "b");
+    TAKE(oH, 1, 3 * n, NULL, "H");
+    TAKE(oy, 1, 3, NULL, "y");
     {
         const double *mag = (const double *)b[0].buf, *Rt = (const double *)b[1].buf, *D = (const double *)b[2].buf,
                      *hb = (const double *)b[3].buf;
@@ -390,13 +389,10 @@ static PyObject *accel_rows(PyObject *self, PyObject *args)
     Py_buffer b[4];
     int held = 0;
     PyObject *result = NULL;
-#define TAKE(obj, wr, len, nm) \
-    do { if (get_f64((obj), &b[held], (wr), (len), NULL, (nm))) goto done; held++; } while (0)
-    TAKE(oa, 0, 3, "accel");
-    TAKE(oRt, 0, 9, "Rt");
-    TAKE(oH, 1, 3 * n, "H");
-    TAKE(oy, 1, 3, "y");
-#undef TAKE
+    TAKE(oa, 0, 3, NULL, "accel");
+    TAKE(oRt, 0, 9, NULL, "Rt");
+    TAKE(oH, 1, 3 * n, NULL, "H");
+    TAKE(oy, 1, 3, NULL, "y");
     {
         const double *acc = (const double *)b[0].buf, *Rt = (const double *)b[1].buf;
         double *H = (double *)b[2].buf, *y = (double *)b[3].buf;
