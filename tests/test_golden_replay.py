@@ -6,7 +6,8 @@ gyro kick, a turned specific force) and the filter's per-sample output on them a
 when they were made. A refactor must reproduce that output to float rounding
 (1e-9 relative and absolute); flags, status and ``stats`` exactly. When the behaviour
 changes on purpose, regenerate the fixtures with ``tests/data/golden/make_golden.py`` and
-say so in the commit; never regenerate them to make a refactor pass.
+say so in the commit; never regenerate them to make a refactor pass. Each case runs on the
+kernel in use (the compiled one when built) and on the numpy reference.
 """
 
 from __future__ import annotations
@@ -62,8 +63,20 @@ def _expected(case: dict) -> tuple[list[str], dict[int, dict[str, str]]]:
         return list(reader.fieldnames), rows
 
 
+@pytest.fixture(params=["in use", "reference"])
+def kernel_choice(request, monkeypatch):
+    """The kernel the filter runs on (:mod:`ahrs.kernel`): the one in use (compiled when
+    built), and the numpy reference, so that both reproduce the fixtures."""
+    from ahrs import kernel
+
+    if request.param == "reference":
+        for name in ("predict_cov", "innovation", "joseph_update", "mag_rows", "accel_rows"):
+            monkeypatch.setattr(kernel, name, getattr(kernel, name + "_py"))
+    return request.param
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_replay_reproduces_the_stored_output(name):
+def test_replay_reproduces_the_stored_output(name, kernel_choice):
     case = CASES[name]
     columns, expected = _expected(case)
     with gzip.open(GOLDEN / case["recording"], "rt", encoding="utf-8", newline="") as f:
