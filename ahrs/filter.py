@@ -94,6 +94,8 @@ _ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed 
 _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
 _LEARNING = CalibratorState.LEARNING  # for the per-update checks (a global is cheaper than the enum's attribute)
 _ATT = IDX.attitude
+_GYRO0 = IDX.gyro_bias.start
+_CAL = IDX.calibration
 _F64 = np.dtype(np.float64)
 _ABSENT = (None, None)  # _vec of an absent or non-finite reading
 _INIT_RECORDS = tuple(idle_record(n, RejectReason.NOT_INITIALISED) for n in ("accel", "mag", "rest"))
@@ -926,11 +928,17 @@ class AhrsFilter:
         self._rest.interrupt()
 
     def _inject(self, dx: np.ndarray) -> None:
-        """Fold the error state into the nominal state and reset it."""
-        self._qt = quat_mul_exp_floats(self._qt, *dx[IDX.attitude].tolist())
-        self._bg = self._bg + dx[IDX.gyro_bias]
-        if dx[IDX.calibration].any():
-            ddip = float(dx[IDX.field_dip.start])
+        """Fold the error state into the nominal state and reset it (the attitude, gyro
+        bias and the test for a calibration change on the floats of one ``tolist``: the
+        same sums as the array slices, at a fraction of their calls)."""
+        d = dx.tolist()
+        a, g = _ATT.start, _GYRO0
+        self._qt = quat_mul_exp_floats(self._qt, d[a], d[a + 1], d[a + 2])
+        bg = self._bgt
+        bgt = self._bgt = (bg[0] + d[g], bg[1] + d[g + 1], bg[2] + d[g + 2])
+        self._bga = np.array(bgt)
+        if any(d[_CAL]):
+            ddip = d[IDX.field_dip.start]
             if ddip:
                 self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
             self._b = self._b + dx[IDX.hard_iron]
