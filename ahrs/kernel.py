@@ -32,7 +32,7 @@ from ahrs.models import attitude_transition
 from ahrs.models import mag_rows as _mag_model
 from calib.model import SYM6_INDEX
 
-__all__ = ["KERNEL", "predict_cov", "innovation", "joseph_update", "mag_rows", "accel_rows", "predict_cov_py",
+__all__ = ["KERNEL", "FUNCTIONS", "predict_cov", "innovation", "joseph_update", "mag_rows", "accel_rows", "predict_cov_py",
            "innovation_py", "joseph_update_py", "mag_rows_py", "accel_rows_py", "compiled"]
 
 _ATT = IDX.attitude
@@ -122,6 +122,9 @@ def accel_rows_py(accel: np.ndarray, Rt: np.ndarray, gravity_m_s2: float, H: np.
     y[:] = accel - _accel_model(Rt, gravity_m_s2, H)
 
 
+#: The kernel's functions by name; each has its reference ``NAME_py`` here (tests swap the
+#: reference in by these names).
+FUNCTIONS = ("predict_cov", "innovation", "joseph_update", "mag_rows", "accel_rows")
 predict_cov, innovation, joseph_update = predict_cov_py, innovation_py, joseph_update_py
 mag_rows, accel_rows = mag_rows_py, accel_rows_py
 KERNEL = "python"

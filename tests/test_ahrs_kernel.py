@@ -61,6 +61,17 @@ def test_the_compiled_kernel_is_in_use_unless_the_reference_is_asked_for(ck):
     assert out.stdout.strip() == "c"
 
 
+def test_every_kernel_function_has_its_reference_and_its_compiled_twin(ck):
+    """kernel.FUNCTIONS names them all: each a reference NAME_py, each in the extension,
+    and each bound to the extension's while the compiled kernel is in use."""
+    refs = {n[:-3] for n in vars(kernel) if n.endswith("_py") and callable(getattr(kernel, n))}
+    assert refs == set(kernel.FUNCTIONS)
+    for name in kernel.FUNCTIONS:
+        assert callable(getattr(ck, name))
+        want = getattr(ck, name) if kernel.KERNEL == "c" else getattr(kernel, name + "_py")
+        assert getattr(kernel, name) is want
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_predict_cov_is_the_reference(ck, seed):
     rng = np.random.default_rng(seed)
@@ -210,11 +221,8 @@ def _flat(out) -> np.ndarray:
 def test_the_filter_gives_the_same_output_with_either_kernel(ck, monkeypatch, scenario, seed, rate):
     ch = simulate(SimSettings(scenario=scenario, seed=seed, rate_hz=rate), 90.0)
     compiled = _run(ch, AhrsFilter())
-    monkeypatch.setattr(kernel, "predict_cov", kernel.predict_cov_py)
-    monkeypatch.setattr(kernel, "innovation", kernel.innovation_py)
-    monkeypatch.setattr(kernel, "joseph_update", kernel.joseph_update_py)
-    monkeypatch.setattr(kernel, "mag_rows", kernel.mag_rows_py)
-    monkeypatch.setattr(kernel, "accel_rows", kernel.accel_rows_py)
+    for name in kernel.FUNCTIONS:
+        monkeypatch.setattr(kernel, name, getattr(kernel, name + "_py"))
     reference = _run(ch, AhrsFilter())
     assert len(compiled) == len(reference)
     compared = 0

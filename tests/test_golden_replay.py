@@ -70,7 +70,7 @@ def kernel_choice(request, monkeypatch):
     from ahrs import kernel
 
     if request.param == "reference":
-        for name in ("predict_cov", "innovation", "joseph_update", "mag_rows", "accel_rows"):
+        for name in kernel.FUNCTIONS:
             monkeypatch.setattr(kernel, name, getattr(kernel, name + "_py"))
     return request.param
 
