@@ -62,7 +62,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from metrics import header, percentile  # noqa: E402
+from metrics import MADGWICK_VENV, header, percentile  # noqa: E402
 
 import msgspec  # noqa: E402
 import zenoh  # noqa: E402
@@ -550,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds after every device streams (default 3)")
     ap.add_argument("--devices", type=int, default=4, help="fake VN-100s at once in (c) (default 4)")
     ap.add_argument("--replay-s", type=float, default=60.0, help="recording length for (e), s (default 60)")
-    ap.add_argument("--madgwick-venv", type=Path, default=Path.home() / ".cache" / "ahrs-bench" / "madgwick-venv")
+    ap.add_argument("--madgwick-venv", type=Path, default=Path(MADGWICK_VENV))
     ap.add_argument("--no-madgwick", action="store_true", help="skip (a)")
     ap.add_argument("--instructions", nargs="+", metavar="TREE", help="(f): count instructions per sample of these "
                                                                        "source trees (e.g. . /tmp/base)")

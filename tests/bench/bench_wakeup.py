@@ -31,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
 import numpy as np  # noqa: E402
-from metrics import header  # noqa: E402
+from metrics import MADGWICK_VENV, header  # noqa: E402
 
 from ahrs.filter import AhrsFilter  # noqa: E402
 from drivers.sim import SimSettings, Simulator  # noqa: E402
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
                     help="BURST:SLEEP_MS, comma-separated (0 ms: back to back)")
     ap.add_argument("--rate", type=float, default=800.0, help="sample rate of the simulated data, Hz")
     ap.add_argument("--samples", type=int, default=6000, help="timed samples per pattern")
-    ap.add_argument("--madgwick-venv", type=Path, default=Path.home() / ".cache" / "ahrs-bench" / "madgwick-venv")
+    ap.add_argument("--madgwick-venv", type=Path, default=Path(MADGWICK_VENV))
     args = ap.parse_args(argv)
     patterns = []
     for p in args.patterns.split(","):

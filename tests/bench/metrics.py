@@ -57,6 +57,11 @@ def machine_line() -> str:
     return f"{platform.node()} / {cpu_model()} / {os.cpu_count()} cores / Python {platform.python_version()}"
 
 
+#: The virtual environment with the PyPI package ``AHRS`` (import name ``ahrs``, like ours)
+#: whose Madgwick MARG update the speed benchmarks compare against; bench_cpu.py creates it.
+MADGWICK_VENV = os.path.join(os.path.expanduser("~"), ".cache", "ahrs-bench", "madgwick-venv")
+
+
 def kernel_line() -> str:
     """Which covariance kernel the filter runs on (:mod:`ahrs.kernel`): the compiled one,
     or the numpy reference and why."""
