@@ -738,6 +738,7 @@ class AhrsFilter:
         ekf = self._ekf
         acc_ctl, mag_ctl = self._accel, self._mag
         Rt = np.ascontiguousarray(quat_to_rotmat(self._qt).T)  # the kernel's rows take C-contiguous arrays
+        down = Rt[:, 2].copy()  # the world vertical in the body (C-contiguous, for the kernel too)
         mag_obs = self._mag_observation(mag, Rt) if mag is not None else None
         n_rows = (3 if accel is not None else 0) + (3 if mag_obs is not None else 0)
         accel_rec = mag_rec = None
@@ -778,7 +779,7 @@ class AhrsFilter:
                 self._reacquire_heading(Rt)
             self._as_is = as_is
             tested = calibrated or as_is
-            var_scale = mag_ctl.field_test(M, F, Rt[:, 2], strength, self._dip_rad, tested)
+            var_scale = mag_ctl.field_test(M, F, down, strength, self._dip_rad, tested)
             # this reading estimates the calibration: it may learn, and the motion excites it
             estimating = mag_ctl.learn_ok and self._learning_active()
             if mag_ctl.calibration_known(calibrated or as_is, estimating):
@@ -800,7 +801,7 @@ class AhrsFilter:
                 self.stats["accel_rejected"] += 1
         if mag_obs is not None:
             mag_rec = mag_ctl.gate(mag_y, S_diag[r:r + 3], _nis3(S[r:r + 3, r:r + 3], mag_y), tested)
-            mag_watch = (mag, M, F, Rt[:, 2].copy(), mag_rec.nis)
+            mag_watch = (mag, M, F, down, mag_rec.nis)
             if s.mag_delay_s is None and calibrated and mag_ctl.learn_ok and self._gyro_interval is not None:
                 # the lag estimated online from an accepted calibration's undisturbed readings:
                 # the innovation of the reading as it came (not brought forward)
@@ -823,8 +824,7 @@ class AhrsFilter:
                 PHT = np.ascontiguousarray(PHT[:, keep])  # the kernel takes C-contiguous arrays
                 S = np.ascontiguousarray(S[np.ix_(keep, keep)])
             mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is)
-            ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0,
-                              np.ascontiguousarray(Rt[:, 2]) if accel_fused else None)
+            ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, down)
             self._inject(ekf.x)
         if mag_watch is not None:
             self._watch_calibration(self._t, *mag_watch)

@@ -39,7 +39,8 @@ _ATT = IDX.attitude
 
 
 def _diagonal(A: np.ndarray) -> np.ndarray:
-    """A writable view of the diagonal of the square C-contiguous ``A``."""
+    """A writable view of the diagonal of the square C-contiguous ``A`` (``d = _diagonal(A);
+    d += v`` costs a third of ``A[np.diag_indices(n)] += v``, the same sums)."""
     if not A.flags.c_contiguous:
         raise ValueError("_diagonal needs a C-contiguous matrix")  # reshape would copy
     return A.reshape(-1)[:: A.shape[0] + 1]
