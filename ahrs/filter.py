@@ -362,8 +362,12 @@ class AhrsFilter:
 
     @_bg.setter
     def _bg(self, bg: np.ndarray) -> None:
-        self._bga = np.array(bg, dtype=float)
-        self._bgt = tuple(self._bga.tolist())
+        self._set_bias_floats(tuple(np.asarray(bg, dtype=float).tolist()))
+
+    def _set_bias_floats(self, bgt: tuple[float, float, float]) -> None:
+        """The gyro bias from three floats: ``_bgt`` and the array ``_bga`` kept together."""
+        self._bgt = bgt
+        self._bga = np.array(bgt)
 
     @property
     def learning_enabled(self) -> bool:
@@ -935,8 +939,7 @@ class AhrsFilter:
         a, g = _ATT.start, _GYRO0
         self._qt = quat_mul_exp_floats(self._qt, d[a], d[a + 1], d[a + 2])
         bg = self._bgt
-        bgt = self._bgt = (bg[0] + d[g], bg[1] + d[g + 1], bg[2] + d[g + 2])
-        self._bga = np.array(bgt)
+        self._set_bias_floats((bg[0] + d[g], bg[1] + d[g + 1], bg[2] + d[g + 2]))
         if any(d[_CAL]):
             ddip = d[IDX.field_dip.start]
             if ddip:
