@@ -24,6 +24,7 @@ rejected, not learned.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,7 @@ import numpy as np
 from calib.buffer import DirectionBuffer
 from calib.fit import FitError, FitLimits, FitResult, fit_acceptable, fit_ellipsoid, fit_sphere
 from calib.model import HardSoftIron
+from calib.quality import STATUS_POLICY
 
 __all__ = ["CalibratorState", "CalibratorSettings", "SeedDecision", "MagCalibrator"]
 
@@ -47,6 +49,7 @@ class CalibratorState(enum.StrEnum):
 # the states as module constants for the per-sample checks (looking a member up on the
 # enum class costs five times a global)
 _COLLECTING, _FROZEN = CalibratorState.COLLECTING, CalibratorState.FROZEN
+_SQRT2 = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -71,11 +74,17 @@ class CalibratorSettings:
 
 @dataclass(frozen=True)
 class SeedDecision:
-    """A fit to load into the EKF's calibration states."""
+    """A calibration to load into the EKF's calibration states: a fit, or the readings
+    as they come (``as_is``)."""
 
-    fit: FitResult
+    fit: FitResult | None
     calibration: HardSoftIron  # normalised to the reference field
     reason: str
+    # the readings as they come (the calibration in use: the identity) kept as the first
+    # calibration: they already lie on a sphere and no fit removes more of their spread than
+    # it leaves (``fit`` is then the fit they were weighed against, None if none was acceptable)
+    as_is: bool = False
+    field_uT: float | None = None  # as_is: the mean strength of the readings as they come
 
 
 def _strength_spread_pct(raw_uT: np.ndarray, cal: HardSoftIron) -> float:
@@ -176,11 +185,15 @@ class MagCalibrator:
         disturbed: bool,
         rotating: bool,
         field_uT: float | None,
+        as_is: bool = False,
     ) -> SeedDecision | None:
         """Feed one raw sample with the current calibration (``C``, ``b_uT``).
 
         ``field_uT`` is the reference strength fits are normalised to, None while it is
-        still to be learned. Returns a seed for the EKF when a fit is accepted.
+        still to be learned. ``as_is``: the filter finds the raw readings of this
+        uncalibrated sensor on a sphere (their strengths agree), so the first decision may
+        keep them as they are (:meth:`_try_fit`). Returns a seed for the EKF when a fit is
+        accepted.
         """
         if self.state is _FROZEN:
             return None
@@ -203,9 +216,10 @@ class MagCalibrator:
         collecting = self.state is CalibratorState.COLLECTING
         interval = self.settings.fit_interval_s if collecting else self.settings.refit_interval_s
         self._next_fit_t = t_s + interval
-        return self._try_fit(C, b_uT, field_uT)
+        return self._try_fit(C, b_uT, field_uT, as_is)
 
-    def _try_fit(self, current_C: np.ndarray, current_b_uT: np.ndarray, field_uT: float | None) -> SeedDecision | None:
+    def _try_fit(self, current_C: np.ndarray, current_b_uT: np.ndarray, field_uT: float | None,
+                 as_is: bool = False) -> SeedDecision | None:
         s = self.settings
         cov = self.buffer.coverage()
         if self.buffer.count < s.min_samples or cov < s.sphere_min_coverage:
@@ -233,22 +247,34 @@ class MagCalibrator:
                 fit = cand
                 break
             why = f"{model} fit refused: {reason}"
+        collecting = self.state is CalibratorState.COLLECTING
         if fit is None:
+            if as_is and collecting:
+                return self._keep_as_is(raw, current_C, current_b_uT, cov, None, why)
             self.last_reason = why
             return None
         raw = raw_used
         # the first fit, or one that would re-seed, must explain the readings clearly better
         # than the calibration in use (the first ellipsoid fit after a sphere seed, which
         # fixes the scale while no field strength is known, replaces a sphere whatever)
-        fixes_scale = self.state is not CalibratorState.COLLECTING and field_uT is None and fit.model == "ellipsoid"
+        fixes_scale = not collecting and field_uT is None and fit.model == "ellipsoid"
         spread_now = _strength_spread_pct(raw, HardSoftIron(current_C, current_b_uT))
         spread_fit = _strength_spread_pct(raw, fit.calibration)
-        if not fixes_scale and spread_fit > s.fit_improvement_ratio * spread_now:
+        clearly_better = fixes_scale or spread_fit <= s.fit_improvement_ratio * spread_now
+        # readings that already lie on a sphere: the fit replaces them only when what it
+        # removes from their spread is more than what it leaves (spread_now^2 - spread_fit^2 >
+        # spread_fit^2: a hard iron above the room's own variation, which a fit of partial
+        # coverage follows)
+        if as_is and collecting and not spread_fit * _SQRT2 < spread_now:
+            return self._keep_as_is(raw, current_C, current_b_uT, cov, fit,
+                                    f"{fit.model} fit: field-strength spread {spread_fit:.2f} % against "
+                                    f"{spread_now:.2f} % as they come")
+        if not clearly_better:
             self.last_reason = (f"{fit.model} fit refused: field-strength spread {spread_fit:.2f} % against "
                                 f"{spread_now:.2f} % with the calibration in use (not clearly better)")
             return None
         cal = fit.calibration if field_uT is None else fit.calibration.normalized("field", raw=raw, field_uT=field_uT)
-        if self.state is CalibratorState.COLLECTING or (field_uT is None and fit.model == "ellipsoid"):
+        if collecting or (field_uT is None and fit.model == "ellipsoid"):
             # the first fit seeds the EKF; the first ellipsoid fit also fixes the scale
             # (field strength) while no reference strength is known
             self.fits_accepted += 1
@@ -265,6 +291,27 @@ class MagCalibrator:
             return SeedDecision(fit, cal, self.last_reason)
         self.last_reason = f"fresh {fit.model} fit agrees with the online estimate"
         return None
+
+    def _keep_as_is(self, raw: np.ndarray, C: np.ndarray, b_uT: np.ndarray, cov: float, fit: FitResult | None,
+                    why: str) -> SeedDecision | None:
+        """The first decision for a sensor whose raw readings already lie on a sphere (the
+        filter's as-is test): keep them as they come, to be refined by the EKF, unless
+        their strengths spread more than a good calibration's residual. A fit of partial
+        coverage (a quarter of the directions) is pulled by a room's field variation a few
+        uT off a factory calibration (BROAD's trials: 1-3 uT), and no fit improves on
+        readings that are calibrated already; a fit that removes more of their spread than
+        it leaves is taken instead (:meth:`_try_fit`)."""
+        spread = _strength_spread_pct(raw, HardSoftIron(C, b_uT))
+        if spread > STATUS_POLICY.good_max_residual_pct:
+            self.last_reason = f"{why}; the readings as they come spread {spread:.1f} %: not kept as they are"
+            return None
+        self.fits_accepted += 1
+        self._set_state(CalibratorState.LEARNING, f"readings kept as they come ({why}; coverage {cov:.0%})")
+        self.buffer.rebin(b_uT)
+        # the reference strength is theirs (a sphere fit of yaw-only readings is a circle's
+        # radius, the horizontal field's)
+        field = float(np.mean(np.linalg.norm(HardSoftIron(C, b_uT).apply(raw), axis=1)))
+        return SeedDecision(fit, HardSoftIron(C.copy(), b_uT.copy()), self.last_reason, as_is=True, field_uT=field)
 
     @staticmethod
     def _fit(model: str, raw: np.ndarray, field_uT: float | None) -> FitResult:

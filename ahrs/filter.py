@@ -703,7 +703,7 @@ class AhrsFilter:
         # ---- calibration seeding (background batch fits)
         if mag is not None:
             decision = self._cal.add(t_s, mag, self._C, self._b, self._mag.disturbed, self._motion_deg > _ROTATING_DEG,
-                                     self._ref.strength_uT if self._ref_final else None)
+                                     self._ref.strength_uT if self._ref_final else None, self._as_is)
             if decision is not None:
                 self._apply_seed(decision, mag)
         self._done(t_s, (accel_rec, mag_rec, self._rest.record))
@@ -952,6 +952,9 @@ class AhrsFilter:
         self._ekf.x = np.zeros(IDX.dim)
 
     def _apply_seed(self, decision: SeedDecision, mag: np.ndarray) -> None:
+        if decision.as_is:
+            self._keep_as_is(decision)
+            return
         cal = decision.calibration
         old = self._active_stored()
         if old is not None:
@@ -980,6 +983,23 @@ class AhrsFilter:
             M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
             self._set_reference(self._ref.strength_uT, mag_fuse.dip_deg(M, F, down), self._ref.declination_deg,
                                 self._ref.source)
+
+    def _keep_as_is(self, decision: SeedDecision) -> None:
+        """The first calibration of a sensor whose readings already lie on a sphere: the
+        readings as they come (:meth:`ahrs.calibrator.MagCalibrator._keep_as_is`), learned on
+        by the EKF from a loaded calibration's priors (they are a factory's calibration,
+        or near one), with the strength of the readings as the reference field. The
+        heading the readings gave is kept (it came from these same readings)."""
+        self._set_calibration(decision.calibration, loaded=False, b_sigma_uT=self.settings.loaded_hard_iron_sigma_uT,
+                              D_sigma=_LOADED_SOFT_IRON_SIGMA)
+        self._status = CalStatus.GOOD
+        self._active_source = "as_is"
+        self._active_proven = False
+        self._accepted_t = self._t
+        self.stats["seeds"] += 1
+        if not self._ref_final and decision.field_uT is not None:
+            dip = self._dip_deg() if self._ref else _DEFAULT_DIP_DEG
+            self._set_reference(decision.field_uT, dip, None, FieldSource.LEARNED, final=True)
 
     # ------------------------------------------------------------------ outputs
     def calibration_estimate(self) -> CalibrationEstimate:

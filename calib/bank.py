@@ -45,7 +45,8 @@ class StoredCalibration:
         field_uT: field strength the scale of C is tied to, uT (1-1000), or None.
         residual_pct: RMS of ``|M| - field`` in % of the field when accepted (>= 0), or None.
         accepted_s: the filter's sample time when it was accepted, s, or None when unknown.
-        source: how it came about: ``"fit"``, ``"loaded"``, ``"sensor_fixed"``, ``"file"``...
+        source: how it came about: ``"fit"``, ``"as_is"`` (readings kept as they came),
+            ``"loaded"``, ``"sensor_fixed"``, ``"file"``...
     """
 
     calibration: HardSoftIron

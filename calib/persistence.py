@@ -19,7 +19,7 @@ Format (``schema_version`` 3): one file for the whole IMU::
                             "range_C": [low, high] | null} | null,
       "bank": [{"C": [[..] x 3], "b_uT": [b0, b1, b2], "field_uT": 49.8 | null,
                 "residual_pct": 0.9 | null, "accepted_s": 1234.5 | null,
-                "source": "fit" | "loaded" | "sensor_fixed" | "file" | ...}, ...],
+                "source": "fit" | "as_is" | "loaded" | "sensor_fixed" | "file" | ...}, ...],
       "gyro": SENSOR | null,
       "accel": SENSOR | null
     }

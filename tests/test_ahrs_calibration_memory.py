@@ -123,6 +123,53 @@ def test_a_fit_that_is_not_clearly_better_does_not_replace_the_calibration():
     assert np.allclose(seed.calibration.b_uT, (20.0, -10.0, 5.0), atol=0.5)
 
 
+def test_readings_already_on_a_sphere_are_kept_as_they_come_unless_a_fit_removes_more_than_it_leaves():
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(400, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    raw = 50.0 * v + rng.normal(0.0, 0.4, (400, 3))
+    C, b = np.eye(3), np.zeros(3)
+    # the filter finds them on a sphere (as_is): the first decision keeps them as they come,
+    # with their strength as the reference
+    cal = MagCalibrator()
+    seed = next(d for d in (cal.add(0.05 * k, raw[k], C, b, False, True, None, as_is=True) for k in range(400)) if d)
+    assert seed.as_is
+    assert np.array_equal(seed.calibration.C, np.eye(3)) and np.array_equal(seed.calibration.b_uT, np.zeros(3))
+    assert seed.field_uT == pytest.approx(50.0, abs=0.5)
+    assert "kept as they come" in seed.reason and cal.state.value == "learning"
+    # a 4 uT hard iron on the same readings: still within the as-is test's tolerance, but
+    # the fit removes far more spread than it leaves: the fit is taken
+    cal2 = MagCalibrator()
+    hard = np.array([3.0, -2.0, 2.0])
+    seed2 = next(d for d in (cal2.add(0.05 * k, raw[k] + hard, C, b, False, True, None, as_is=True)
+                             for k in range(400)) if d)
+    assert not seed2.as_is
+    assert np.allclose(seed2.calibration.b_uT, hard, atol=0.3)
+    # readings spread beyond a good calibration's residual are never kept as they come
+    cal3 = MagCalibrator()
+    decisions = [cal3._keep_as_is(raw * np.array([1.15, 0.9, 1.0]), C, b, 0.5, None, "test")]
+    assert decisions == [None] and "not kept as they are" in cal3.last_reason
+
+
+@pytest.mark.parametrize("scenario,status", [("tumble", CalStatus.GOOD), ("yaw_only", CalStatus.COARSE)])
+def test_a_factory_calibrated_sensor_from_the_uncalibrated_start_gets_a_calibration(scenario, status):
+    # C = I, b = 0 (a VN-100's compensated output): no fit can improve on the readings, so
+    # before the readings were kept as they come the calibration stayed UNCALIBRATED for
+    # ever (the simulator's mixed drive, seed 1: heading 84 deg off after 60 s)
+    s = SimSettings(scenario=scenario, seed=2, rate_hz=100.0, hard_iron_uT=(0.0, 0.0, 0.0),
+                    soft_iron_C=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
+    ch = simulate(s, 130.0)  # yaw_only covers a quarter of the directions after ~85 s
+    f = AhrsFilter()
+    outs = [(i, o) for i, o in _run(f, ch) if o is not None]
+    assert f._active_source == "as_is" and f.stats["seeds"] >= 1
+    last = outs[-1][1]
+    # GOOD needs 30 % of the directions: yawing alone covers a quarter (COARSE says so)
+    assert last.calibration.status >= status
+    assert np.linalg.norm(last.calibration.b_uT) < 0.5
+    late = [abs(_heading_err_deg(o, ch.quat_true[i])) for i, o in outs if ch.t_s[i] > 100.0]
+    assert max(late) < 1.5
+
+
 def test_the_magnetometer_lag_is_estimated_online():
     s = SimSettings(scenario="fast_tumble", seed=2, rate_hz=200.0, mag_delay_s=0.012)
     ch = simulate(s, 90.0)
