@@ -9,11 +9,14 @@ magnetometer data (the truth applied), the target being within 1.2x of VQF.
 ``--realism`` runs the same scenarios with :meth:`drivers.sim.SimSettings.with_realism`
 applied (scale/misalignment errors, bias instability, a 10 ms late magnetometer at half
 the rate, quantisation, a room field varying with position, light vibration; ``--taps``
-adds taps).  ``--scenarios`` takes any of :data:`drivers.sim.SCENARIOS`, e.g. the newer
-``fast_tumble,clip_magnet,carried_past_magnet``.
+adds taps; ``--realism-only`` keeps only the named fields of it).  ``--scenarios`` takes any of :data:`drivers.sim.SCENARIOS`, e.g. the newer
+``fast_tumble,clip_magnet,carried_past_magnet``. ``--hard-iron X,Y,Z`` and
+``--soft-iron-identity`` set the simulated sensor's iron (``0,0,0`` with the identity: a
+factory-calibrated sensor, whose readings the filter should keep as they come).
 
 Run:  python tests/bench/bench_sim_accuracy.py [--duration 300] [--learn 60] [--seeds 1,2,3]
-      [--scenarios mixed,tumble,...] [--realism [--taps]]
+      [--scenarios mixed,tumble,...] [--realism [--taps] [--realism-only FIELDS]] [--hard-iron X,Y,Z]
+      [--soft-iron-identity]
 """
 
 from __future__ import annotations
@@ -87,8 +90,14 @@ def main(argv=None) -> int:
     ap.add_argument("--realism", action="store_true",
                     help="apply SimSettings.with_realism() (real-sensor errors at typical MEMS values)")
     ap.add_argument("--taps", action="store_true", help="with --realism: taps too (30 m/s^2 about every 20 s)")
+    ap.add_argument("--realism-only", metavar="FIELDS",
+                    help="with --realism: only these SimSettings fields of with_realism() (comma-separated, e.g. "
+                         "gyro_scale_error,gyro_misalignment_rad): what each real-sensor error costs")
     ap.add_argument("--field-known", action="store_true",
                     help="give the filter the field strength (as a WMM location would) instead of learning it")
+    ap.add_argument("--hard-iron", metavar="X,Y,Z", help="the simulated sensor's hard iron, uT (default the simulator's "
+                    "18,-9,6); 0,0,0 with --soft-iron-identity: a factory-calibrated sensor")
+    ap.add_argument("--soft-iron-identity", action="store_true", help="the simulated sensor's soft iron C = I")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a FilterSettings field (repeatable), e.g. gyro_scale_noise_sqrt_s=0.0015")
     args = ap.parse_args(argv)
@@ -98,18 +107,41 @@ def main(argv=None) -> int:
         ap.error(f"unknown scenario(s) {', '.join(unknown)}; accepted: {', '.join(SCENARIOS)}")
     if args.taps and not args.realism:
         ap.error("--taps needs --realism")
+    only = None
+    if args.realism_only:
+        if not args.realism:
+            ap.error("--realism-only needs --realism")
+        plain0, real0 = SimSettings(), SimSettings().with_realism(taps=args.taps)
+        realism_fields = [f for f in vars(plain0) if getattr(real0, f) != getattr(plain0, f)]
+        only = args.realism_only.split(",")
+        bad = [f for f in only if f not in realism_fields]
+        if bad:
+            ap.error(f"--realism-only: {', '.join(bad)} not among with_realism()'s fields: {', '.join(realism_fields)}")
     overrides = parse_overrides(args.set, FilterSettings())
+    iron: dict = {}
+    if args.hard_iron:
+        try:
+            iron["hard_iron_uT"] = tuple(float(x) for x in args.hard_iron.split(","))
+        except ValueError:
+            ap.error(f"--hard-iron takes X,Y,Z in uT, got {args.hard_iron!r}")
+        if len(iron["hard_iron_uT"]) != 3:
+            ap.error(f"--hard-iron takes X,Y,Z in uT, got {args.hard_iron!r}")
+    if args.soft_iron_identity:
+        iron["soft_iron_C"] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     print(header("Simulation accuracy: online calibration vs truth, heading vs VQF on perfect calibration"))
     if overrides:
         print(f"FilterSettings overrides: {overrides}")
     if args.field_known:
         print("field strength given to the filter (FilterSettings.field_strength_uT = the simulator's)")
+    if iron:
+        print("simulated sensor's iron: " + ", ".join(f"{k}={v}" for k, v in iron.items()))
     if args.realism:
         plain = SimSettings()
         real = plain.with_realism(taps=args.taps)
-        changed = {f: getattr(real, f) for f in vars(plain) if getattr(real, f) != getattr(plain, f)}
-        print("simulator realism on (SimSettings.with_realism" + ("(taps=True)" if args.taps else "()") + "): "
-              + ", ".join(f"{k}={_fmt(v)}" for k, v in changed.items()))
+        changed = {f: getattr(real, f) for f in vars(plain) if getattr(real, f) != getattr(plain, f)
+                   and (only is None or f in only)}
+        print("simulator realism on (SimSettings.with_realism" + ("(taps=True)" if args.taps else "()")
+              + (", only these fields" if only else "") + "): " + ", ".join(f"{k}={_fmt(v)}" for k, v in changed.items()))
     print(f"duration {args.duration:g} s, calibration checked at {args.learn:g} s, heading RMSE over "
           f"[{args.learn:g}, {args.duration:g}] s\n")
     print("| scenario | seed | hard iron err (uT) | soft iron err (%) | heading RMSE ours (deg) | heading RMSE VQF* (deg) "
@@ -120,9 +152,10 @@ def main(argv=None) -> int:
     worst_b = worst_c = 0.0
     for scen in scenarios:
         for seed in (int(s) for s in args.seeds.split(",")):
-            sim_settings = SimSettings(scenario=scen, seed=seed)
+            sim_settings = SimSettings(scenario=scen, seed=seed, **iron)
             if args.realism:
-                sim_settings = sim_settings.with_realism(taps=args.taps)
+                real = sim_settings.with_realism(taps=args.taps)
+                sim_settings = real if only is None else replace(sim_settings, **{f: getattr(real, f) for f in only})
             ch = simulate(sim_settings, args.duration)
             li = int(args.learn * 200.0)
             fs = FilterSettings(field_strength_uT=float(sim_settings.field_strength_uT)) if args.field_known else FilterSettings()
