@@ -111,6 +111,16 @@ class CalibrationHealth:
         v = self._fast_r2
         return None if v is None else 100.0 * math.sqrt(v)
 
+    def explains_closely(self) -> bool:
+        """Every reading of the slow window, disturbed or not, within the excellent level's
+        residual (:data:`calib.quality.STATUS_POLICY`): a field that varies along the path
+        by more (a room's, a passing magnet's) also turns by about as much, which no
+        calibration can see, so the heading is not known that well there. The filter's
+        own residual average counts only the readings its field test accepted, and that
+        test tightens with the average."""
+        r = self.slow_resid_pct
+        return r is not None and r < STATUS_POLICY.excellent_max_residual_pct
+
     def misfit(self) -> bool:
         """The readings of the last second or so do not fit the active calibration."""
         s = self.settings

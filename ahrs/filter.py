@@ -1026,7 +1026,8 @@ class AhrsFilter:
             elif resid is not None and not STATUS_POLICY.residual_good(resid):
                 status, why = CalStatus.COARSE, f"residual {resid:.1f} % of the field"
             elif (resid is not None and STATUS_POLICY.excellent(resid, cov)
-                  and float(np.max(b_sig)) < STATUS_POLICY.excellent_max_hard_iron_sigma_uT):
+                  and float(np.max(b_sig)) < STATUS_POLICY.excellent_max_hard_iron_sigma_uT
+                  and self._health.explains_closely()):
                 status = CalStatus.EXCELLENT
         learning = self._cal.state
         seen = self._temp is not None

@@ -35,6 +35,21 @@ def _raw(cal: HardSoftIron, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m_body @ Cinv.T + cal.b_uT, R[:, 2, :]
 
 
+def test_excellent_needs_every_reading_of_the_slow_window_within_its_residual():
+    # a room whose field strength varies +-3 % along the path (RMS about 2 %): the
+    # calibration still explains the readings (GOOD), but not closely enough for 3
+    rng = np.random.default_rng(1)
+    h, close = CalibrationHealth(), CalibrationHealth()
+    assert not h.explains_closely()  # no readings yet
+    for k in range(3000):
+        t = 0.01 * k
+        h.update(t, 0.03 * math.sin(0.7 * t), 0.5, 3.0)
+        close.update(t, float(rng.normal(0.0, 0.004)), 0.5, 3.0)
+    assert h.verdict(0.9, False)[0] and not h.explains_closely()
+    assert 1.5 < h.slow_resid_pct < 2.5
+    assert close.verdict(0.9, False)[0] and close.explains_closely()
+
+
 def test_health_explains_a_matching_calibration_and_drops_within_two_seconds():
     h = CalibrationHealth()
     t = 0.0

@@ -170,6 +170,20 @@ def test_a_factory_calibrated_sensor_from_the_uncalibrated_start_gets_a_calibrat
     assert max(late) < 1.5
 
 
+def test_excellent_is_not_claimed_where_the_room_field_varies_along_the_path():
+    # the same tumble, once in a uniform field and once in a room whose field varies +-10 %
+    # in strength and 5 deg in direction with position (the heading error that brings is
+    # invisible to any calibration): 3 in the first, (almost) never in the second
+    shares = []
+    for variation, direction in ((0.0, 0.0), (0.10, 5.0)):
+        ch = simulate(SimSettings(scenario="tumble", seed=1, rate_hz=100.0, room_field_variation=variation,
+                                  room_field_direction_deg=direction), 120.0)
+        f = AhrsFilter()
+        st = [int(o.calibration.status) for i, o in _run(f, ch, every=10) if o is not None and ch.t_s[i] > 60.0]
+        shares.append(np.mean(np.array(st) == CalStatus.EXCELLENT))
+    assert shares[0] > 0.9 and shares[1] < 0.05
+
+
 def test_the_magnetometer_lag_is_estimated_online():
     s = SimSettings(scenario="fast_tumble", seed=2, rate_hz=200.0, mag_delay_s=0.012)
     ch = simulate(s, 90.0)
