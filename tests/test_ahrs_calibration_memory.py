@@ -155,7 +155,7 @@ def test_readings_already_on_a_sphere_are_kept_as_they_come_unless_a_fit_removes
 def test_a_factory_calibrated_sensor_from_the_uncalibrated_start_gets_a_calibration(scenario, status):
     # C = I, b = 0 (a VN-100's compensated output): no fit can improve on the readings, so
     # before the readings were kept as they come the calibration stayed UNCALIBRATED for
-    # ever (the simulator's mixed drive, seed 1: heading 84 deg off after 60 s)
+    # ever (the simulator's mixed run, seed 1: heading 63 deg RMS after 60 s)
     s = SimSettings(scenario=scenario, seed=2, rate_hz=100.0, hard_iron_uT=(0.0, 0.0, 0.0),
                     soft_iron_C=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
     ch = simulate(s, 130.0)  # yaw_only covers a quarter of the directions after ~85 s
