@@ -229,3 +229,33 @@ def test_a_gap_in_the_readings_counts_at_most_half_a_second_towards_a_timeout():
         ctl.begin(t)
         ctl.field_test(far, float(np.linalg.norm(far)), down, strength, dip, True)
     assert ctl.bad_s == pytest.approx(0.51)
+
+
+def test_an_accelerometer_reading_off_gravity_but_inside_the_gate_corrects_the_tilt_but_not_the_gyro_bias():
+    from ahrs.aiding.accel_control import BIAS_NIS, AccelControl
+    from ahrs.aiding.mag_control import (ALL_BUT_GYRO_BIAS_MASK, ATTITUDE_BIAS_MASK, ATTITUDE_MASK,
+                                         without_gyro_bias)
+    from ahrs.index import IDX
+    from ahrs.quat import quat_to_euler_deg
+
+    ctl = AccelControl(FilterSettings())
+    z = np.zeros(3)
+    assert ctl.teaches_bias(ctl.gate(z, np.ones(3), BIAS_NIS))
+    rec = ctl.gate(z, np.ones(3), BIAS_NIS + 0.1)
+    assert rec.fused and not ctl.teaches_bias(rec)
+    assert without_gyro_bias(None) is ALL_BUT_GYRO_BIAS_MASK and not ALL_BUT_GYRO_BIAS_MASK[IDX.gyro_bias].any()
+    assert without_gyro_bias(ATTITUDE_BIAS_MASK) is ATTITUDE_MASK and without_gyro_bias(ATTITUDE_MASK) is ATTITUDE_MASK
+    # the simulator's mixed drive (sustained accelerations from 60 s to 90 s): before, the
+    # tilt error they bring was learned as a gyro bias 0.98 deg/s off, and the heading was
+    # 10.4 deg RMS over the 20 s after the drive; now 0.43 deg/s and 4.1 deg
+    ch = simulate(SimSettings(scenario="mixed", seed=1, rate_hz=100.0), 110.0)
+    f = AhrsFilter()
+    worst, head = 0.0, []
+    for i in range(len(ch)):
+        o = f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], ch.mag_uT[i])
+        if o is not None and 60.0 < ch.t_s[i] < 90.0:
+            worst = max(worst, math.degrees(float(np.max(np.abs(o.gyro_bias_rad_s - ch.gyro_bias_true[i])))))
+        if o is not None and ch.t_s[i] >= 90.0:
+            head.append((o.yaw_deg - quat_to_euler_deg(ch.quat_true[i])[0] + 180.0) % 360.0 - 180.0)
+    assert worst < 0.6
+    assert math.sqrt(float(np.mean(np.square(head)))) < 6.0

@@ -42,7 +42,7 @@ from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.index import IDX
 from ahrs.types import FilterSettings
 
-__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK"]
+__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK", "ALL_BUT_GYRO_BIAS_MASK", "without_gyro_bias"]
 
 _NAME = "mag"
 _TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer than its timeout
@@ -59,6 +59,22 @@ ATTITUDE_BIAS_MASK.setflags(write=False)
 ATTITUDE_MASK = np.zeros(IDX.dim)
 ATTITUDE_MASK[IDX.attitude] = 1.0
 ATTITUDE_MASK.setflags(write=False)
+ALL_BUT_GYRO_BIAS_MASK = np.ones(IDX.dim)
+ALL_BUT_GYRO_BIAS_MASK[IDX.gyro_bias] = 0.0
+ALL_BUT_GYRO_BIAS_MASK.setflags(write=False)
+
+
+def without_gyro_bias(mask: np.ndarray | None) -> np.ndarray:
+    """A gain mask (:meth:`MagControl.gain_mask`'s) with the gyro bias taken out."""
+    if mask is None:
+        return ALL_BUT_GYRO_BIAS_MASK
+    if mask is ATTITUDE_BIAS_MASK:
+        return ATTITUDE_MASK
+    if mask is ATTITUDE_MASK or mask is ALL_BUT_GYRO_BIAS_MASK:
+        return mask
+    out = mask.copy()
+    out[IDX.gyro_bias] = 0.0
+    return out
 
 
 class MagControl:
