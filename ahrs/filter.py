@@ -36,7 +36,7 @@ from ahrs import kernel
 from ahrs.aiding import accel_fuse, mag_fuse
 from ahrs.aiding.accel_control import AccelControl
 from ahrs.aiding.accel_fuse import AccelLowPass
-from ahrs.aiding.mag_control import MagControl, without_gyro_bias
+from ahrs.aiding.mag_control import MagControl
 from ahrs.aiding.mag_delay import MagDelayEstimator
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.aiding.rest import REST_GAIN_MASK, RestControl, zaru_rows
@@ -827,9 +827,10 @@ class AhrsFilter:
                 H, y, Rd = H[keep], y[keep], Rd[keep]
                 PHT = np.ascontiguousarray(PHT[:, keep])  # the kernel takes C-contiguous arrays
                 S = np.ascontiguousarray(S[np.ix_(keep, keep)])
-            mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is)
-            if accel_fused and not acc_ctl.teaches_bias(accel_rec):
-                mask = without_gyro_bias(mask)  # (ahrs.aiding.accel_control: a sustained acceleration)
+            # (a fused accelerometer reading off gravity, a sustained acceleration, does not
+            # teach the gyro bias: ahrs.aiding.accel_control)
+            mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is,
+                                     not accel_fused or acc_ctl.teaches_bias(accel_rec))
             ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, down)
             self._inject(ekf.x)
         if mag_watch is not None:

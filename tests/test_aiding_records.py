@@ -233,8 +233,7 @@ def test_a_gap_in_the_readings_counts_at_most_half_a_second_towards_a_timeout():
 
 def test_an_accelerometer_reading_off_gravity_but_inside_the_gate_corrects_the_tilt_but_not_the_gyro_bias():
     from ahrs.aiding.accel_control import BIAS_NIS, AccelControl
-    from ahrs.aiding.mag_control import (ALL_BUT_GYRO_BIAS_MASK, ATTITUDE_BIAS_MASK, ATTITUDE_MASK,
-                                         without_gyro_bias)
+    from ahrs.aiding.mag_control import ALL_BUT_GYRO_BIAS_MASK, ATTITUDE_BIAS_MASK, ATTITUDE_MASK, MagControl
     from ahrs.index import IDX
     from ahrs.quat import quat_to_euler_deg
 
@@ -243,8 +242,10 @@ def test_an_accelerometer_reading_off_gravity_but_inside_the_gate_corrects_the_t
     assert ctl.teaches_bias(ctl.gate(z, np.ones(3), BIAS_NIS))
     rec = ctl.gate(z, np.ones(3), BIAS_NIS + 0.1)
     assert rec.fused and not ctl.teaches_bias(rec)
-    assert without_gyro_bias(None) is ALL_BUT_GYRO_BIAS_MASK and not ALL_BUT_GYRO_BIAS_MASK[IDX.gyro_bias].any()
-    assert without_gyro_bias(ATTITUDE_BIAS_MASK) is ATTITUDE_MASK and without_gyro_bias(ATTITUDE_MASK) is ATTITUDE_MASK
+    gain_mask = MagControl.gain_mask
+    assert gain_mask(True, False, False) is ALL_BUT_GYRO_BIAS_MASK and not ALL_BUT_GYRO_BIAS_MASK[IDX.gyro_bias].any()
+    assert gain_mask(True, False) is None and gain_mask(False, False) is ATTITUDE_BIAS_MASK
+    assert gain_mask(False, False, False) is ATTITUDE_MASK and gain_mask(False, True, False) is ATTITUDE_MASK
     # the simulator's mixed drive (sustained accelerations from 60 s to 90 s): before, the
     # tilt error they bring was learned as a gyro bias 0.98 deg/s off, and the heading was
     # 10.4 deg RMS over the 20 s after the drive; now 0.43 deg/s and 4.1 deg

@@ -42,7 +42,7 @@ from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
 from ahrs.index import IDX
 from ahrs.types import FilterSettings
 
-__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK", "ALL_BUT_GYRO_BIAS_MASK", "without_gyro_bias"]
+__all__ = ["MagControl", "ATTITUDE_BIAS_MASK", "ATTITUDE_MASK", "ALL_BUT_GYRO_BIAS_MASK"]
 
 _NAME = "mag"
 _TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer than its timeout
@@ -62,19 +62,6 @@ ATTITUDE_MASK.setflags(write=False)
 ALL_BUT_GYRO_BIAS_MASK = np.ones(IDX.dim)
 ALL_BUT_GYRO_BIAS_MASK[IDX.gyro_bias] = 0.0
 ALL_BUT_GYRO_BIAS_MASK.setflags(write=False)
-
-
-def without_gyro_bias(mask: np.ndarray | None) -> np.ndarray:
-    """A gain mask (:meth:`MagControl.gain_mask`'s) with the gyro bias taken out."""
-    if mask is None:
-        return ALL_BUT_GYRO_BIAS_MASK
-    if mask is ATTITUDE_BIAS_MASK:
-        return ATTITUDE_MASK
-    if mask is ATTITUDE_MASK or mask is ALL_BUT_GYRO_BIAS_MASK:
-        return mask
-    out = mask.copy()
-    out[IDX.gyro_bias] = 0.0
-    return out
 
 
 class MagControl:
@@ -219,7 +206,7 @@ class MagControl:
         return AidSourceRecord(_NAME, innovation, innovation_variance, nis, nis / gate, reason is None, reason)
 
     @staticmethod
-    def gain_mask(estimating: bool, as_is: bool) -> np.ndarray | None:
+    def gain_mask(estimating: bool, as_is: bool, gyro_bias: bool = True) -> np.ndarray | None:
         """Which states this update may move (None: all; read-only arrays).
 
         A fused reading ``estimating`` the calibration (an accepted one, while the motion
@@ -227,7 +214,12 @@ class MagControl:
         attitude only (an unproven calibration must not teach the gyro bias). Otherwise
         attitude and gyro bias. Nothing is learned while collecting for the first batch
         fit: a hard iron the EKF learns from partial motion trades against the heading.
+        ``gyro_bias`` False (a fused accelerometer reading off gravity,
+        :meth:`ahrs.aiding.accel_control.AccelControl.teaches_bias`): the same without the
+        gyro bias.
         """
         if as_is:
             return ATTITUDE_MASK
-        return None if estimating else ATTITUDE_BIAS_MASK
+        if estimating:
+            return None if gyro_bias else ALL_BUT_GYRO_BIAS_MASK
+        return ATTITUDE_BIAS_MASK if gyro_bias else ATTITUDE_MASK
