@@ -87,12 +87,17 @@ class SeedDecision:
     field_uT: float | None = None  # as_is: the mean strength of the readings as they come
 
 
-def _strength_spread_pct(raw_uT: np.ndarray, cal: HardSoftIron) -> float:
-    """Standard deviation of ``|C (H - b)|`` over the readings, percent of its mean: how
-    well a calibration makes the readings a sphere (whatever its radius)."""
+def _strengths(raw_uT: np.ndarray, cal: HardSoftIron) -> tuple[float, float]:
+    """Mean of ``|C (H - b)|`` over the readings, and its standard deviation in percent of
+    that mean: how well a calibration makes the readings a sphere (whatever its radius)."""
     F = np.linalg.norm(cal.apply(raw_uT), axis=1)
     m = float(np.mean(F))
-    return 100.0 * float(np.std(F)) / m if m > 0.0 else float("inf")
+    return m, (100.0 * float(np.std(F)) / m if m > 0.0 else float("inf"))
+
+
+def _strength_spread_pct(raw_uT: np.ndarray, cal: HardSoftIron) -> float:
+    """The spread of :func:`_strengths`."""
+    return _strengths(raw_uT, cal)[1]
 
 
 class MagCalibrator:
@@ -301,17 +306,17 @@ class MagCalibrator:
         uT off a factory calibration (BROAD's trials: 1-3 uT), and no fit improves on
         readings that are calibrated already; a fit that removes more of their spread than
         it leaves is taken instead (:meth:`_try_fit`)."""
-        spread = _strength_spread_pct(raw, HardSoftIron(C, b_uT))
+        kept = HardSoftIron(C.copy(), b_uT.copy())
+        # the reference strength is theirs (a sphere fit of yaw-only readings is a circle's
+        # radius, the horizontal field's)
+        field, spread = _strengths(raw, kept)
         if spread > STATUS_POLICY.good_max_residual_pct:
             self.last_reason = f"{why}; the readings as they come spread {spread:.1f} %: not kept as they are"
             return None
         self.fits_accepted += 1
         self._set_state(CalibratorState.LEARNING, f"readings kept as they come ({why}; coverage {cov:.0%})")
         self.buffer.rebin(b_uT)
-        # the reference strength is theirs (a sphere fit of yaw-only readings is a circle's
-        # radius, the horizontal field's)
-        field = float(np.mean(np.linalg.norm(HardSoftIron(C, b_uT).apply(raw), axis=1)))
-        return SeedDecision(fit, HardSoftIron(C.copy(), b_uT.copy()), self.last_reason, as_is=True, field_uT=field)
+        return SeedDecision(fit, kept, self.last_reason, as_is=True, field_uT=field)
 
     @staticmethod
     def _fit(model: str, raw: np.ndarray, field_uT: float | None) -> FitResult:

@@ -968,10 +968,7 @@ class AhrsFilter:
         self._set_calibration(cal, loaded=False, b_sigma_uT=b_sig, D_sigma=_SEED_SOFT_IRON_SIGMA)
         # a sensor-fixed change re-learns the hard iron with the soft iron it had
         self._status = CalStatus.GOOD if decision.fit.model == "ellipsoid" or soft_iron_known else CalStatus.COARSE
-        self._active_source = "sensor_fixed" if sensor_fixed else "fit"
-        self._active_proven = False
-        self._accepted_t = self._t
-        self.stats["seeds"] += 1
+        self._accepted_now("sensor_fixed" if sensor_fixed else "fit")
         if not self._ref_final:
             # Soft-iron scale is only observable relative to the field: learn the strength
             # once, from the first ellipsoid fit (det C = 1 convention), and hold it.
@@ -987,6 +984,14 @@ class AhrsFilter:
             self._set_reference(self._ref.strength_uT, mag_fuse.dip_deg(M, F, down), self._ref.declination_deg,
                                 self._ref.source)
 
+    def _accepted_now(self, source: str) -> None:
+        """A calibration accepted from this sample's decision (``source``: how it came
+        about, as the bank keeps it): not yet proven by coverage of its own."""
+        self._active_source = source
+        self._active_proven = False
+        self._accepted_t = self._t
+        self.stats["seeds"] += 1
+
     def _keep_as_is(self, decision: SeedDecision) -> None:
         """The first calibration of a sensor whose readings already lie on a sphere: the
         readings as they come (:meth:`ahrs.calibrator.MagCalibrator._keep_as_is`), learned on
@@ -996,10 +1001,7 @@ class AhrsFilter:
         self._set_calibration(decision.calibration, loaded=False, b_sigma_uT=self.settings.loaded_hard_iron_sigma_uT,
                               D_sigma=_LOADED_SOFT_IRON_SIGMA)
         self._status = CalStatus.GOOD
-        self._active_source = "as_is"
-        self._active_proven = False
-        self._accepted_t = self._t
-        self.stats["seeds"] += 1
+        self._accepted_now("as_is")
         if not self._ref_final and decision.field_uT is not None:
             dip = self._dip_deg() if self._ref else _DEFAULT_DIP_DEG
             self._set_reference(decision.field_uT, dip, None, FieldSource.LEARNED, final=True)
