@@ -9,8 +9,8 @@ magnetometer data (the truth applied), the target being within 1.2x of VQF.
 ``--realism`` runs the same scenarios with :meth:`drivers.sim.SimSettings.with_realism`
 applied (scale/misalignment errors, bias instability, a 10 ms late magnetometer at half
 the rate, quantisation, a room field varying with position, light vibration; ``--taps``
-adds taps; ``--realism-only`` keeps only the named fields of it).  ``--scenarios`` takes any of :data:`drivers.sim.SCENARIOS`, e.g. the newer
-``fast_tumble,clip_magnet,carried_past_magnet``. ``--hard-iron X,Y,Z`` and
+adds taps; ``--realism-only`` keeps only the named fields of it).  ``--scenarios`` takes
+any of :data:`drivers.sim.SCENARIOS`, e.g. the newer ``fast_tumble,clip_magnet,carried_past_magnet``. ``--hard-iron X,Y,Z`` and
 ``--soft-iron-identity`` set the simulated sensor's iron (``0,0,0`` with the identity: a
 factory-calibrated sensor, whose readings the filter should keep as they come).
 
@@ -107,16 +107,17 @@ def main(argv=None) -> int:
         ap.error(f"unknown scenario(s) {', '.join(unknown)}; accepted: {', '.join(SCENARIOS)}")
     if args.taps and not args.realism:
         ap.error("--taps needs --realism")
+    # the fields with_realism() changes, and their values
+    plain, real = SimSettings(), SimSettings().with_realism(taps=args.taps)
+    realism = {f: getattr(real, f) for f in vars(plain) if getattr(real, f) != getattr(plain, f)}
     only = None
     if args.realism_only:
         if not args.realism:
             ap.error("--realism-only needs --realism")
-        plain0, real0 = SimSettings(), SimSettings().with_realism(taps=args.taps)
-        realism_fields = [f for f in vars(plain0) if getattr(real0, f) != getattr(plain0, f)]
         only = args.realism_only.split(",")
-        bad = [f for f in only if f not in realism_fields]
+        bad = [f for f in only if f not in realism]
         if bad:
-            ap.error(f"--realism-only: {', '.join(bad)} not among with_realism()'s fields: {', '.join(realism_fields)}")
+            ap.error(f"--realism-only: {', '.join(bad)} not among with_realism()'s fields: {', '.join(realism)}")
     overrides = parse_overrides(args.set, FilterSettings())
     iron: dict = {}
     if args.hard_iron:
@@ -136,10 +137,7 @@ def main(argv=None) -> int:
     if iron:
         print("simulated sensor's iron: " + ", ".join(f"{k}={v}" for k, v in iron.items()))
     if args.realism:
-        plain = SimSettings()
-        real = plain.with_realism(taps=args.taps)
-        changed = {f: getattr(real, f) for f in vars(plain) if getattr(real, f) != getattr(plain, f)
-                   and (only is None or f in only)}
+        changed = {f: v for f, v in realism.items() if only is None or f in only}
         print("simulator realism on (SimSettings.with_realism" + ("(taps=True)" if args.taps else "()")
               + (", only these fields" if only else "") + "): " + ", ".join(f"{k}={_fmt(v)}" for k, v in changed.items()))
     print(f"duration {args.duration:g} s, calibration checked at {args.learn:g} s, heading RMSE over "
