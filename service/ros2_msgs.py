@@ -41,9 +41,20 @@ Only ``ahrs.types``/``ahrs.quat`` of the estimation core are used (the sinks' ru
 from __future__ import annotations
 
 import math
+import os
 import struct
 
 import numpy as np
+
+# The per-sample packing in C (service/_cdr.c, built by the install like ahrs/_kernel.c),
+# None where it was not built or AHRS_KERNEL=python asks for the references: the struct
+# path then packs the same messages.
+_cdr = None
+if os.environ.get("AHRS_KERNEL", "").strip().lower() != "python":
+    try:
+        from service import _cdr  # type: ignore[attr-defined]
+    except ImportError:
+        _cdr = None
 
 __all__ = [
     "IMU_TYPE",
@@ -174,6 +185,11 @@ class ImuPacker:
         # encapsulation, stamp, frame id; quaternion and diagonal covariance; rate and its
         # covariance; acceleration and its covariance
         self._full = struct.Struct(f"<4siI{len(self._tail)}s4dd24xd24xd3d72s3d72s")
+        # for service._cdr.imu: the message with every per-sample field zero, and where the
+        # orientation starts (after the encapsulation, the stamp and the frame id)
+        self._template = self._full.pack(CDR_LE_HEADER, 0, 0, self._tail, *_ZERO9[:7], *_ZERO3, self._gyro_cov,
+                                         *_ZERO3, self._accel_cov)
+        self._qoff = 12 + len(self._tail)
 
     def pack(self, stamp_s: float, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
         """The message from the project's frames: attitude FRD -> NED ``[w, x, y, z]``,
@@ -198,8 +214,9 @@ class ImuPacker:
         qw, qx, qy, qz = (w + z) * _S, (x + y) * _S, (x - y) * _S, (w - z) * _S
         if qw < 0.0:
             qw, qx, qy, qz = -qw, -qx, -qy, -qz
-        return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, qx, qy, qz, qw, (se * _RAD) ** 2,
-                               (sn * _RAD) ** 2, (sd * _RAD) ** 2, gx, -gy, -gz, self._gyro_cov, ax, -ay, -az,
+        se, sn, sd = se * _RAD, sn * _RAD, sd * _RAD  # squared by a product (service/_cdr.c's, to the bit)
+        return self._full.pack(CDR_LE_HEADER, sec, nsec, self._tail, qx, qy, qz, qw, se * se, sn * sn, sd * sd,
+                               gx, -gy, -gz, self._gyro_cov, ax, -ay, -az,
                                self._accel_cov)
 
     def _pack_partial(self, stamp_s, quat_wxyz_ned_frd, sigma_ned_deg, gyro_frd_rad_s, accel_frd_m_s2) -> bytes:
@@ -213,7 +230,8 @@ class ImuPacker:
                 orient = _Q.pack(*q) + _ZERO_COV
             else:
                 sn, se, sd = _floats(sigma_ned_deg)
-                orient = _QCOV.pack(*q, (se * _RAD) ** 2, (sn * _RAD) ** 2, (sd * _RAD) ** 2)
+                se, sn, sd = se * _RAD, sn * _RAD, sd * _RAD
+                orient = _QCOV.pack(*q, se * se, sn * sn, sd * sd)
         if gyro_frd_rad_s is None:
             w = _NOT_PROVIDED_VEC
         else:
@@ -237,6 +255,8 @@ class MagPacker:
         v = 0.0 if mag_var_T2 is None else float(mag_var_T2)
         self._cov = _COV9.pack(v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
         self._full = struct.Struct(f"<4siI{len(self._tail)}s3d72s")
+        self._template = self._full.pack(CDR_LE_HEADER, 0, 0, self._tail, *_ZERO3, self._cov)  # for service._cdr.mag
+        self._off = 12 + len(self._tail)
 
     def pack(self, stamp_s: float, mag_frd_uT) -> bytes:
         sec, nsec = stamp_sec_nanosec(stamp_s)
@@ -332,43 +352,65 @@ class RecordEncoder:
         s, out = rec.sample, rec.out
         direct = rec.mounting.identity is True
         imu_b = mag_b = None
+        cdr = _cdr
         if imu:
             p = self.imu_packer
             q, sig = rec.quat_wxyz, out.attitude_sigma_deg
-            fast = False
-            if direct and q is not None and sig is not None:
-                gs, acc = s.gyro_rad_s, s.accel_m_s2
-                try:  # None or not an array: the record's vectors (float64: numpy's values, signs of zero)
-                    fast = gs.dtype is _F64 and acc.dtype is _F64
-                    bx, by, bz = out.gyro_bias_rad_s.tolist()
-                except AttributeError:
-                    fast = False
-            if fast:
-                gx, gy, gz = gs.tolist()
-                gx, gy, gz = gx - bx, gy - by, gz - bz  # the record's np.asarray(g) - np.asarray(bias)
-                ax, ay, az = acc.tolist()
-            else:
-                g, a = rec.gyro_rad_s, rec.accel_m_s2
-                if g is None or a is None or q is None or sig is None:
-                    imu_b = p.pack(stamp, q, sig, g, a)
-                else:
-                    gx, gy, gz = _floats(g)
-                    ax, ay, az = _floats(a)
+            if cdr is not None and direct and q is not None and sig is not None:
+                try:  # float64 arrays, as the drivers and the filter give them; else TypeError: the struct path
+                    imu_b = cdr.imu(p._template, p._qoff, sec, nsec, q, sig, s.gyro_rad_s, out.gyro_bias_rad_s,
+                                    s.accel_m_s2)
+                except TypeError:
+                    imu_b = None
             if imu_b is None:
-                w, x, y, z = _floats(q)
-                sn, se, sd = _floats(sig)
-                imu_b = p._pack_full(sec, nsec, w, x, y, z, sn, se, sd, gx, gy, gz, ax, ay, az)
+                imu_b = self._imu_struct(p, rec, stamp, sec, nsec, direct, q, sig)
         if mag:
             H = s.mag_uT
             if H is not None:
-                m = None
-                if direct:
-                    cal = out.calibration
+                if direct and cdr is not None:
+                    mp, cal = self.mag_packer, out.calibration
                     try:
-                        m = cal.C.dot(H - cal.b_uT)  # the record's mag_sensor_uT (see above)
-                    except (AttributeError, TypeError):  # not arrays: the record's, which makes them arrays
-                        m = None
-                if m is None:
-                    m = rec.mag_uT
-                mag_b = self.mag_packer._pack_full(sec, nsec, m)
+                        mag_b = cdr.mag(mp._template, mp._off, sec, nsec, cal.C, H, cal.b_uT)
+                    except (AttributeError, TypeError):  # not float64 arrays: the struct path
+                        mag_b = None
+                if mag_b is None:
+                    mag_b = self._mag_struct(rec, sec, nsec, direct, H)
         return imu_b, mag_b
+
+    def _imu_struct(self, p: ImuPacker, rec, stamp: float, sec: int, nsec: int, direct: bool, q, sig) -> bytes:
+        """The ``Imu`` bytes through ``struct`` (no :mod:`service._cdr`, or arrays it does not take)."""
+        s, out = rec.sample, rec.out
+        fast = False
+        if direct and q is not None and sig is not None:
+            gs, acc = s.gyro_rad_s, s.accel_m_s2
+            try:  # None or not an array: the record's vectors (float64: numpy's values, signs of zero)
+                fast = gs.dtype is _F64 and acc.dtype is _F64
+                bx, by, bz = out.gyro_bias_rad_s.tolist()
+            except AttributeError:
+                fast = False
+        if fast:
+            gx, gy, gz = gs.tolist()
+            gx, gy, gz = gx - bx, gy - by, gz - bz  # the record's np.asarray(g) - np.asarray(bias)
+            ax, ay, az = acc.tolist()
+        else:
+            g, a = rec.gyro_rad_s, rec.accel_m_s2
+            if g is None or a is None or q is None or sig is None:
+                return p.pack(stamp, q, sig, g, a)
+            gx, gy, gz = _floats(g)
+            ax, ay, az = _floats(a)
+        w, x, y, z = _floats(q)
+        sn, se, sd = _floats(sig)
+        return p._pack_full(sec, nsec, w, x, y, z, sn, se, sd, gx, gy, gz, ax, ay, az)
+
+    def _mag_struct(self, rec, sec: int, nsec: int, direct: bool, H) -> bytes:
+        """The ``MagneticField`` bytes through ``struct``."""
+        m = None
+        if direct:
+            cal = rec.out.calibration
+            try:
+                m = cal.C.dot(H - cal.b_uT)  # the record's mag_sensor_uT (see above)
+            except (AttributeError, TypeError):  # not arrays: the record's, which makes them arrays
+                m = None
+        if m is None:
+            m = rec.mag_uT
+        return self.mag_packer._pack_full(sec, nsec, m)

@@ -11,7 +11,13 @@ arrive are those; the bounded hand-off drops the oldest records."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 import json
+import shutil
+import struct
+import sysconfig
 import time
 
 import numpy as np
@@ -25,6 +31,7 @@ from drivers.sample import Sample
 from drivers.sim import SimSettings, simulate
 from service.config import DeviceRos2Config, Ros2Config
 from service.output import Mounting, OutputPipeline
+from service import ros2_msgs
 from service.ros2_graph import attachment, parse_attachment
 from service.ros2_msgs import ImuPacker, MagPacker, RecordEncoder, StampMapper
 from service.ros2_sink import Ros2DeviceSink, Ros2Node
@@ -66,6 +73,42 @@ def previous_messages(rec, stamps, imu_packer, mag_packer, imu=True, mag=True):
         if m is not None:
             mag_b = mag_packer.pack(stamp, m)
     return imu_b, mag_b
+
+
+def same_mag(got: bytes | None, want: bytes | None, packer: MagPacker) -> bool:
+    """``MagneticField`` bytes equal but for the last bits of ``M = C (H - b)``: numpy's BLAS
+    (the struct path) and ``service/_cdr.c`` sum the products in their own order, so the
+    field may differ by a few units in the last place (1e-13 of its size allowed here,
+    against 1e-6 for a wrong unit or a swapped axis)."""
+    if got is None or want is None:
+        return got is want
+    o = packer._off
+    if len(got) != len(want) or got[:o] != want[:o] or got[o + 24:] != want[o + 24:]:
+        return False
+    a, b = np.array(struct.unpack_from("<3d", got, o)), np.array(struct.unpack_from("<3d", want, o))
+    return bool(np.all(np.abs(a - b) <= 1e-13 * np.linalg.norm(b)))
+
+
+@pytest.fixture(params=["c", "struct"])
+def packing(request, monkeypatch):
+    """Each test of the encoder on both packings: ``service._cdr`` (where built) and struct."""
+    if request.param == "c":
+        _compiled_cdr()
+    else:
+        monkeypatch.setattr(ros2_msgs, "_cdr", None)
+    return request.param
+
+
+def _compiled_cdr():
+    """The extension; a failure where a C compiler exists but it was not built, a skip without one."""
+    try:
+        from service import _cdr
+    except ImportError:
+        cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+        if shutil.which(cc):
+            pytest.fail(f"service._cdr is not built although {cc} exists: reinstall (pip install -e .)")
+        pytest.skip("no C compiler: the struct path is in use")
+    return _cdr
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +165,7 @@ def _records(rng, outputs, n, mounting):
 
 
 @pytest.mark.parametrize("mount", ["identity", "turned"])
-def test_the_encoder_writes_the_bytes_of_the_packers_on_random_records(outputs, mount):
+def test_the_encoder_writes_the_bytes_of_the_packers_on_random_records(outputs, mount, packing):
     rng = np.random.default_rng(11 if mount == "identity" else 12)
     mounting = Mounting() if mount == "identity" else Mounting(euler_deg_to_quat(30.0, -10.0, 175.0))
     for frame_id, gyro_var, accel_var, mag_var in [("imu0_imu", 1e-6, 2.5e-3, 1e-14), ("", None, None, None),
@@ -135,7 +178,12 @@ def test_the_encoder_writes_the_bytes_of_the_packers_on_random_records(outputs, 
         for i, rec in enumerate(recs):
             imu, mag = (True, True) if i % 5 else (bool(i % 2), not i % 2)  # decimated items too
             want = previous_messages(rec, ref, ref_imu, ref_mag, imu, mag)
-            assert enc.encode(rec, imu, mag) == want, f"record {i}: {rec!r}"
+            got = enc.encode(rec, imu, mag)
+            if packing == "struct":
+                assert got == want, f"record {i}: {rec!r}"
+            else:  # the Imu to the bit; the MagneticField's M = C (H - b) to its last bits
+                assert got[0] == want[0], f"record {i}: {rec!r}"
+                assert same_mag(got[1], want[1], ref_mag), f"record {i}: {rec!r}"
             kinds["imu"] += want[0] is not None
             kinds["mag"] += want[1] is not None
             kinds["partial"] += want[0] is not None and (rec.gyro_rad_s is None or rec.accel_m_s2 is None)
@@ -174,7 +222,7 @@ def _client(port: int) -> zenoh.Session:
 
 
 @pytest.mark.parametrize("mode", ["rmw_zenoh", "both"])
-def test_the_sink_puts_the_previous_bytes_and_attachments_through_zenoh(outputs, mode):
+def test_the_sink_puts_the_previous_bytes_and_attachments_through_zenoh(outputs, mode, packing):
     rng = np.random.default_rng(8)
     recs = _records(rng, outputs, 400, Mounting())
     port = free_port()
@@ -215,7 +263,8 @@ def test_the_sink_puts_the_previous_bytes_and_attachments_through_zenoh(outputs,
         if mag_b is not None:
             want_mag.append(mag_b)
     assert [p for p, _ in got["imu"]] == want_imu
-    assert [p for p, _ in got["mag"]] == want_mag
+    assert len(got["mag"]) == len(want_mag)
+    assert all(same_mag(p, w, mag_packer) for (p, _), w in zip(got["mag"], want_mag))
     assert got["bridge"] == (want_imu if mode == "both" else [])
     for topic, rx in ((sink.imu, got["imu"]), (sink.mag, got["mag"])):
         for k, (_, att) in enumerate(rx, 1):
@@ -245,3 +294,39 @@ def test_the_hand_off_drops_the_oldest_records_when_full(outputs):
         node.close()
     with pytest.raises(ValueError):
         Ros2DeviceSink(None, "imu0", DeviceRos2Config().resolved("imu0"), queue_size=0)
+
+
+def test_the_compiled_packer_is_in_use_unless_the_references_are_asked_for():
+    cdr = _compiled_cdr()
+    want = None if os.environ.get("AHRS_KERNEL", "").strip().lower() == "python" else cdr
+    assert ros2_msgs._cdr is want
+    code = "from service import ros2_msgs; print(ros2_msgs._cdr is None)"
+    for env_value, none in (("python", "True"), ("", "False")):
+        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "AHRS_KERNEL": env_value},
+                             capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == none
+
+
+def test_the_compiled_packer_refuses_what_it_cannot_pack():
+    cdr = _compiled_cdr()
+    p, m = ImuPacker("imu0_imu", 1e-6, 2.5e-3), MagPacker("imu0_imu", 1e-14)
+    q, v = np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.1, -0.2, 0.3])
+    good = cdr.imu(p._template, p._qoff, 5, 7, q, v, v, v, v)
+    assert good == p._pack_full(5, 7, 1.0, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3)
+    assert cdr.mag(m._template, m._off, 5, 7, np.eye(3), v, np.zeros(3)) == m._pack_full(5, 7, v)
+    for bad in (v.astype(np.float32), [0.1, -0.2, 0.3], np.zeros(4), np.zeros((3, 3))[:, 0], None):
+        with pytest.raises(TypeError):
+            cdr.imu(p._template, p._qoff, 5, 7, q, v, bad, v, v)
+        with pytest.raises(TypeError):
+            cdr.mag(m._template, m._off, 5, 7, np.eye(3), bad, v)
+    with pytest.raises(ValueError):
+        cdr.imu(p._template[:-1], p._qoff, 5, 7, q, v, v, v, v)  # the message cut short
+    with pytest.raises(ValueError):
+        cdr.mag(m._template, 4, 5, 7, np.eye(3), v, v)  # a field over the stamp
+    with pytest.raises(ValueError):
+        cdr.imu(bytearray(p._template), p._qoff, 5, 7, q, v, v, v, v)  # bytes only
+    for sec, nsec in ((2 ** 31, 0), (-2 ** 31 - 1, 0), (0, 2 ** 32), (0, -1)):
+        with pytest.raises(OverflowError):
+            cdr.imu(p._template, p._qoff, sec, nsec, q, v, v, v, v)
+    with pytest.raises(TypeError):
+        cdr.mag(m._template, m._off, 5, 7, np.eye(3), v)  # an argument short
