@@ -19,6 +19,7 @@ Pure numpy; no clock (times are the samples' own).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.bank import BANK_MAX_ENTRIES, StoredCalibration
+from calib.model import HardSoftIron
 from calib.quality import STATUS_POLICY
 
 __all__ = ["HealthSettings", "CalibrationHealth", "MemorySettings", "CalibrationMemory", "BankMatch"]
@@ -219,6 +221,18 @@ class CalibrationMemory:
         self._entries = [e for e in self._entries if not self._same(e, entry)]
         self._entries.insert(0, entry)
         del self._entries[self.settings.capacity:]
+
+    def rescale(self, field_uT: float, s: float) -> None:
+        """The entries learned under the reference strength ``field_uT`` (within 0.1 %),
+        rescaled as the active calibration was: ``C / s``, the strength ``field_uT / s``."""
+        out = []
+        for e in self._entries:
+            if e.field_uT is not None and abs(e.field_uT / field_uT - 1.0) <= 1e-3:
+                cal = e.calibration
+                e = dataclasses.replace(e, calibration=HardSoftIron(np.asarray(cal.C) / s, np.asarray(cal.b_uT)),
+                                        field_uT=e.field_uT / s)
+            out.append(e)
+        self._entries = out
 
     def forget(self, index: int) -> StoredCalibration:
         return self._entries.pop(index)

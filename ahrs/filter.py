@@ -90,6 +90,8 @@ _MIN_HORIZONTAL_UT = 1e-6  # a field this close to vertical gives no heading
 _NEAR_AXIS_COS = 0.9  # no heading at all: body x is north unless the vertical is this near it (then y)
 _REF_AVERAGE_TOLERANCE = 0.1  # averaged readings: within this share of the reference strength
 _REF_AVERAGE_MIN_READINGS = 10  # ... at least this many
+_SCALE_CHECK_S = 5.0  # a learned reference's scale convention (det C = 1) checked this often ...
+_SCALE_TOLERANCE = 0.02  # ... and C rescaled when det(C)^(1/3) is further than this from 1
 _ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed at most this often
 _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
 _LEARNING = CalibratorState.LEARNING  # for the per-update checks (a global is cheaper than the enum's attribute)
@@ -227,7 +229,9 @@ class AhrsFilter:
         self._q_diag_learning = qd
         self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
                       "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
-                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0}
+                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0, "rescales": 0}
+        self._next_scale_check_t = -math.inf
+        self._ref_rescaled: FieldReference | None = None  # the reference a rescale made (one per learned reference)
         self.calibration_revision = 0
         self._health = CalibrationHealth()
         self._memory = CalibrationMemory()
@@ -706,6 +710,9 @@ class AhrsFilter:
                                      self._ref.strength_uT if self._ref_final else None, self._as_is)
             if decision is not None:
                 self._apply_seed(decision, mag)
+            elif t_s >= self._next_scale_check_t:
+                self._next_scale_check_t = t_s + _SCALE_CHECK_S
+                self._keep_scale_convention()
         self._done(t_s, (accel_rec, mag_rec, self._rest.record))
         return True
 
@@ -983,6 +990,49 @@ class AhrsFilter:
             M, F = mag_fuse.calibrated_field(mag, self._C, self._b)
             self._set_reference(self._ref.strength_uT, mag_fuse.dip_deg(M, F, down), self._ref.declination_deg,
                                 self._ref.source)
+
+    def _keep_scale_convention(self) -> None:
+        """Hold a learned reference strength to the convention it was learned by.
+
+        Without a known field the scale of ``C`` is not observable: only ``C`` and the
+        reference strength together are. The reference is learned once, from the first
+        ellipsoid fit's ``det C = 1`` (the field strength of the raw readings), or from the
+        readings kept as they come (``C = I``). When that fit was pulled by a disturbance
+        (a magnet passing while its readings were collected: 6 % in the simulator's
+        ``magnet`` scenario), the EKF, holding ``|C (H - b)|`` to the wrong strength while it
+        corrects ``b``, grows ``C`` by the same share. So once the calibration is trusted
+        (published status GOOD or better, the field undisturbed), ``C`` is divided by
+        ``s = det(C)^(1/3)`` when ``s`` is more than :data:`_SCALE_TOLERANCE` from 1, and
+        the reference strength with it: the field's direction, so the heading, is
+        unchanged. Once per learned reference: after it, what moves ``det C`` is the EKF
+        following a room whose field strength varies, not the convention (a new fit that
+        learns the reference anew allows one more). Not with a given calibration (its scale
+        stands) or a known field (WMM, settings), which fix the scale."""
+        ref = self._ref
+        est = self._estimate_cache
+        if (ref is None or ref is self._ref_rescaled or ref.source is not FieldSource.LEARNED or not self._ref_final
+                or self._cal_given
+                or est is None or est.status < CalStatus.GOOD or self._mag.disturbed or not self._learning_enabled):
+            return
+        det = float(np.linalg.det(self._C))
+        if not det > 0.0:
+            return
+        sc = det ** (1.0 / 3.0)
+        if abs(sc - 1.0) <= _SCALE_TOLERANCE:
+            return
+        # C -> C / s is D -> s D: the soft-iron error states scale by s, their variances by s^2
+        self._D = self._D * sc
+        self._C = self._C / sc
+        P = self._ekf.P
+        P[IDX.soft_iron, :] *= sc
+        P[:, IDX.soft_iron] *= sc
+        old = ref.strength_uT
+        self._set_reference(old / sc, self._dip_deg(), ref.declination_deg, FieldSource.LEARNED)
+        self._ref_rescaled = self._ref
+        self._memory.rescale(old, sc)
+        self.stats["rescales"] += 1
+        self.calibration_revision += 1
+        self._estimate_cache = None
 
     def _accepted_now(self, source: str) -> None:
         """A calibration accepted from this sample's decision (``source``: how it came
