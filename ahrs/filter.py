@@ -231,6 +231,8 @@ class AhrsFilter:
                       "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
                       "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0, "rescales": 0}
         self._next_scale_check_t = -math.inf
+        self._mag_fused_t = -math.inf  # the last magnetometer reading fused ...
+        self._undisturbed_t = -math.inf  # ... and the last one not disturbed (sample times)
         self._ref_rescaled: FieldReference | None = None  # the reference a rescale made (one per learned reference)
         self.calibration_revision = 0
         self._health = CalibrationHealth()
@@ -570,6 +572,12 @@ class AhrsFilter:
             n = self._ref_sum[2]
             self._set_reference(self._ref_sum[0] / n, self._ref_sum[1] / n, None, FieldSource.LEARNED, final=True)
 
+    def _heading_sigma_rad(self) -> float:
+        """The EKF's 1-sigma heading (about world down), rad."""
+        down = quat_to_rotmat(self._qt)[2, :]
+        v = float(down @ self._ekf.P[IDX.attitude, IDX.attitude] @ down)
+        return math.sqrt(v) if v > 0.0 else 0.0
+
     def _snap_yaw_to_mag(self, mag: np.ndarray) -> None:
         """Set the heading directly from the magnetometer (first fix, or after a re-seed)."""
         R = quat_to_rotmat(self._qt)
@@ -703,6 +711,11 @@ class AhrsFilter:
         # ---- measurement update: accel and mag rows stacked, one masked update
         accel_lp = self._accel_lp.value() if accel_lp_on else accel
         accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated)
+        if mag is not None:
+            if mag_rec.fused:
+                self._mag_fused_t = t_s
+            if not self._mag.disturbed:
+                self._undisturbed_t = t_s
 
         # ---- calibration seeding (background batch fits)
         if mag is not None:
@@ -982,7 +995,13 @@ class AhrsFilter:
             dip = self._dip_deg() if self._ref else _DEFAULT_DIP_DEG
             self._set_reference(decision.fit.field_uT, dip, None, FieldSource.LEARNED,
                                 final=decision.fit.model == "ellipsoid")
-        self._snap_yaw_to_mag(mag)
+        held = self._mag_fused_t <= self._undisturbed_t  # nothing fused since the disturbance began
+        if not (sensor_fixed and held and self._heading_sigma_rad() < _SNAP_HEADING_SIGMA_RAD):
+            # a sensor-fixed change (a magnet clipped on) seen with every reading rejected
+            # since it began: the heading is the gyro's; while that is still better known
+            # than a snap would make it, the EKF takes the new calibration's readings from
+            # there (a disturbance long enough to be fused again, weakly, pulled it: snap)
+            self._snap_yaw_to_mag(mag)
         if not self._dip_known:
             # a first dip from the seed's calibrated buffer and the current tilt; the EKF
             # refines it as a state

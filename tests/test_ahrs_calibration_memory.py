@@ -199,3 +199,30 @@ def test_the_magnetometer_lag_is_estimated_online():
     h = AhrsFilter()
     _run(h, ch0, every=1000)
     assert h.mag_delay_s < 0.002
+
+
+def test_a_sensor_fixed_reseed_keeps_the_heading_the_gyro_held_instead_of_snapping(monkeypatch):
+    """A magnet clipped on is seen with the magnetometer rejected, the heading held by the
+    gyro (1 deg sigma after 7 s): the re-seed takes the new calibration's readings from
+    there; a snap to one reading through the just-fitted calibration put the heading 0.9
+    deg off (seed 2), and the EKF took 30 s to pull it back."""
+    ch = simulate(SimSettings(scenario="clip_magnet", seed=2, rate_hz=100.0), 75.0)
+
+    def after_reseed(f: AhrsFilter) -> list[float]:
+        t_seed, errs = None, []
+        for i in range(len(ch)):
+            o = f.step(float(ch.t_s[i]), ch.gyro_rad_s[i], ch.accel_m_s2[i], ch.mag_uT[i])
+            if o is None:
+                continue
+            if t_seed is None and f._active_source == "sensor_fixed":
+                t_seed = float(ch.t_s[i])
+            if t_seed is not None and ch.t_s[i] - t_seed <= 3.0:
+                errs.append(abs(_heading_err_deg(o, ch.quat_true[i])))
+        assert t_seed is not None and 60.0 < t_seed < 70.0
+        return errs
+
+    kept = after_reseed(AhrsFilter())
+    assert max(kept) < 0.3
+    monkeypatch.setattr(AhrsFilter, "_heading_sigma_rad", lambda self: float("inf"))  # as before: always snap
+    snapped = after_reseed(AhrsFilter())
+    assert max(snapped) > 0.6 and np.mean(snapped) > 3 * np.mean(kept)
