@@ -74,20 +74,30 @@ static PyObject *start(PyObject *tmpl, Py_ssize_t need, PyObject *sec_o, PyObjec
 
 static void put(char *b, Py_ssize_t off, double v) { memcpy(b + off, &v, 8); }
 
+/* The argument count, and args[1]: where the first per-sample field starts (after the
+ * encapsulation and the stamp); -1 with the error set otherwise. */
+static int head(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, const char *name, Py_ssize_t *off)
+{
+    if (nargs != want) {
+        PyErr_Format(PyExc_TypeError, "%s() takes %zd arguments", name, want);
+        return -1;
+    }
+    *off = PyLong_AsSsize_t(args[1]);
+    if (*off == -1 && PyErr_Occurred())
+        return -1;
+    if (*off < 12) {
+        PyErr_Format(PyExc_ValueError, "%s(): the fields' offset %zd is inside the header and stamp", name, *off);
+        return -1;
+    }
+    return 0;
+}
+
 /* imu(template, qoff, sec, nsec, q_wxyz, sigma_ned_deg, gyro, bias, accel) -> bytes */
 static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "imu() takes 9 arguments");
+    Py_ssize_t qoff;
+    if (head(args, nargs, 9, "imu", &qoff))
         return NULL;
-    }
-    Py_ssize_t qoff = PyLong_AsSsize_t(args[1]);
-    if (qoff == -1 && PyErr_Occurred())
-        return NULL;
-    if (qoff < 12) {
-        PyErr_SetString(PyExc_ValueError, "qoff: the orientation's offset is after the stamp");
-        return NULL;
-    }
     double q[4], sig[3], g[3], bias[3], a[3];
     if (take(args[4], q, 4, "q_wxyz") || take(args[5], sig, 3, "sigma_ned_deg") || take(args[6], g, 3, "gyro") ||
         take(args[7], bias, 3, "bias") || take(args[8], a, 3, "accel"))
@@ -116,17 +126,9 @@ static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 /* mag(template, off, sec, nsec, C, H, b) -> bytes: M = C (H - b), FLU, tesla */
 static PyObject *mag(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "mag() takes 7 arguments");
+    Py_ssize_t off;
+    if (head(args, nargs, 7, "mag", &off))
         return NULL;
-    }
-    Py_ssize_t off = PyLong_AsSsize_t(args[1]);
-    if (off == -1 && PyErr_Occurred())
-        return NULL;
-    if (off < 12) {
-        PyErr_SetString(PyExc_ValueError, "off: the field's offset is after the stamp");
-        return NULL;
-    }
     double C[9], H[3], hb[3];
     if (take(args[4], C, 9, "C") || take(args[5], H, 3, "H") || take(args[6], hb, 3, "b"))
         return NULL;

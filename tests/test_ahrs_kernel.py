@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import subprocess
 import sys
-import sysconfig
 
 import numpy as np
 import pytest
@@ -22,21 +20,13 @@ from ahrs import kernel
 from ahrs.filter import AhrsFilter
 from ahrs.index import IDX
 from drivers.sim import SimSettings, simulate
+from tests.extensions import compiled_or_skip
 
 N = IDX.dim
 
 
 def _compiled():
-    """The extension module; a failure when a C compiler exists but it was not built
-    (the install should have built it), a skip on a machine without one."""
-    try:
-        from ahrs import _kernel
-    except ImportError:
-        cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
-        if shutil.which(cc):
-            pytest.fail(f"ahrs._kernel is not built although {cc} exists: reinstall (pip install -e .)")
-        pytest.skip("no C compiler: the numpy reference is in use")
-    return _kernel
+    return compiled_or_skip("ahrs._kernel", "the numpy reference")
 
 
 @pytest.fixture(scope="module")

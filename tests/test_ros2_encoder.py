@@ -15,9 +15,7 @@ import os
 import subprocess
 import sys
 import json
-import shutil
 import struct
-import sysconfig
 import time
 
 import numpy as np
@@ -36,6 +34,7 @@ from service.ros2_graph import attachment, parse_attachment
 from service.ros2_msgs import ImuPacker, MagPacker, RecordEncoder, StampMapper
 from service.ros2_sink import Ros2DeviceSink, Ros2Node
 from service.testing import free_port, wait_until
+from tests.extensions import compiled_or_skip
 
 
 class PreviousStampMapper:
@@ -100,15 +99,7 @@ def packing(request, monkeypatch):
 
 
 def _compiled_cdr():
-    """The extension; a failure where a C compiler exists but it was not built, a skip without one."""
-    try:
-        from service import _cdr
-    except ImportError:
-        cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
-        if shutil.which(cc):
-            pytest.fail(f"service._cdr is not built although {cc} exists: reinstall (pip install -e .)")
-        pytest.skip("no C compiler: the struct path is in use")
-    return _cdr
+    return compiled_or_skip("service._cdr", "the struct path")
 
 
 @pytest.fixture(scope="module")
