@@ -20,7 +20,10 @@ with the encapsulation header ``00 01 00 00``, packed here with ``struct``
 constant parts are packed once and no message objects are built per sample; the tests
 decode our bytes with ``rosbags``' type store and compare them byte for byte with what it
 serialises. The ROS 2 sink's per-sample path, :class:`RecordEncoder`, writes the same bytes
-straight from an output record in fewer steps (tested against the packers on random records).
+straight from an output record in fewer steps (tested against the packers on random records),
+through ``service/_cdr.c`` where it is built (a template of the message copied and the
+per-sample fields written in place; the ``Imu`` the same to the bit, the ``MagneticField``
+to the last bits of ``M = C (H - b)``), else through ``struct``.
 
 * ``Imu``: orientation (ENU/FLU), its covariance as above; angular velocity with the
   filter's gyro bias removed, its covariance ``diag(gyro_var)``; linear acceleration (the
