@@ -91,6 +91,7 @@ _NEAR_AXIS_COS = 0.9  # no heading at all: body x is north unless the vertical i
 _REF_AVERAGE_TOLERANCE = 0.1  # averaged readings: within this share of the reference strength
 _REF_AVERAGE_MIN_READINGS = 10  # ... at least this many
 _SCALE_CHECK_S = 5.0  # a learned reference's scale convention (det C = 1) checked this often ...
+_APPROACH_MAX_S = 5.0  # a disturbance's approach undone at its detection: at most this long
 _SCALE_TOLERANCE = 0.02  # ... and C rescaled when det(C)^(1/3) is further than this from 1
 _ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed at most this often
 _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
@@ -229,10 +230,14 @@ class AhrsFilter:
         self._q_diag_learning = qd
         self.stats = {"steps": 0, "nonfinite_inputs": 0, "gaps": 0, "time_backwards": 0,
                       "accel_rejected": 0, "mag_rejected": 0, "mag_reacquired": 0,
-                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0, "rescales": 0}
+                      "mag_repeats": 0, "seeds": 0, "bank_switches": 0, "temp_jumps": 0, "rescales": 0,
+                      "mag_rollbacks": 0}
         self._next_scale_check_t = -math.inf
         self._mag_fused_t = -math.inf  # the last magnetometer reading fused ...
         self._undisturbed_t = -math.inf  # ... and the last one not disturbed (sample times)
+        # heading corrections of the fused magnetometer readings (time, rad about world down)
+        # since the last one that looked as usual: undone when a disturbance is detected
+        self._mag_heading_log: list[tuple[float, float]] = []
         self._ref_rescaled: FieldReference | None = None  # the reference a rescale made (one per learned reference)
         self.calibration_revision = 0
         self._health = CalibrationHealth()
@@ -712,6 +717,8 @@ class AhrsFilter:
         accel_lp = self._accel_lp.value() if accel_lp_on else accel
         accel_rec, mag_rec = self._update(accel, accel_lp, mag, mag_repeated)
         if mag is not None:
+            if self._mag.onset:
+                self._undo_approach()
             if mag_rec.fused:
                 self._mag_fused_t = t_s
             if not self._mag.disturbed:
@@ -852,10 +859,40 @@ class AhrsFilter:
             mask = mag_ctl.gain_mask(mag_fused and estimating, mag_fused and as_is,
                                      not accel_fused or acc_ctl.teaches_bias(accel_rec))
             ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, down)
+            if mag_fused:
+                self._log_heading_correction(float(down @ ekf.x[_ATT]), mag_ctl.normal)
             self._inject(ekf.x)
         if mag_watch is not None:
             self._watch_calibration(self._t, *mag_watch)
         return accel_rec, mag_rec
+
+    def _log_heading_correction(self, dpsi: float, normal: bool) -> None:
+        """A fused magnetometer reading turned the heading by ``dpsi`` (rad, about world
+        down). One that looked as usual (within the calibration's residual) clears the log:
+        only the corrections since then are the approach of a disturbance, if one follows."""
+        log = self._mag_heading_log
+        if normal:
+            log.clear()
+            return
+        t = self._t
+        log.append((t, dpsi))
+        if t - log[0][0] > _APPROACH_MAX_S:
+            del log[:next(i for i, e in enumerate(log) if t - e[0] <= _APPROACH_MAX_S)]
+
+    def _undo_approach(self) -> None:
+        """A disturbance is detected (its first reading off in strength or dip): its
+        approach was fused before the tests could tell, the readings since the last usual
+        one (at most :data:`_APPROACH_MAX_S`). Their heading corrections are undone, the
+        heading turned back about world down."""
+        log = self._mag_heading_log
+        if not log:
+            return
+        total = math.fsum(d for _, d in log)
+        log.clear()
+        self.stats["mag_rollbacks"] += 1
+        h = -0.5 * total
+        # q <- exp(-total e_down) (x) q: a turn about the world vertical, in the world frame
+        self._qt = quat_mul_floats((math.cos(h), 0.0, 0.0, math.sin(h)), self._qt)
 
     def _mag_observation(self, mag: np.ndarray, Rt: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The reading (delay-compensated), its calibrated field and magnitude; None while

@@ -12,7 +12,11 @@ asks:
    ``mag_strength_tolerance_min`` as the calibration's own residual shrinks: a good
    calibration in a clean field sees small disturbances that a coarse one must let
    through) and the dip within ``mag_dip_tolerance_deg``. Failing either is a disturbance
-   (``STRENGTH``/``DIP``): not fused, and nothing is learned from it. Disturbed for
+   (``STRENGTH``/``DIP``): not fused, and nothing is learned from it. Its first such
+   reading sets ``onset``: the readings since the last one that looked as usual
+   (``normal``: within :data:`_NORMAL_SIGMAS` of the calibration's residual) were its
+   approach; the filter turns their heading corrections back, and the residual they added
+   is taken back out of the tolerance. Disturbed for
    ``mag_disturbance_timeout_s`` (a new place, not a passing magnet): fused again for
    heading, with 9 times the variance, still learning nothing.
 4. Innovation gate (with a calibration): NIS above ``mag_gate_nis`` is rejected
@@ -49,6 +53,7 @@ _TIMED_OUT_VAR_SCALE = 9.0  # variance factor of a field disturbed for longer th
 _UNCALIBRATED_WINDOW_S = 10.0  # uncalibrated: the strengths' agreement is judged over about this long
 _MAX_TIMER_STEP_S = 0.5  # a longer silence of the magnetometer counts as this much towards the timeouts
 _RESID_EWMA_KEEP, _RESID_EWMA_NEW = 0.995, 0.005  # EWMA of the calibration residual, per accepted reading
+_NORMAL_SIGMAS = 2.0  # a reading within this many of the calibration's residual RMS looks as usual
 
 #: Only attitude and gyro bias move; the calibration is considered (Schmidt).
 ATTITUDE_BIAS_MASK = np.zeros(IDX.dim)
@@ -73,7 +78,8 @@ class MagControl:
     """
 
     __slots__ = ("_s", "bad_s", "nis_bad_s", "learn_ok", "resid_ewma", "disturbed", "last_update_t", "_last",
-                 "_reason", "_usable", "_idle", "_unc_mean", "_unc_share", "_unc_t", "_dt")
+                 "_reason", "_usable", "_idle", "_unc_mean", "_unc_share", "_unc_t", "_dt", "normal", "onset",
+                 "_resid_usual")
 
     def __init__(self, settings: FilterSettings) -> None:
         self._s = settings
@@ -91,6 +97,9 @@ class MagControl:
         self._unc_share = settings.uncalibrated_inlier_share  # ... and the share of readings that agree with it
         self._unc_t = 0.0
         self._dt = 0.0  # time since the previous reading that took part in an update, s (the timers' step)
+        self.normal = False  # this reading passed the field tests within the calibration's usual residual
+        self.onset = False  # this reading is the first of a disturbance (the previous one was not disturbed)
+        self._resid_usual: float | None = None  # resid_ewma as of the last reading that looked as usual
 
     def idle(self, reason: RejectReason) -> AidSourceRecord:
         return self._idle[reason]
@@ -115,11 +124,13 @@ class MagControl:
         self._dt = min(max(t_s - prev, 0.0), _MAX_TIMER_STEP_S) if prev > -math.inf else 0.0
         self.last_update_t = t_s
         self.learn_ok = True
+        self.onset = False
         self.disturbed = False
+        self.normal = False
 
     def reset_residual(self) -> None:
         """A new calibration: its residual is yet unknown."""
-        self.resid_ewma = None
+        self.resid_ewma = self._resid_usual = None
         self._unc_mean = None
         self._unc_share = self._s.uncalibrated_inlier_share  # agreement is to be shown, not assumed
 
@@ -160,7 +171,14 @@ class MagControl:
         if self.resid_ewma is not None:
             tol = min(tol, max(s.mag_strength_tolerance_min, 4.0 * math.sqrt(self.resid_ewma)))
         strength_off = abs(r) > tol
-        if strength_off or abs(dip - math.degrees(dip_rad)) > s.mag_dip_tolerance_deg:
+        dip_err = abs(dip - math.degrees(dip_rad))
+        if strength_off or dip_err > s.mag_dip_tolerance_deg:
+            self.onset = self.bad_s == 0.0  # the previous reading passed the field tests
+            if self.onset and self._resid_usual is not None:
+                # the readings since the last usual one were the disturbance's approach:
+                # the residual they added is not the calibration's (it would widen the
+                # tolerance that is to tell when the disturbance is gone)
+                self.resid_ewma = self._resid_usual
             self.bad_s += self._dt
             self.learn_ok = False
             self.disturbed = True
@@ -173,7 +191,11 @@ class MagControl:
             return _TIMED_OUT_VAR_SCALE
         self.bad_s = 0.0
         e = self.resid_ewma
+        self.normal = (e is not None and r * r <= _NORMAL_SIGMAS**2 * e
+                       and dip_err <= 0.5 * s.mag_dip_tolerance_deg)
         self.resid_ewma = r * r if e is None else _RESID_EWMA_KEEP * e + _RESID_EWMA_NEW * r * r
+        if self.normal or e is None:
+            self._resid_usual = self.resid_ewma
         return 1.0
 
     def calibration_known(self, good: bool, estimating: bool) -> bool:
