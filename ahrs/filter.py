@@ -860,20 +860,23 @@ class AhrsFilter:
                                      not accel_fused or acc_ctl.teaches_bias(accel_rec))
             ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, down)
             if mag_fused:
-                self._log_heading_correction(float(down @ ekf.x[_ATT]), mag_ctl.normal)
+                # the heading corrections since the last usual reading: a disturbance's approach, if one follows
+                log = self._mag_heading_log
+                if not mag_ctl.normal:
+                    self._log_heading_correction(float(down @ ekf.x[_ATT]))
+                elif log:
+                    log.clear()
             self._inject(ekf.x)
         if mag_watch is not None:
             self._watch_calibration(self._t, *mag_watch)
         return accel_rec, mag_rec
 
-    def _log_heading_correction(self, dpsi: float, normal: bool) -> None:
-        """A fused magnetometer reading turned the heading by ``dpsi`` (rad, about world
-        down). One that looked as usual (within the calibration's residual) clears the log:
-        only the corrections since then are the approach of a disturbance, if one follows."""
+    def _log_heading_correction(self, dpsi: float) -> None:
+        """A fused magnetometer reading that did not look as usual turned the heading by
+        ``dpsi`` (rad, about world down); one that looked as usual (within the
+        calibration's residual) clears the log instead: only the corrections since then
+        are the approach of a disturbance, if one follows."""
         log = self._mag_heading_log
-        if normal:
-            log.clear()
-            return
         t = self._t
         log.append((t, dpsi))
         if t - log[0][0] > _APPROACH_MAX_S:
