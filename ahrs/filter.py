@@ -810,7 +810,7 @@ class AhrsFilter:
                 self._reacquire_heading(Rt)
             self._as_is = as_is
             tested = calibrated or as_is
-            var_scale = mag_ctl.field_test(M, F, down, strength, self._dip_rad, tested)
+            var_scale = mag_ctl.field_test(M, F, down, strength, self._dip_rad, tested, calibrated)
             # this reading estimates the calibration: it may learn, and the motion excites it
             estimating = mag_ctl.learn_ok and self._learning_active()
             if mag_ctl.calibration_known(calibrated or as_is, estimating):
@@ -861,8 +861,10 @@ class AhrsFilter:
             ekf.update_masked(y, H, Rd, PHT, S, mask, acc_ctl.TILT_ONLY_ROWS if accel_fused else 0, down)
             if mag_fused:
                 # the heading corrections since the last usual reading: a disturbance's approach, if one follows
+                # (with an accepted calibration: before it, readings off the running strength
+                # are an uncalibrated sensor's hard iron as often as a magnet's approach)
                 log = self._mag_heading_log
-                if not mag_ctl.normal:
+                if not mag_ctl.normal and calibrated:
                     self._log_heading_correction(float(down @ ekf.x[_ATT]))
                 elif log:
                     log.clear()

@@ -28,12 +28,14 @@ def _field_body(yaw_rad: float) -> np.ndarray:
     return Rz.T @ m_w
 
 
-def _run(disturbance, duration_s: float = 40.0):
+def _run(disturbance, duration_s: float = 40.0, calibrated: bool = True):
     """A level body turning slowly about the vertical in a known field, with an
-    identity calibration loaded; ``disturbance(t)`` is added to the reading (uT, body).
+    identity calibration loaded (``calibrated``; else nothing loaded: the readings are
+    used as they come until a fit); ``disturbance(t)`` is added to the reading (uT, body).
     Returns the filter and the heading errors (deg) per sample."""
     f = AhrsFilter(FilterSettings(field_strength_uT=F_UT))
-    f.load_calibration(HardSoftIron(np.eye(3), np.zeros(3)), field_uT=F_UT)
+    if calibrated:
+        f.load_calibration(HardSoftIron(np.eye(3), np.zeros(3)), field_uT=F_UT)
     rate = math.radians(5.0)  # rad/s
     errs = []
     for i in range(int(duration_s * RATE_HZ)):
@@ -84,3 +86,12 @@ def test_a_clean_field_is_untouched() -> None:
     f, e = _run(lambda t: np.zeros(3))
     assert f.stats["mag_rollbacks"] == 0
     assert np.abs(e[e[:, 0] > 10.0, 1]).max() < 1.0
+
+
+def test_nothing_is_undone_before_a_calibration_is_accepted() -> None:
+    """An uncalibrated sensor's readings used as they come are tested against their own
+    running strength; what fails that test is the sensor's hard iron as often as a magnet,
+    so no approach is undone then."""
+    f, _ = _run(_approaching_magnet(20.0, 1.0), duration_s=30.0, calibrated=False)
+    assert int(f.calibration_estimate().status) == 0
+    assert f.stats["mag_rollbacks"] == 0

@@ -156,11 +156,14 @@ class MagControl:
 
     # -- the update ---------------------------------------------------------------------
     def field_test(self, M: np.ndarray, F: float, down_body: np.ndarray, strength_uT: float, dip_rad: float,
-                   calibrated: bool) -> float:
+                   calibrated: bool, accepted: bool = True) -> float:
         """Strength and dip of the calibrated field ``M`` (magnitude ``F``) against the
         reference field (``strength_uT``, ``dip_rad``; ``calibrated``: a calibration
         exists, else no test). Sets ``disturbed``, keeps whether the reading is usable
-        (:meth:`gate` decides on fusing) and returns the factor on its variance."""
+        (:meth:`gate` decides on fusing) and returns the factor on its variance.
+        ``accepted`` (an accepted or given calibration, not an uncalibrated sensor's
+        readings used as they are): only then is a disturbance's ``onset`` told and its
+        approach's residual taken back out."""
         s = self._s
         self._usable, self._reason = True, None
         if not calibrated or F <= 0.0:
@@ -173,7 +176,7 @@ class MagControl:
         strength_off = abs(r) > tol
         dip_err = abs(dip - math.degrees(dip_rad))
         if strength_off or dip_err > s.mag_dip_tolerance_deg:
-            self.onset = self.bad_s == 0.0  # the previous reading passed the field tests
+            self.onset = accepted and self.bad_s == 0.0  # the first reading off after one that passed
             if self.onset and self._resid_usual is not None:
                 # the readings since the last usual one were the disturbance's approach:
                 # the residual they added is not the calibration's (it would widen the
