@@ -235,9 +235,10 @@ class AhrsFilter:
         self._next_scale_check_t = -math.inf
         self._mag_fused_t = -math.inf  # the last magnetometer reading fused ...
         self._undisturbed_t = -math.inf  # ... and the last one not disturbed (sample times)
-        # heading corrections of the fused magnetometer readings (time, rad about world down)
-        # since the last one that looked as usual: undone when a disturbance is detected
-        self._mag_heading_log: list[tuple[float, float]] = []
+        # what the fused magnetometer readings since the last one that looked as usual did
+        # (time, heading correction about world down in rad, calibration correction or
+        # None): undone when a disturbance is detected
+        self._approach_log: list[tuple[float, float, np.ndarray | None]] = []
         self._ref_rescaled: FieldReference | None = None  # the reference a rescale made (one per learned reference)
         self.calibration_revision = 0
         self._health = CalibrationHealth()
@@ -863,9 +864,9 @@ class AhrsFilter:
                 # the heading corrections since the last usual reading: a disturbance's approach, if one follows
                 # (with an accepted calibration: before it, readings off the running strength
                 # are an uncalibrated sensor's hard iron as often as a magnet's approach)
-                log = self._mag_heading_log
+                log = self._approach_log
                 if not mag_ctl.normal and calibrated:
-                    self._log_heading_correction(float(down @ ekf.x[_ATT]))
+                    self._log_approach(float(down @ ekf.x[_ATT]), ekf.x[_CAL].copy() if estimating else None)
                 elif log:
                     log.clear()
             self._inject(ekf.x)
@@ -873,28 +874,36 @@ class AhrsFilter:
             self._watch_calibration(self._t, *mag_watch)
         return accel_rec, mag_rec
 
-    def _log_heading_correction(self, dpsi: float) -> None:
+    def _log_approach(self, dpsi: float, dcal: np.ndarray | None) -> None:
         """A fused magnetometer reading that did not look as usual turned the heading by
-        ``dpsi`` (rad, about world down); one that looked as usual (within the
-        calibration's residual) clears the log instead: only the corrections since then
-        are the approach of a disturbance, if one follows."""
-        log = self._mag_heading_log
+        ``dpsi`` (rad, about world down) and moved the calibration by ``dcal`` (the
+        calibration part of the error state; None: not estimated); one that looked as usual
+        (within the calibration's residual) clears the log instead: only the corrections
+        since then are the approach of a disturbance, if one follows."""
+        log = self._approach_log
         t = self._t
-        log.append((t, dpsi))
+        log.append((t, dpsi, dcal))
         if t - log[0][0] > _APPROACH_MAX_S:
             del log[:next(i for i, e in enumerate(log) if t - e[0] <= _APPROACH_MAX_S)]
 
     def _undo_approach(self) -> None:
         """A disturbance is detected (its first reading off in strength or dip): its
         approach was fused before the tests could tell, the readings since the last usual
-        one (at most :data:`_APPROACH_MAX_S`). Their heading corrections are undone, the
-        heading turned back about world down."""
-        log = self._mag_heading_log
+        one (at most :data:`_APPROACH_MAX_S`). What they taught is undone: the heading is
+        turned back about world down, and the calibration (hard and soft iron, dip, the hard
+        iron's slope) moved back by what they moved it. The covariance keeps what those
+        readings took off it (slightly optimistic; a few tenths of a second of readings)."""
+        log = self._approach_log
         if not log:
             return
-        total = math.fsum(d for _, d in log)
+        total = math.fsum(e[1] for e in log)
+        moved = [e[2] for e in log if e[2] is not None]
         log.clear()
         self.stats["mag_rollbacks"] += 1
+        if moved:
+            dx = np.zeros(IDX.dim)
+            dx[_CAL] = -np.sum(moved, axis=0)
+            self._move_calibration(dx)
         h = -0.5 * total
         # q <- exp(-total e_down) (x) q: a turn about the world vertical, in the world frame
         self._qt = quat_mul_floats((math.cos(h), 0.0, 0.0, math.sin(h)), self._qt)
@@ -1006,15 +1015,19 @@ class AhrsFilter:
         bg = self._bgt
         self._set_bias_floats((bg[0] + d[g], bg[1] + d[g + 1], bg[2] + d[g + 2]))
         if any(d[_CAL]):
-            ddip = d[IDX.field_dip.start]
-            if ddip:
-                self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
-            self._b = self._b + dx[IDX.hard_iron]
-            self._kT = self._kT + dx[IDX.hard_iron_tempco]
-            D = self._D + sym6_to_mat(dx[IDX.soft_iron])
-            self._D = D
-            self._C = _inv3(D)
+            self._move_calibration(dx)
         self._ekf.x = np.zeros(IDX.dim)
+
+    def _move_calibration(self, dx: np.ndarray) -> None:
+        """Add the calibration part of the error state ``dx`` (dim,) to the nominal one."""
+        ddip = float(dx[IDX.field_dip.start])
+        if ddip:
+            self._dip_rad = min(max(self._dip_rad + ddip, -0.5 * math.pi), 0.5 * math.pi)
+        self._b = self._b + dx[IDX.hard_iron]
+        self._kT = self._kT + dx[IDX.hard_iron_tempco]
+        D = self._D + sym6_to_mat(dx[IDX.soft_iron])
+        self._D = D
+        self._C = _inv3(D)
 
     def _apply_seed(self, decision: SeedDecision, mag: np.ndarray) -> None:
         if decision.as_is:

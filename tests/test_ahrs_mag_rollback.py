@@ -95,3 +95,27 @@ def test_nothing_is_undone_before_a_calibration_is_accepted() -> None:
     f, _ = _run(_approaching_magnet(20.0, 1.0), duration_s=30.0, calibrated=False)
     assert int(f.calibration_estimate().status) == 0
     assert f.stats["mag_rollbacks"] == 0
+
+
+def _hard_iron_after(undo: bool) -> float:
+    """|b| after the approaching magnet, turning fast enough that the calibration is
+    estimated (the identity loaded, so the true b is 0)."""
+    f = AhrsFilter(FilterSettings(field_strength_uT=F_UT))
+    f.load_calibration(HardSoftIron(np.eye(3), np.zeros(3)), field_uT=F_UT)
+    if not undo:
+        f._undo_approach = lambda: None
+    rate = math.radians(30.0)
+    d = _approaching_magnet(20.0, 1.0)
+    for i in range(int(27.0 * RATE_HZ)):
+        t = i / RATE_HZ
+        f.step(t, np.array([0.0, 0.0, rate]), np.array([0.0, 0.0, -G]), _field_body(rate * t) + d(t))
+    assert (f.stats["mag_rollbacks"] >= 1) == undo
+    return float(np.linalg.norm(f.calibration_estimate().b_uT))
+
+
+def test_what_the_approach_taught_the_calibration_is_undone() -> None:
+    """The hard iron the approach's readings taught (the magnet's field learned as the
+    sensor's) is moved back at the detection: a clearly smaller error than without."""
+    with_undo, without = _hard_iron_after(True), _hard_iron_after(False)
+    assert without > 0.5, without  # the approach does teach the calibration
+    assert with_undo < 0.7 * without, (with_undo, without)

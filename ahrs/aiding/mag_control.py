@@ -15,8 +15,8 @@ asks:
    (``STRENGTH``/``DIP``): not fused, and nothing is learned from it. Its first such
    reading sets ``onset``: the readings since the last one that looked as usual
    (``normal``: within :data:`_NORMAL_SIGMAS` of the calibration's residual) were its
-   approach; the filter turns their heading corrections back, and the residual they added
-   is taken back out of the tolerance. Disturbed for
+   approach; the filter undoes what they taught (heading and calibration), and the
+   residual they added is taken back out of the tolerance. Disturbed for
    ``mag_disturbance_timeout_s`` (a new place, not a passing magnet): fused again for
    heading, with 9 times the variance, still learning nothing.
 4. Innovation gate (with a calibration): NIS above ``mag_gate_nis`` is rejected
