@@ -36,6 +36,7 @@ from ahrs import kernel
 from ahrs.aiding import accel_fuse, mag_fuse
 from ahrs.aiding.accel_control import AccelControl
 from ahrs.aiding.accel_fuse import AccelLowPass
+from ahrs.aiding.mag_approach import ApproachLog
 from ahrs.aiding.mag_control import MagControl
 from ahrs.aiding.mag_delay import MagDelayEstimator
 from ahrs.aiding.record import AidSourceRecord, RejectReason, idle_record
@@ -91,7 +92,6 @@ _NEAR_AXIS_COS = 0.9  # no heading at all: body x is north unless the vertical i
 _REF_AVERAGE_TOLERANCE = 0.1  # averaged readings: within this share of the reference strength
 _REF_AVERAGE_MIN_READINGS = 10  # ... at least this many
 _SCALE_CHECK_S = 5.0  # a learned reference's scale convention (det C = 1) checked this often ...
-_APPROACH_MAX_S = 5.0  # a disturbance's approach undone at its detection: at most this long
 _SCALE_TOLERANCE = 0.02  # ... and C rescaled when det(C)^(1/3) is further than this from 1
 _ESTIMATE_CACHE_S = 0.1  # the calibration estimate in the output is recomputed at most this often
 _DUE_TOLERANCE = 0.999  # an update is due after this share of its period (timestamps jitter)
@@ -235,10 +235,9 @@ class AhrsFilter:
         self._next_scale_check_t = -math.inf
         self._mag_fused_t = -math.inf  # the last magnetometer reading fused ...
         self._undisturbed_t = -math.inf  # ... and the last one not disturbed (sample times)
-        # what the fused magnetometer readings since the last one that looked as usual did
-        # (time, heading correction about world down in rad, calibration correction or
-        # None): undone when a disturbance is detected
-        self._approach_log: list[tuple[float, float, np.ndarray | None]] = []
+        # what the fused magnetometer readings since the last one that looked as usual did:
+        # undone when a disturbance is detected
+        self._approach = ApproachLog()
         self._ref_rescaled: FieldReference | None = None  # the reference a rescale made (one per learned reference)
         self.calibration_revision = 0
         self._health = CalibrationHealth()
@@ -864,9 +863,9 @@ class AhrsFilter:
                 # the heading corrections since the last usual reading: a disturbance's approach, if one follows
                 # (with an accepted calibration: before it, readings off the running strength
                 # are an uncalibrated sensor's hard iron as often as a magnet's approach)
-                log = self._approach_log
+                log = self._approach
                 if not mag_ctl.normal and calibrated:
-                    self._log_approach(float(down @ ekf.x[_ATT]), ekf.x[_CAL].copy() if estimating else None)
+                    log.note(self._t, float(down @ ekf.x[_ATT]), ekf.x[_CAL].copy() if estimating else None)
                 elif log:
                     log.clear()
             self._inject(ekf.x)
@@ -874,35 +873,22 @@ class AhrsFilter:
             self._watch_calibration(self._t, *mag_watch)
         return accel_rec, mag_rec
 
-    def _log_approach(self, dpsi: float, dcal: np.ndarray | None) -> None:
-        """A fused magnetometer reading that did not look as usual turned the heading by
-        ``dpsi`` (rad, about world down) and moved the calibration by ``dcal`` (the
-        calibration part of the error state; None: not estimated); one that looked as usual
-        (within the calibration's residual) clears the log instead: only the corrections
-        since then are the approach of a disturbance, if one follows."""
-        log = self._approach_log
-        t = self._t
-        log.append((t, dpsi, dcal))
-        if t - log[0][0] > _APPROACH_MAX_S:
-            del log[:next(i for i, e in enumerate(log) if t - e[0] <= _APPROACH_MAX_S)]
-
     def _undo_approach(self) -> None:
         """A disturbance is detected (its first reading off in strength or dip): its
         approach was fused before the tests could tell, the readings since the last usual
-        one (at most :data:`_APPROACH_MAX_S`). What they taught is undone: the heading is
-        turned back about world down, and the calibration (hard and soft iron, dip, the hard
-        iron's slope) moved back by what they moved it. The covariance keeps what those
-        readings took off it (slightly optimistic; a few tenths of a second of readings)."""
-        log = self._approach_log
-        if not log:
+        one (:class:`ahrs.aiding.mag_approach.ApproachLog`). What they taught is undone:
+        the heading is turned back about world down, and the calibration (hard and soft iron,
+        dip, the hard iron's slope) moved back by what they moved it. The covariance keeps
+        what those readings took off it (slightly optimistic; a few tenths of a second of
+        readings)."""
+        taken = self._approach.take()
+        if taken is None:
             return
-        total = math.fsum(e[1] for e in log)
-        moved = [e[2] for e in log if e[2] is not None]
-        log.clear()
+        total, moved = taken
         self.stats["mag_rollbacks"] += 1
-        if moved:
+        if moved is not None:
             dx = np.zeros(IDX.dim)
-            dx[_CAL] = -np.sum(moved, axis=0)
+            dx[_CAL] = -moved
             self._move_calibration(dx)
         h = -0.5 * total
         # q <- exp(-total e_down) (x) q: a turn about the world vertical, in the world frame

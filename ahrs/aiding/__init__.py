@@ -13,6 +13,7 @@ record, :class:`AidSourceRecord`, once per filter output.
 ``mag_control``   field strength/dip tests and their timeout; innovation gate, its timeout
                   and heading re-acquisition; calibration estimated or used as known; gain mask
 ``mag_fuse``      delay compensation; calibrated field; rows, innovation and variance
+``mag_approach``  what a disturbance's approach taught (heading, calibration), undone at its detection
 ``rest``          rest detection (low-passes, timer) and the zero-rate (ZARU) rows
 ================  ==========================================================================
 

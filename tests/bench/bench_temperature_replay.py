@@ -19,7 +19,9 @@ As a user would, through the command-line tools (subprocesses):
 Printed per seed: heading RMSE of ours and of VQF* over the whole run, their ratio
 (target: <= 1.1); the same replay with the simulator's true models written as the file
 (what the fits would give if they were perfect: separates the fits' error from the
-pipeline's); and ``ahrs-replay`` with no file (online calibration on, the default).
+pipeline's); and ``ahrs-replay`` with no file (online calibration on, the default), beside
+VQF on the same raw readings (no model applied: the fair comparison for that run; VQF*'s
+ratio there only says how far a calibration file helps).
 """
 
 from __future__ import annotations
@@ -101,6 +103,20 @@ def vqf_true(ch) -> np.ndarray:
     return quat_mul_array(_Q_ENU_TO_NED, out["quat9D"])
 
 
+def vqf_raw(ch) -> np.ndarray:
+    """VQF 2.x on the readings as they come (no model applied): what the "no file" run of
+    ours is to be compared with."""
+    from bench_sim_accuracy import _Q_ENU_TO_NED
+    from vqf import VQF
+
+    from ahrs.quat import quat_mul_array
+
+    m = np.where(np.isnan(ch.mag_uT), 0.0, ch.mag_uT)  # VQF: zeros mean "no mag sample"
+    v = VQF(float(ch.t_s[1] - ch.t_s[0]))
+    out = v.updateBatch(np.ascontiguousarray(ch.gyro_rad_s), np.ascontiguousarray(ch.accel_m_s2), np.ascontiguousarray(m))
+    return quat_mul_array(_Q_ENU_TO_NED, out["quat9D"])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,2,3")
@@ -108,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print(header("Temperature-dependent calibration file, replayed with online calibration off, vs VQF*"))
     print("| seed | heading RMSE ours, fitted file, online off (deg) | VQF* (deg) | ratio "
-          "| ours, true models as the file (deg) | ratio | ours, no file, online on (deg) | ratio |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| ours, true models as the file (deg) | ratio | ours, no file, online on (deg) | ratio "
+          "| VQF on the raw readings (deg) | ours no file / VQF raw |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     ratios = []
     with tempfile.TemporaryDirectory(prefix="bench_temp_replay_") as tmp_s:
         tmp = Path(tmp_s)
@@ -139,12 +156,13 @@ def main(argv: list[str] | None = None) -> int:
                 "--no-online-calibration")
             q_file, q_online, q_true = (read_quat(p, ch.t_s) for p in (out_file, out_online, out_true))
             vq = vqf_true(ch)
+            vr = vqf_raw(ch)
             ok = ~np.isnan(q_file[:, 0]) & ~np.isnan(q_online[:, 0]) & ~np.isnan(q_true[:, 0])
-            r_file, r_online, r_true, r_vqf = (rmse(errors_deg(q[ok], ch.quat_true[ok])[1])
-                                               for q in (q_file, q_online, q_true, vq))
+            r_file, r_online, r_true, r_vqf, r_raw = (rmse(errors_deg(q[ok], ch.quat_true[ok])[1])
+                                                      for q in (q_file, q_online, q_true, vq, vr))
             ratios.append(r_file / r_vqf)
             print(f"| {seed} | {r_file:.3f} | {r_vqf:.3f} | {r_file / r_vqf:.2f} | {r_true:.3f} | {r_true / r_vqf:.2f} "
-                  f"| {r_online:.3f} | {r_online / r_vqf:.2f} |", flush=True)
+                  f"| {r_online:.3f} | {r_online / r_vqf:.2f} | {r_raw:.3f} | {r_online / r_raw:.2f} |", flush=True)
     print(f"\nworst ratio with the file: {max(ratios):.2f} (target 1.1)")
     return 0
 
