@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from ahrs.filter import AhrsFilter
 from ahrs.types import FilterSettings
@@ -119,3 +120,22 @@ def test_what_the_approach_taught_the_calibration_is_undone() -> None:
     with_undo, without = _hard_iron_after(True), _hard_iron_after(False)
     assert without > 0.5, without  # the approach does teach the calibration
     assert with_undo < 0.7 * without, (with_undo, without)
+
+
+def test_the_log_keeps_at_most_its_window_and_sums_what_it_kept() -> None:
+    from ahrs.aiding.mag_approach import APPROACH_MAX_S, ApproachLog
+
+    log = ApproachLog()
+    assert log.take() is None and not log
+    for i in range(100):  # 10 s of readings at 10 Hz, 0.01 rad each, the calibration moved by 1 each
+        log.note(0.1 * i, 0.01, np.ones(13))
+    total, moved = log.take()
+    kept = int(round(APPROACH_MAX_S / 0.1)) + 1  # the readings of the last APPROACH_MAX_S, both ends in
+    assert total == pytest.approx(0.01 * kept)
+    assert moved.tolist() == [float(kept)] * 13
+    assert not log and log.take() is None
+    log.note(0.0, 0.02, None)  # not estimated: a heading correction only
+    assert log.take() == (pytest.approx(0.02), None)
+    log.note(0.0, 0.02, None)
+    log.clear()  # a usual reading
+    assert log.take() is None
