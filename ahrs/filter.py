@@ -886,6 +886,7 @@ class AhrsFilter:
             return
         total, moved = taken
         self.stats["mag_rollbacks"] += 1
+        self._mag.undo_approach_residual()
         if moved is not None:
             dx = np.zeros(IDX.dim)
             dx[_CAL] = -moved

@@ -15,8 +15,9 @@ asks:
    (``STRENGTH``/``DIP``): not fused, and nothing is learned from it. Its first such
    reading sets ``onset``: the readings since the last one that looked as usual
    (``normal``: within :data:`_NORMAL_SIGMAS` of the calibration's residual) were its
-   approach; the filter undoes what they taught (heading and calibration), and the
-   residual they added is taken back out of the tolerance. Disturbed for
+   approach; the filter undoes what they taught (heading and calibration) and, when there
+   was one, takes the residual they added back out of the tolerance
+   (:meth:`MagControl.undo_approach_residual`). Disturbed for
    ``mag_disturbance_timeout_s`` (a new place, not a passing magnet): fused again for
    heading, with 9 times the variance, still learning nothing.
 4. Innovation gate (with a calibration): NIS above ``mag_gate_nis`` is rejected
@@ -162,8 +163,7 @@ class MagControl:
         exists, else no test). Sets ``disturbed``, keeps whether the reading is usable
         (:meth:`gate` decides on fusing) and returns the factor on its variance.
         ``accepted`` (an accepted or given calibration, not an uncalibrated sensor's
-        readings used as they are): only then is a disturbance's ``onset`` told and its
-        approach's residual taken back out."""
+        readings used as they are): only then is a disturbance's ``onset`` told."""
         s = self._s
         self._usable, self._reason = True, None
         if not calibrated or F <= 0.0:
@@ -177,11 +177,6 @@ class MagControl:
         dip_err = abs(dip - math.degrees(dip_rad))
         if strength_off or dip_err > s.mag_dip_tolerance_deg:
             self.onset = accepted and self.bad_s == 0.0  # the first reading off after one that passed
-            if self.onset and self._resid_usual is not None:
-                # the readings since the last usual one were the disturbance's approach:
-                # the residual they added is not the calibration's (it would widen the
-                # tolerance that is to tell when the disturbance is gone)
-                self.resid_ewma = self._resid_usual
             self.bad_s += self._dt
             self.learn_ok = False
             self.disturbed = True
@@ -200,6 +195,14 @@ class MagControl:
         if self.normal or e is None:
             self._resid_usual = self.resid_ewma
         return 1.0
+
+    def undo_approach_residual(self) -> None:
+        """A disturbance was detected after an approach (fused readings that did not look
+        as usual): the residual those readings added is not the calibration's, and it would
+        widen the tolerance that is to tell when the disturbance is gone; it is set back to
+        its value at the last usual reading."""
+        if self._resid_usual is not None:
+            self.resid_ewma = self._resid_usual
 
     def calibration_known(self, good: bool, estimating: bool) -> bool:
         """Use the calibration as known in this update (zero its Jacobian columns): it is
