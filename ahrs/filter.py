@@ -354,6 +354,7 @@ class AhrsFilter:
         self.calibration_revision += 1
         self._estimate_cache = None
         self._mag.reset_residual()
+        self._approach.clear()  # what readings taught the previous calibration is not this one's to undo
         self._health.reset()
         self._misfit_since = None
 
