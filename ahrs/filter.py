@@ -811,7 +811,7 @@ class AhrsFilter:
                 self._reacquire_heading(Rt)
             self._as_is = as_is
             tested = calibrated or as_is
-            var_scale = mag_ctl.field_test(M, F, down, strength, self._dip_rad, tested, calibrated)
+            var_scale = mag_ctl.field_test(M, F, down, strength, self._dip_rad, tested)
             # this reading estimates the calibration: it may learn, and the motion excites it
             estimating = mag_ctl.learn_ok and self._learning_active()
             if mag_ctl.calibration_known(calibrated or as_is, estimating):
@@ -864,11 +864,11 @@ class AhrsFilter:
                 # the heading corrections since the last usual reading: a disturbance's approach, if one follows
                 # (with an accepted calibration: before it, readings off the running strength
                 # are an uncalibrated sensor's hard iron as often as a magnet's approach)
-                log = self._approach
                 if not mag_ctl.normal and calibrated:
-                    log.note(self._t, float(down @ ekf.x[_ATT]), ekf.x[_CAL].copy() if estimating else None)
-                elif log:
-                    log.clear()
+                    self._approach.note(self._t, float(down @ ekf.x[_ATT]),
+                                        ekf.x[_CAL].copy() if estimating else None)
+                else:
+                    self._approach.clear()
             self._inject(ekf.x)
         if mag_watch is not None:
             self._watch_calibration(self._t, *mag_watch)

@@ -11,6 +11,7 @@ the filter takes back. At most :data:`APPROACH_MAX_S` of it is kept.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -27,7 +28,7 @@ class ApproachLog:
 
     def __init__(self) -> None:
         # (time s, heading correction about world down rad, calibration correction or None)
-        self._entries: list[tuple[float, float, np.ndarray | None]] = []
+        self._entries: deque[tuple[float, float, np.ndarray | None]] = deque()
 
     def __bool__(self) -> bool:
         return bool(self._entries)
@@ -42,8 +43,8 @@ class ApproachLog:
         error state; None when the calibration was not estimated)."""
         log = self._entries
         log.append((t_s, dpsi_rad, dcal))
-        if t_s - log[0][0] > APPROACH_MAX_S:
-            del log[:next(i for i, e in enumerate(log) if t_s - e[0] <= APPROACH_MAX_S)]
+        while t_s - log[0][0] > APPROACH_MAX_S:  # ends at the entry just appended
+            log.popleft()
 
     def take(self) -> tuple[float, np.ndarray | None] | None:
         """The approach's total heading correction (rad) and calibration correction (None:

@@ -99,7 +99,7 @@ class MagControl:
         self._unc_t = 0.0
         self._dt = 0.0  # time since the previous reading that took part in an update, s (the timers' step)
         self.normal = False  # this reading passed the field tests within the calibration's usual residual
-        self.onset = False  # this reading is the first of a disturbance (the previous one was not disturbed)
+        self.onset = False  # this reading is the first off in strength or dip after one that passed
         self._resid_usual: float | None = None  # resid_ewma as of the last reading that looked as usual
 
     def idle(self, reason: RejectReason) -> AidSourceRecord:
@@ -157,13 +157,11 @@ class MagControl:
 
     # -- the update ---------------------------------------------------------------------
     def field_test(self, M: np.ndarray, F: float, down_body: np.ndarray, strength_uT: float, dip_rad: float,
-                   calibrated: bool, accepted: bool = True) -> float:
+                   calibrated: bool) -> float:
         """Strength and dip of the calibrated field ``M`` (magnitude ``F``) against the
         reference field (``strength_uT``, ``dip_rad``; ``calibrated``: a calibration
         exists, else no test). Sets ``disturbed``, keeps whether the reading is usable
-        (:meth:`gate` decides on fusing) and returns the factor on its variance.
-        ``accepted`` (an accepted or given calibration, not an uncalibrated sensor's
-        readings used as they are): only then is a disturbance's ``onset`` told."""
+        (:meth:`gate` decides on fusing) and returns the factor on its variance."""
         s = self._s
         self._usable, self._reason = True, None
         if not calibrated or F <= 0.0:
@@ -176,7 +174,7 @@ class MagControl:
         strength_off = abs(r) > tol
         dip_err = abs(dip - math.degrees(dip_rad))
         if strength_off or dip_err > s.mag_dip_tolerance_deg:
-            self.onset = accepted and self.bad_s == 0.0  # the first reading off after one that passed
+            self.onset = self.bad_s == 0.0  # the first reading off after one that passed
             self.bad_s += self._dt
             self.learn_ok = False
             self.disturbed = True
